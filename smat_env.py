@@ -1,0 +1,1235 @@
+"""SMAT simulation environment: a 26-muscle MuJoCo human with a bilateral hip exoskeleton.
+
+This module is the simulation of the paper (Sec. II-A/B, Eq. 1-8, Table I) and nothing else:
+
+* ``build_model(exo_attached)`` loads myo-sim's ``myolegs26`` (26 muscles, 13 per side), fixes its scene
+  (floor at z = 0, no invisible pedestal) and, for Stages 2-4, grafts ``assets/hip_exo.xml`` (5.94 kg) onto
+  ``pelvis``/``femur_r``/``femur_l`` with one ideal torque motor per hip, coaxial with ``hip_flexion_r/l``.
+* ``StageConfig`` / ``stage_config(stage)`` hold everything that changes between the paper's stages: exo
+  attached or not, ``tau_max`` (0 / 6 / 25 N m), the Table I weights, hip-flexion imitation on or off, and
+  whether the human observation is widened by the two exo torques (Stage 4). Every field is overridable.
+* ``SmatEnv`` (``make_env(stage, **overrides)``) is a Gymnasium env with a dict observation
+  ``{"human", "exo", "critic"}`` and one flat action (26 muscle excitations in [0, 1], then u_r, u_l in
+  [-1, 1] where the exo is attached). Every reward term is a named function below; the step reward is their
+  weighted sum, computed in one place (``SmatEnv._reward``), and ``info`` carries every unweighted term
+  and its weight.
+* ``SmatVecEnv`` (``make_vec_env(stage, num_envs, seed)``) steps many envs in worker processes (one per
+  core) through shared memory, with same-step autoreset (see its docstring).
+* ``ReferenceGait`` / ``load_reference(path)`` read the imitation reference (our ``assets/`` file built
+  from Fukuchi et al. 2018, a MyoAssist-style ``.npz`` or an OpenSim-named CSV).
+* ``ExoObsHistory`` builds the exo actor's 18-number observation; ``deploy_exo.py`` uses the same class
+  on the real device, so simulation and hardware cannot disagree about its order.
+
+Conventions: forward is world -y, up is +z; angles in rad, positive = hip flexion, knee extension
+(knee flexion is negative), ankle dorsiflexion; exo commands u in [-1, 1], torque = u * tau_max, positive =
+flexion.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import io
+import math
+import multiprocessing as mp
+import os
+import warnings
+from dataclasses import dataclass, field
+from multiprocessing import shared_memory
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+# Offscreen rendering needs a GL backend chosen before mujoco is imported; EGL works headless.
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    os.environ["MUJOCO_GL"] = "egl"
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+from gymnasium.vector import AutoresetMode, VectorEnv  # noqa: E402
+from gymnasium.vector.utils import batch_space  # noqa: E402
+
+ASSETS_DIR = Path(__file__).resolve().parent / "assets"
+EXO_XML = ASSETS_DIR / "hip_exo.xml"
+DEFAULT_REFERENCE = ASSETS_DIR / "reference_gait.csv"
+
+# --------------------------------------------------------------------------------------------------
+# Constants of the paper and the model
+# --------------------------------------------------------------------------------------------------
+SIM_TIMESTEP_S = 0.002  # MuJoCo step of myolegs26
+FRAME_SKIP = 10  # substeps per control step
+CONTROL_DT_S = SIM_TIMESTEP_S * FRAME_SKIP  # 0.02 s: the paper's 50 Hz control (Delta t)
+TARGET_SPEED_M_S = 1.25  # v*
+TAU_MAX_PEAK_NM = 25.0  # MyActuator X8-25 peak torque, Stage 4's tau_max
+GRAVITY_M_S2 = 9.81
+
+MUSCLES = tuple(
+    f"{name}_{side}"
+    for side in ("r", "l")
+    for name in (
+        "abd", "add", "hamstrings", "bifemsh", "edl", "fdl", "glutmax",
+        "iliopsoas", "rectfem", "vasti", "gastroc", "soleus", "tibant",
+    )
+)
+N_MUSCLES = len(MUSCLES)  # 26
+HIP_MUSCLES = tuple(f"{n}_{s}" for s in ("r", "l") for n in ("iliopsoas", "glutmax", "rectfem", "hamstrings"))
+EXO_ACTUATORS = ("exo_hip_flexion_r", "exo_hip_flexion_l")
+EXO_ABDUCTION_JOINTS = ("exo_abduction_r", "exo_abduction_l")
+
+# Joints whose angle and velocity the human actor observes (r first, then l).
+BODY_JOINTS = tuple(
+    f"{j}_{s}" for s in ("r", "l")
+    for j in ("hip_flexion", "hip_adduction", "hip_rotation", "knee_angle", "ankle_angle", "mtp_angle")
+)
+FOOT_TOUCH_SENSORS = ("r_foot", "r_toes", "l_foot", "l_toes")
+JOINT_LIMIT_SENSORS = tuple(f"{s}_{j}_sensor" for s in ("r", "l") for j in ("hip", "knee", "ankle", "mtp"))
+FOOT_GEOMS = {"r": ("calcn_r_geom_1", "toes_r_geom_1"), "l": ("calcn_l_geom_1", "toes_l_geom_1")}
+
+# Imitation coordinates (OpenSim names). pelvis_ty is the root height (m), pelvis_tilt the rotation of the
+# pelvis about its own lateral (right) axis as OpenSim's pelvis_tilt (negative = anterior tilt).
+IMITATION_COORDS = (
+    "pelvis_ty", "pelvis_tilt",
+    "hip_flexion_r", "hip_flexion_l", "knee_angle_r", "knee_angle_l", "ankle_angle_r", "ankle_angle_l",
+)
+REQUIRED_REFERENCE_COORDS = IMITATION_COORDS[2:]
+
+REWARD_TERMS = (
+    "r_fwd", "r_muscle", "r_delta_a", "r_qpos", "r_qvel",
+    "r_hip_act", "r_exo", "r_delta_tau", "r_constraint", "r_foot",
+)
+
+# --------------------------------------------------------------------------------------------------
+# The exo actor's observation (paper Sec. II-A): 18 numbers, shared with deploy_exo.py
+# --------------------------------------------------------------------------------------------------
+EXO_OBS_LAYOUT = tuple(
+    [f"{k}_t-{lag}" if lag else f"{k}_t" for lag in (0, 1, 2) for k in ("q_r", "q_l", "dq_r", "dq_l")]
+    + [f"u_{s}_t-{lag}" for lag in (1, 2, 3) for s in ("r", "l")]
+)
+EXO_OBS_DIM = len(EXO_OBS_LAYOUT)  # 18
+
+
+class ExoObsHistory:
+    """Three-step history that forms the exo actor's 18-number observation.
+
+    Order (``EXO_OBS_LAYOUT``)::
+
+        [q_r, q_l, dq_r, dq_l](t), [...](t-1), [...](t-2), [u_r, u_l](t-1), (t-2), (t-3)
+
+    q = hip flexion angle (rad, flexion positive), dq = its angular velocity (rad/s), u = the actor's own
+    normalized torque command in [-1, 1] (as commanded by the policy, before any hardware safety
+    shaping). Use: at every control tick ``push_state`` the newest hip state, read ``observation()``, run
+    the policy, then ``push_action`` its command. ``reset`` fills the state history with the current state
+    and the action history with zeros.
+    """
+
+    def __init__(self) -> None:
+        self._obs = np.zeros(EXO_OBS_DIM, dtype=np.float64)
+
+    def reset(self, q_r: float, q_l: float, dq_r: float, dq_l: float) -> None:
+        self._obs[0:12] = np.tile([q_r, q_l, dq_r, dq_l], 3)
+        self._obs[12:18] = 0.0
+
+    def push_state(self, q_r: float, q_l: float, dq_r: float, dq_l: float) -> None:
+        self._obs[4:12] = self._obs[0:8]
+        self._obs[0] = q_r
+        self._obs[1] = q_l
+        self._obs[2] = dq_r
+        self._obs[3] = dq_l
+
+    def push_action(self, u_r: float, u_l: float) -> None:
+        self._obs[14:18] = self._obs[12:16]
+        self._obs[12] = u_r
+        self._obs[13] = u_l
+
+    def observation(self) -> np.ndarray:
+        """A copy of the current 18-number observation (float64)."""
+        return self._obs.copy()
+
+    @property
+    def last_action(self) -> np.ndarray:
+        """[u_r, u_l] pushed last (the command being applied now)."""
+        return self._obs[12:14]
+
+
+# --------------------------------------------------------------------------------------------------
+# Reward terms (paper Eq. 2a-2e, 3-6 and Sec. II-B). Each returns the unweighted term.
+# --------------------------------------------------------------------------------------------------
+def r_fwd(v_m_s: float, v_target_m_s: float, dt: float) -> float:
+    """Eq. 2a: dt * exp(-5 (v - v*)^2), v the forward pelvis speed (m/s)."""
+    return dt * math.exp(-5.0 * (v_m_s - v_target_m_s) ** 2)
+
+
+def r_muscle(act: np.ndarray, dt: float) -> float:
+    """Eq. 2b: -dt * mean muscle activation."""
+    return -dt * float(act.mean())
+
+
+def r_qpos(q: np.ndarray, q_ref: np.ndarray, w: np.ndarray, dt: float) -> float:
+    """Eq. 2c: dt * sum_i w_i exp(-8 (q_i - q_i_ref)^2) over the imitation coordinates."""
+    e = q - q_ref
+    return dt * float(w @ np.exp(-8.0 * e * e))
+
+
+def r_qvel(dq: np.ndarray, dq_ref: np.ndarray, rho: float, w: np.ndarray, dt: float) -> float:
+    """Eq. 2d: dt * sum_i w_i exp(-8 (dq_i - rho dq_i_ref)^2), rho = v* / reference pelvis speed."""
+    e = dq - rho * dq_ref
+    return dt * float(w @ np.exp(-8.0 * e * e))
+
+
+def r_delta_a(act: np.ndarray, act_prev: np.ndarray, dt: float) -> float:
+    """Eq. 2e: dt * mean_j exp(-4 (a_j,t - a_j,t-1)^2)."""
+    e = act - act_prev
+    return dt * float(np.exp(-4.0 * e * e).mean())
+
+
+def r_hip_act(act_hip: np.ndarray, dt: float) -> float:
+    """Eq. 3: -dt * mean over the 8 hip muscles of a^2."""
+    return -dt * float((act_hip * act_hip).mean())
+
+
+def r_exo_stage3(u: np.ndarray, omega: np.ndarray, dt: float, alpha_d: float) -> float:
+    """Eq. 4: dt * sum_j alpha_d u_j^2 sign(u_j omega_j) (omega = hip flexion velocity, rad/s)."""
+    return dt * float(alpha_d * (u * u * np.sign(u * omega)).sum())
+
+
+def r_exo_stage4(
+    u: np.ndarray, omega: np.ndarray, dt: float,
+    alpha: float, beta: float, lambda_s: float, delta: float, omega_s: float,
+) -> float:
+    """Eq. 5: dt * sum_j (alpha u w_hat - beta u^2 - lambda_s max(0, |u| - delta)^2), w_hat = clip(omega/omega_s)."""
+    w_hat = np.clip(omega / omega_s, -1.0, 1.0)
+    excess = np.maximum(0.0, np.abs(u) - delta)
+    return dt * float((alpha * u * w_hat - beta * u * u - lambda_s * excess * excess).sum())
+
+
+def r_delta_tau(u: np.ndarray, u_prev: np.ndarray, dt: float) -> float:
+    """Eq. 6: -dt * sum_j (u_j,t - u_j,t-1)^2."""
+    e = u - u_prev
+    return -dt * float((e * e).sum())
+
+
+def r_constraint(joint_limit_forces: np.ndarray, body_weight_n: float, dt: float) -> float:
+    """Sec. II-B: -dt * max_k |f_k| / (m g) over the joint-limit force sensors."""
+    return -dt * float(np.abs(joint_limit_forces).max()) / body_weight_n
+
+
+def r_foot(f_r_n: float, f_l_n: float, body_weight_n: float, dt: float, threshold: float) -> float:
+    """Sec. II-B: -dt * max(0, (|f_r| + |f_l|) / (m g) - threshold), threshold 1.2 body weights."""
+    return -dt * max(0.0, (abs(f_r_n) + abs(f_l_n)) / body_weight_n - threshold)
+
+
+# --------------------------------------------------------------------------------------------------
+# Stage configuration (Algorithm 1, Table I)
+# --------------------------------------------------------------------------------------------------
+def _table1(stage: int) -> dict[str, float]:
+    """Table I weights; every term not listed for a stage has weight 0 (inactive)."""
+    if stage in (1, 2):
+        w = dict(r_fwd=0.8, r_muscle=0.01, r_delta_a=0.005, r_qpos=1.0, r_qvel=1.0)
+    elif stage == 3:
+        w = dict(r_fwd=1.5, r_muscle=0.15, r_delta_a=0.05, r_hip_act=2.0, r_exo=4.0,
+                 r_qpos=1.0, r_qvel=1.0, r_constraint=0.5, r_foot=0.3)
+    else:
+        w = dict(r_fwd=1.5, r_muscle=0.15, r_delta_a=0.05, r_hip_act=5.0, r_exo=4.0, r_delta_tau=1.0,
+                 r_qpos=1.0, r_qvel=1.0, r_constraint=0.5, r_foot=0.3)
+    return {k: float(w.get(k, 0.0)) for k in REWARD_TERMS}
+
+
+# Per-coordinate imitation weights w_i (not given by the paper): MyoAssist's published tutorial values.
+DEFAULT_QPOS_WEIGHTS = dict(pelvis_ty=0.1, pelvis_tilt=1.0, hip_flexion=0.2, knee_angle=1.0, ankle_angle=0.2)
+DEFAULT_QVEL_WEIGHTS = dict(pelvis_ty=0.1, pelvis_tilt=0.1, hip_flexion=0.2, knee_angle=0.1, ankle_angle=0.1)
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """Everything that differs between the paper's stages; every field can be overridden for ablations."""
+
+    stage: int
+    """Paper stage 1-4 (Algorithm 1)."""
+    exo_attached: bool
+    """Graft assets/hip_exo.xml (5.94 kg) onto the human (Stages 2-4)."""
+    tau_max_nm: float
+    """Exo torque limit tau_max (N m): torque = u * tau_max. 0 in Stage 2, 6 in Stage 3, 25 in Stage 4."""
+    exo_reward: str
+    """Which exo reward fills the r_exo slot: 'none', 'stage3' (Eq. 4) or 'stage4' (Eq. 5)."""
+    hip_imitation: bool
+    """Keep the hip-flexion imitation weights (Stages 1-2); zero them in Stages 3-4 (Table I footnote)."""
+    human_obs_exo_torque: bool
+    """Append the two current normalized exo torques [u_r, u_l] to the human observation (Stage 4)."""
+    weights: dict[str, float] = field(default_factory=dict)
+    """Table I weight of each reward term (keys REWARD_TERMS); 0 = inactive. Overrides merge into this."""
+    qpos_joint_weights: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_QPOS_WEIGHTS))
+    """w_i of r_qpos per coordinate (sides share one weight); MyoAssist tutorial values."""
+    qvel_joint_weights: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_QVEL_WEIGHTS))
+    """w_i of r_qvel per coordinate; MyoAssist tutorial values."""
+    target_speed_m_s: float = TARGET_SPEED_M_S
+    """v*, the forward pelvis speed rewarded by r_fwd (m/s)."""
+    reference_path: Optional[str] = None
+    """Reference gait file (.csv or .npz); None = assets/reference_gait.csv (Fukuchi et al. 2018)."""
+    max_episode_steps: int = 1000
+    """Truncation after this many control steps (1000 = 20 s)."""
+    fall_height_m: float = 0.70
+    """Terminate when the root (pelvis) height drops below this (standing height 0.915 m)."""
+    max_joint_error_rad: float = 1.0
+    """Terminate when any imitated angle (pelvis tilt, hip, knee, ankle) is this far from the reference."""
+    alpha_d: float = 0.5
+    """Eq. 4 weight alpha_d."""
+    alpha: float = 0.3
+    """Eq. 5 power weight alpha."""
+    beta: float = 0.15
+    """Eq. 5 torque-magnitude weight beta."""
+    lambda_s: float = 2.0
+    """Eq. 5 saturation penalty lambda_s."""
+    delta: float = 0.8
+    """Eq. 5 saturation threshold delta (normalized torque)."""
+    omega_s_rad_s: float = 2.0
+    """Eq. 5 velocity normalization omega_s (rad/s)."""
+    foot_force_threshold_bw: float = 1.2
+    """r_foot threshold in body weights."""
+
+    def __post_init__(self) -> None:
+        if self.exo_reward not in ("none", "stage3", "stage4"):
+            raise ValueError(f"exo_reward must be 'none', 'stage3' or 'stage4', got {self.exo_reward!r}")
+        unknown = set(self.weights) - set(REWARD_TERMS)
+        if unknown:
+            raise ValueError(f"unknown reward term(s) {sorted(unknown)}; the terms are {list(REWARD_TERMS)}")
+        if self.tau_max_nm < 0 or self.tau_max_nm > TAU_MAX_PEAK_NM:
+            raise ValueError(f"tau_max_nm={self.tau_max_nm} outside [0, {TAU_MAX_PEAK_NM}] N m (X8-25 peak)")
+        if not self.exo_attached and (self.tau_max_nm != 0 or self.human_obs_exo_torque):
+            raise ValueError("tau_max_nm and human_obs_exo_torque need exo_attached=True")
+
+
+STAGE_DEFAULTS = {
+    1: dict(exo_attached=False, tau_max_nm=0.0, exo_reward="none", hip_imitation=True, human_obs_exo_torque=False),
+    2: dict(exo_attached=True, tau_max_nm=0.0, exo_reward="none", hip_imitation=True, human_obs_exo_torque=False),
+    3: dict(exo_attached=True, tau_max_nm=6.0, exo_reward="stage3", hip_imitation=False, human_obs_exo_torque=False),
+    4: dict(exo_attached=True, tau_max_nm=25.0, exo_reward="stage4", hip_imitation=False, human_obs_exo_torque=True),
+}
+
+
+def stage_config(stage: int, **overrides: Any) -> StageConfig:
+    """The paper's configuration of ``stage`` (1-4) with ``overrides`` applied.
+
+    ``weights`` overrides merge into Table I (``weights={"r_exo": 0.0}`` switches off only r_exo).
+    """
+    if stage not in STAGE_DEFAULTS:
+        raise ValueError(f"unknown stage {stage!r}: the paper has stages 1, 2, 3 and 4")
+    fields = {f.name for f in dataclasses.fields(StageConfig)} - {"stage"}
+    unknown = set(overrides) - fields
+    if unknown:
+        raise TypeError(f"unknown StageConfig field(s) {sorted(unknown)}; valid: {sorted(fields)}")
+    kwargs: dict[str, Any] = dict(STAGE_DEFAULTS[stage])
+    weights = _table1(stage)
+    weights.update(overrides.pop("weights", None) or {})
+    kwargs.update(overrides)
+    return StageConfig(stage=stage, weights=weights, **kwargs)
+
+
+# --------------------------------------------------------------------------------------------------
+# Reference gait
+# --------------------------------------------------------------------------------------------------
+_FOURIER_HARMONICS = 8
+_REFERENCE_TABLE_SIZE = 1000
+DEFAULT_PELVIS_TILT_RAD = math.radians(-12.0)
+
+
+def _fourier_design(phase: np.ndarray, harmonics: int) -> np.ndarray:
+    cols = [np.ones_like(phase)]
+    for k in range(1, harmonics + 1):
+        cols += [np.cos(2 * np.pi * k * phase), np.sin(2 * np.pi * k * phase)]
+    return np.stack(cols, axis=1)
+
+
+def _fourier_design_dphase(phase: np.ndarray, harmonics: int) -> np.ndarray:
+    cols = [np.zeros_like(phase)]
+    for k in range(1, harmonics + 1):
+        w = 2 * np.pi * k
+        cols += [-w * np.sin(w * phase), w * np.cos(w * phase)]
+    return np.stack(cols, axis=1)
+
+
+@dataclass
+class ReferenceGait:
+    """One periodic gait cycle as a smooth Fourier fit of each coordinate over the phase in [0, 1).
+
+    ``q(phase)`` gives the coordinates of ``IMITATION_COORDS`` (m for pelvis_ty, rad otherwise);
+    ``dq(phase)`` their time derivative (per second) from the analytic derivative of the fit.
+    """
+
+    coef: np.ndarray  # (2K+1, len(IMITATION_COORDS)) Fourier coefficients over phase
+    period_s: float  # stride time
+    speed_m_s: float  # forward pelvis speed the reference was recorded at
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        n = _REFERENCE_TABLE_SIZE
+        ph = np.arange(n + 1) / n
+        self._q_table = _fourier_design(ph, self.harmonics) @ self.coef
+        self._dq_table = (_fourier_design_dphase(ph, self.harmonics) @ self.coef) / self.period_s
+
+    def q(self, phase: float | np.ndarray) -> np.ndarray:
+        """Coordinates at ``phase`` (scalar -> (8,), array (N,) -> (N, 8))."""
+        ph = np.asarray(phase, dtype=np.float64) % 1.0
+        out = _fourier_design(np.atleast_1d(ph), self.harmonics) @ self.coef
+        return out if ph.ndim else out[0]
+
+    def dq(self, phase: float | np.ndarray) -> np.ndarray:
+        """Time derivatives (per s) at ``phase``: d/dphase of the fit divided by the stride time."""
+        ph = np.asarray(phase, dtype=np.float64) % 1.0
+        out = (_fourier_design_dphase(np.atleast_1d(ph), self.harmonics) @ self.coef) / self.period_s
+        return out if ph.ndim else out[0]
+
+    @property
+    def harmonics(self) -> int:
+        return (self.coef.shape[0] - 1) // 2
+
+    def lookup(self, phase: float) -> tuple[np.ndarray, np.ndarray]:
+        """Fast (q, dq) at ``phase`` by linear interpolation in a 1000-point table (per-step use)."""
+        x = (phase % 1.0) * _REFERENCE_TABLE_SIZE
+        i = int(x)
+        f = x - i
+        q = self._q_table[i] + f * (self._q_table[i + 1] - self._q_table[i])
+        dq = self._dq_table[i] + f * (self._dq_table[i + 1] - self._dq_table[i])
+        return q, dq
+
+
+def fit_reference(
+    samples: dict[str, np.ndarray], period_s: float, speed_m_s: float, source: str,
+    harmonics: int = _FOURIER_HARMONICS,
+) -> ReferenceGait:
+    """Fit one uniformly sampled gait cycle (``samples[coord]``, N values each; the sample after the last
+    would repeat the first) with a periodic Fourier series. ``pelvis_ty`` must already be present."""
+    n = len(next(iter(samples.values())))
+    if n < 2 * harmonics + 1:
+        raise ValueError(f"{source}: {n} samples per cycle are too few for a {harmonics}-harmonic fit "
+                         f"(need at least {2 * harmonics + 1})")
+    phase = np.arange(n) / n
+    a = _fourier_design(phase, harmonics)
+    y = np.stack([np.asarray(samples[c], dtype=np.float64) for c in IMITATION_COORDS], axis=1)
+    if not np.all(np.isfinite(y)):
+        bad = [c for c in IMITATION_COORDS if not np.all(np.isfinite(samples[c]))]
+        raise ValueError(f"{source}: non-finite values in column(s) {bad}")
+    coef, *_ = np.linalg.lstsq(a, y, rcond=None)
+    return ReferenceGait(coef=coef, period_s=float(period_s), speed_m_s=float(speed_m_s), source=source)
+
+
+def _header_metadata(lines: list[str]) -> dict[str, str]:
+    meta = {}
+    for line in lines:
+        body = line.lstrip("#").strip()
+        if ":" in body and line.startswith("#"):
+            key, _, value = body.partition(":")
+            meta[key.strip().lower()] = value.strip()
+        elif "=" in body and " " not in body.split("=")[0]:  # OpenSim storage header, e.g. inDegrees=yes
+            key, _, value = body.partition("=")
+            meta[key.strip().lower()] = value.strip()
+    return meta
+
+
+def _read_reference_csv(path: Path) -> tuple[dict[str, np.ndarray], float, Optional[float]]:
+    text = path.read_text()
+    lines = text.splitlines()
+    header_lines = [ln for ln in lines if ln.startswith("#")]
+    body = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
+    # OpenSim storage files carry a header block ending in 'endheader'.
+    if any(ln.strip().lower() == "endheader" for ln in body):
+        end = [i for i, ln in enumerate(body) if ln.strip().lower() == "endheader"][0]
+        header_lines += body[:end]
+        body = body[end + 1:]
+    if not body:
+        raise ValueError(f"{path}: no data rows")
+    delimiter = "," if "," in body[0] else None
+    names = [c.strip() for c in (body[0].split(",") if delimiter else body[0].split())]
+    try:
+        data = np.loadtxt(io.StringIO("\n".join(body[1:])), delimiter=delimiter, ndmin=2)
+    except ValueError as exc:
+        raise ValueError(f"{path}: could not parse the numeric rows ({exc})") from exc
+    if data.shape[1] != len(names):
+        raise ValueError(f"{path}: header has {len(names)} columns but rows have {data.shape[1]}")
+    cols = {n: data[:, i] for i, n in enumerate(names)}
+    if "time" not in cols:
+        raise ValueError(f"{path}: missing column 'time' (s); columns found: {names}")
+    meta = _header_metadata(header_lines)
+    degrees = meta.get("indegrees", "no").lower() == "yes" or meta.get("units", "").lower().startswith("deg")
+    t = cols.pop("time")
+    if len(t) < 2 or not np.all(np.diff(t) > 0):
+        raise ValueError(f"{path}: 'time' must increase monotonically")
+    period = float((t[-1] - t[0]) * len(t) / (len(t) - 1))
+    if degrees:
+        cols = {k: (v if k in ("pelvis_ty", "pelvis_tx", "pelvis_tz") else np.deg2rad(v)) for k, v in cols.items()}
+    speed = float(meta["speed_m_s"]) if "speed_m_s" in meta else None
+    if speed is None and "pelvis_tx" in cols:
+        speed = float(abs(np.polyfit(t, cols["pelvis_tx"], 1)[0]))
+    return cols, period, speed
+
+
+def _read_reference_npz(path: Path) -> tuple[dict[str, np.ndarray], float, Optional[float]]:
+    # MyoAssist stores its series and metadata as pickled dicts; only load files you trust.
+    with np.load(path, allow_pickle=True) as z:
+        keys = set(z.files)
+        if "series_data" in keys:
+            series = z["series_data"].item()
+            meta = z["metadata"].item() if "metadata" in keys else {}
+        else:  # flat layout: q_<joint>, dq_<joint>, sample_rate
+            series = {k: z[k] for k in keys if k.startswith(("q_", "dq_"))}
+            meta = {"sample_rate": float(z["sample_rate"])} if "sample_rate" in keys else {}
+    if "sample_rate" not in meta:
+        raise ValueError(f"{path}: missing metadata.sample_rate (Hz)")
+    rate = float(meta["sample_rate"])
+    cols = {k[2:]: np.asarray(v, dtype=np.float64) for k, v in series.items() if k.startswith("q_")}
+    if not cols:
+        raise ValueError(f"{path}: series_data has no q_<joint> arrays")
+    n = len(next(iter(cols.values())))
+    speed = None
+    if "dq_pelvis_tx" in series:
+        speed = float(abs(np.mean(series["dq_pelvis_tx"])))
+    elif "speed_m_s" in meta:
+        speed = float(meta["speed_m_s"])
+    return cols, n / rate, speed
+
+
+def load_reference(path: str | os.PathLike | None = None, model: Optional[mujoco.MjModel] = None) -> ReferenceGait:
+    """Load one gait cycle from ``path`` (default ``assets/reference_gait.csv``).
+
+    Accepted: a CSV (or OpenSim .mot/.sto) with a ``time`` column (s) and OpenSim coordinate names, angles in
+    rad (deg if the header says ``inDegrees=yes`` or ``# units: degrees``); or a MyoAssist-style ``.npz``
+    (``series_data`` with ``q_<coord>`` in rad, ``metadata.sample_rate`` in Hz). Required coordinates:
+    hip_flexion, knee_angle, ankle_angle, both sides, in the model's signs (knee flexion negative).
+    Optional: ``pelvis_ty`` (root height, m; derived by forward kinematics of ``model`` when absent, see
+    ``reference_root_height``), ``pelvis_tilt`` (rad; default a constant -12 deg anterior tilt), the speed
+    (``# speed_m_s:`` header, ``pelvis_tx`` slope or ``dq_pelvis_tx`` mean; if absent the reference is assumed
+    to be at the target speed, rho = 1).
+    """
+    p = Path(path) if path is not None else DEFAULT_REFERENCE
+    if not p.exists():
+        raise FileNotFoundError(f"reference gait file not found: {p}")
+    if p.suffix.lower() == ".npz":
+        cols, period, speed = _read_reference_npz(p)
+    elif p.suffix.lower() in (".csv", ".mot", ".sto", ".txt"):
+        cols, period, speed = _read_reference_csv(p)
+    else:
+        raise ValueError(f"{p}: unknown reference format {p.suffix!r}; use .csv, .mot, .sto or .npz")
+    missing = [c for c in REQUIRED_REFERENCE_COORDS if c not in cols]
+    if missing:
+        raise ValueError(f"{p}: missing column(s) {missing}; required: {list(REQUIRED_REFERENCE_COORDS)}")
+    n = len(cols[REQUIRED_REFERENCE_COORDS[0]])
+    samples = {c: cols[c] for c in REQUIRED_REFERENCE_COORDS}
+    samples["pelvis_tilt"] = cols.get("pelvis_tilt", np.full(n, DEFAULT_PELVIS_TILT_RAD))
+    if speed is None:
+        warnings.warn(f"{p}: no reference speed given; assuming the target speed (rho = 1)", stacklevel=2)
+        speed = TARGET_SPEED_M_S
+    if "pelvis_ty" in cols:
+        samples["pelvis_ty"] = cols["pelvis_ty"]
+    else:
+        samples["pelvis_ty"] = np.zeros(n)
+        provisional = fit_reference(samples, period, speed, str(p))
+        samples["pelvis_ty"] = reference_root_height(model if model is not None else cached_model(False),
+                                                     provisional, n)
+    return fit_reference(samples, period, speed, str(p))
+
+
+# --------------------------------------------------------------------------------------------------
+# Model
+# --------------------------------------------------------------------------------------------------
+def _load_human_spec() -> mujoco.MjSpec:
+    import myo_sim  # imported here: only model building needs it
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # myo-sim warns about its own empty attach prefix
+        return myo_sim.load_spec("myolegs26")
+
+
+def build_model(exo_attached: bool) -> mujoco.MjModel:
+    """Compile myolegs26 with a walkable scene and, if ``exo_attached``, the hip exoskeleton.
+
+    Scene fix (SPEC Sec. 2): the shipped floor plane sits at z = -0.4 and the model stands on an invisible
+    collision cylinder; both visual backdrop meshes and the cylinder are removed and the floor moved to z = 0.
+    The exo actuators ``exo_hip_flexion_r/l`` are joint motors on ``hip_flexion_r/l`` with ctrl in [-1, 1]
+    and gear 1; ``SmatEnv`` sets the gear to the stage's ``tau_max``.
+    """
+    spec = _load_human_spec()
+    for geom in list(spec.worldbody.geoms):
+        if geom.name != "floor":
+            spec.delete(geom)
+    spec.geom("floor").pos = [0.0, 0.0, 0.0]
+    # The backdrop's mesh, material and texture assets are unused now; dropping them halves the model.
+    for kind, names in ((spec.mesh, ("logo", "meshscene")), (spec.material, ("matscene", "matlogo")),
+                        (spec.texture, ("textscene", "textlogo"))):
+        for name in names:
+            element = kind(name)
+            if element is not None:
+                spec.delete(element)
+    if exo_attached:
+        exo = mujoco.MjSpec.from_file(str(EXO_XML))
+        for parent, body in (("pelvis", "exo_frame"), ("femur_r", "exo_thigh_r"), ("femur_l", "exo_thigh_l")):
+            spec.body(parent).add_frame().attach_body(exo.body(body), "", "")
+        for side, name in zip("rl", EXO_ACTUATORS):
+            act = spec.add_actuator(name=name, target=f"hip_flexion_{side}", trntype=mujoco.mjtTrn.mjTRN_JOINT)
+            act.gear[0] = 1.0
+            act.ctrlrange = [-1.0, 1.0]
+            act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return spec.compile()
+
+
+_MODEL_CACHE: dict[tuple[bool, float], mujoco.MjModel] = {}
+
+
+def cached_model(exo_attached: bool, tau_max_nm: float = 0.0) -> mujoco.MjModel:
+    """The compiled model with the exo gear set to ``tau_max_nm``, compiled once per process (~1 s).
+
+    Envs of one process with the same (exo_attached, tau_max_nm) share this object: stepping many envs
+    against one model keeps its arrays in cache (a private copy per env measured ~20 % slower with 16
+    envs per core). Treat it as read-only.
+    """
+    key = (bool(exo_attached), float(tau_max_nm))
+    if key not in _MODEL_CACHE:
+        base = next((m for (exo, _), m in _MODEL_CACHE.items() if exo == key[0]), None)
+        model = copy.deepcopy(base) if base is not None else build_model(key[0])
+        if key[0]:
+            for name in EXO_ACTUATORS:
+                model.actuator_gear[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name), 0] = key[1]
+        elif key[1] != 0.0:
+            raise ValueError("tau_max_nm needs exo_attached=True")
+        _MODEL_CACHE[key] = model
+    return _MODEL_CACHE[key]
+
+
+class _Kinematics:
+    """Name -> address lookups and the reference-pose setter shared by the env and the reference tools."""
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.model = model
+        jid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)  # noqa: E731
+        self.qadr = lambda n: int(model.jnt_qposadr[jid(n)])  # noqa: E731
+        self.dadr = lambda n: int(model.jnt_dofadr[jid(n)])  # noqa: E731
+        # Dependent joints: q1 = c0 + c1 q2 + c2 q2^2 + c3 q2^3 + c4 q2^4 (mjEQ_JOINT polynomial couplings).
+        self.couplings = [
+            (int(model.jnt_qposadr[model.eq_obj1id[i]]), int(model.jnt_qposadr[model.eq_obj2id[i]]),
+             model.eq_data[i, :5].copy())
+            for i in range(model.neq) if model.eq_type[i] == mujoco.mjtEq.mjEQ_JOINT
+        ]
+        self.ref_qadr = np.array([self.qadr(c) for c in REQUIRED_REFERENCE_COORDS])
+        self.ref_dadr = np.array([self.dadr(c) for c in REQUIRED_REFERENCE_COORDS])
+        self.foot_vertices = {}
+        for side, names in FOOT_GEOMS.items():
+            verts = []
+            for name in names:
+                g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+                mesh = model.geom_dataid[g]
+                adr, num = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+                verts.append((g, model.mesh_vert[adr:adr + num].copy()))
+            self.foot_vertices[side] = verts
+
+    def set_coupled(self, qpos: np.ndarray) -> None:
+        for dep, ind, c in self.couplings:
+            x = qpos[ind]
+            qpos[dep] = c[0] + x * (c[1] + x * (c[2] + x * (c[3] + x * c[4])))
+
+    def set_reference_pose(self, data: mujoco.MjData, q_ref: np.ndarray, root_height: float) -> None:
+        """Upright pelvis at ``pelvis_tilt``, reference hip/knee/ankle angles, other joints 0, dependents set."""
+        qpos = data.qpos
+        qpos[:] = self.model.qpos0
+        qpos[0:3] = (0.0, 0.0, root_height)
+        tilt = q_ref[1]
+        # Rotation about the pelvis's right axis, which is world -x (pelvis x = world -y forward).
+        qpos[3:7] = (math.cos(tilt / 2), -math.sin(tilt / 2), 0.0, 0.0)
+        qpos[self.ref_qadr] = q_ref[2:]
+        self.set_coupled(qpos)
+
+    def foot_min_height(self, data: mujoco.MjData, side: str) -> float:
+        """Lowest world z of the collision mesh vertices of one foot (calcaneus + toes)."""
+        z = math.inf
+        for g, v in self.foot_vertices[side]:
+            z = min(z, float((data.geom_xpos[g][2] + v @ data.geom_xmat[g].reshape(3, 3)[2]).min()))
+        return z
+
+
+def reference_root_height(model: mujoco.MjModel, ref: ReferenceGait, n: int) -> np.ndarray:
+    """Root (pelvis) height at ``n`` phases so that the lowest foot-mesh vertex just touches the floor
+    (z = 0) in the reference pose: the kinematically consistent pelvis_ty for a reference without one."""
+    kin = _Kinematics(model)
+    data = mujoco.MjData(model)
+    out = np.empty(n)
+    for i in range(n):
+        kin.set_reference_pose(data, ref.q(i / n), 0.0)
+        mujoco.mj_kinematics(model, data)
+        out[i] = -min(kin.foot_min_height(data, "r"), kin.foot_min_height(data, "l"))
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# The environment
+# --------------------------------------------------------------------------------------------------
+HUMAN_OBS_LAYOUT = (
+    ("joint_q", 12), ("joint_dq", 12), ("root_height", 1), ("root_quat", 4), ("root_lin_vel", 3),
+    ("root_ang_vel", 3), ("muscle_act", 26), ("muscle_length", 26), ("muscle_velocity", 26),
+    ("muscle_force", 26), ("foot_force_bw", 4), ("phase_sin_cos", 2),
+)
+HUMAN_OBS_DIM = sum(n for _, n in HUMAN_OBS_LAYOUT)  # 145 (+2 exo torques in Stage 4)
+CRITIC_EXTRA_LAYOUT = (("tau_max_frac", 1), ("exo_attached", 1), ("exo_abduction_q", 2), ("exo_abduction_dq", 2))
+CRITIC_OBS_DIM = HUMAN_OBS_DIM + EXO_OBS_DIM + sum(n for _, n in CRITIC_EXTRA_LAYOUT)  # 169 in every stage
+
+
+class SmatEnv(gym.Env):
+    """One human (with or without the hip exo) walking on flat ground at 50 Hz.
+
+    Observation (dict of float32):
+      * ``"human"``: ``HUMAN_OBS_LAYOUT`` (145): the 12 ``BODY_JOINTS`` angles and velocities, root height,
+        root quaternion, root linear (world) and angular (local) velocity, the 26 muscle activations,
+        normalized lengths (m), velocities (m/s) and forces (/peak isometric force), the 4 foot touch forces
+        in body weights and the gait phase as (sin, cos). Stage 4 appends the current normalized exo
+        torques [u_r, u_l] (the commands applied during the last step): 147.
+      * ``"exo"``: the 18 numbers of ``EXO_OBS_LAYOUT`` (also in Stages 1-2, with zero actions).
+      * ``"critic"``: the full system state for the shared critic, 169 in every stage: the human part (145),
+        the exo part (18), tau_max / 25 N m, exo attached (0/1), the passive exo abduction angles and rates
+        (zero without exo).
+    Action: one Box, 26 muscle excitations in [0, 1] then, with the exo attached, [u_r, u_l] in [-1, 1].
+    Out-of-range values are clipped; NaN/inf or a wrong shape raise ValueError.
+    Reset: reference-state initialisation at a uniformly random phase (``options={"phase": x}`` fixes it).
+    Termination: root height below ``fall_height_m`` or an imitated angle ``max_joint_error_rad`` off the
+    reference. Truncation: ``max_episode_steps``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_DT_S))}
+
+    def __init__(self, config: StageConfig, render_mode: Optional[str] = None,
+                 render_size: tuple[int, int] = (480, 640)) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.config = config
+        self.render_mode = render_mode
+        self._render_size = render_size
+        self._renderer: Optional[mujoco.Renderer] = None
+        self.model = cached_model(config.exo_attached, config.tau_max_nm)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        if abs(m.opt.timestep - SIM_TIMESTEP_S) > 1e-12:
+            raise RuntimeError(f"model timestep {m.opt.timestep} != {SIM_TIMESTEP_S}")
+        self.kin = _Kinematics(m)
+        self.reference = load_reference(config.reference_path, model=m)
+        self.rho = config.target_speed_m_s / self.reference.speed_m_s
+        self.body_weight_n = float(m.body_subtreemass[0] - self._exo_mass()) * GRAVITY_M_S2
+
+        act_id = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)  # noqa: E731
+        if [act_id(n) for n in MUSCLES] != list(range(N_MUSCLES)):
+            raise RuntimeError("myolegs26 actuator order differs from smat_env.MUSCLES")
+        self.hip_muscle_idx = np.array([MUSCLES.index(n) for n in HIP_MUSCLES])
+        self.muscle_peak_force = np.abs(m.actuator_gainprm[:N_MUSCLES, 2]).copy()
+        self.body_qadr = np.array([self.kin.qadr(j) for j in BODY_JOINTS])
+        self.body_dadr = np.array([self.kin.dadr(j) for j in BODY_JOINTS])
+        self.hip_qadr = np.array([self.kin.qadr("hip_flexion_r"), self.kin.qadr("hip_flexion_l")])
+        self.hip_dadr = np.array([self.kin.dadr("hip_flexion_r"), self.kin.dadr("hip_flexion_l")])
+        sadr = lambda n: int(m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, n)])  # noqa: E731
+        self.touch_adr = np.array([sadr(n) for n in FOOT_TOUCH_SENSORS])
+        self.limit_adr = np.array([sadr(n) for n in JOINT_LIMIT_SENSORS])
+        if config.exo_attached:
+            self.exo_act_idx = np.array([act_id(n) for n in EXO_ACTUATORS])
+            self.abd_qadr = np.array([self.kin.qadr(j) for j in EXO_ABDUCTION_JOINTS])
+            self.abd_dadr = np.array([self.kin.dadr(j) for j in EXO_ABDUCTION_JOINTS])
+        self.n_exo = 2 if config.exo_attached else 0
+
+        # Per-coordinate imitation weights (IMITATION_COORDS order), hip flexion zeroed in Stages 3-4.
+        def coord_weights(per_joint: dict[str, float]) -> np.ndarray:
+            w = []
+            for c in IMITATION_COORDS:
+                key = c if c.startswith("pelvis") else c.rsplit("_", 1)[0]
+                if key not in per_joint:
+                    raise ValueError(f"imitation weights lack {key!r}; got {sorted(per_joint)}")
+                w.append(0.0 if (key == "hip_flexion" and not config.hip_imitation) else per_joint[key])
+            return np.array(w)
+
+        self.w_qpos = coord_weights(config.qpos_joint_weights)
+        self.w_qvel = coord_weights(config.qvel_joint_weights)
+        self.weights = dict(config.weights)
+        if config.exo_reward == "none" and self.weights["r_exo"] != 0:
+            raise ValueError("r_exo has a weight but exo_reward='none'")
+        self._w = np.array([self.weights[k] for k in REWARD_TERMS])
+        self._angle_idx = np.arange(1, len(IMITATION_COORDS))  # all but pelvis_ty
+
+        hdim = HUMAN_OBS_DIM + (2 if config.human_obs_exo_torque else 0)
+        self.observation_space = spaces.Dict({
+            "human": spaces.Box(-np.inf, np.inf, (hdim,), np.float32),
+            "exo": spaces.Box(-np.inf, np.inf, (EXO_OBS_DIM,), np.float32),
+            "critic": spaces.Box(-np.inf, np.inf, (CRITIC_OBS_DIM,), np.float32),
+        })
+        low = np.r_[np.zeros(N_MUSCLES), -np.ones(self.n_exo)].astype(np.float32)
+        high = np.ones(N_MUSCLES + self.n_exo, dtype=np.float32)
+        self.action_space = spaces.Box(low, high, dtype=np.float32)
+
+        self._obs_h = np.zeros(hdim)
+        self._obs_c = np.zeros(CRITIC_OBS_DIM)
+        self._obs_c[HUMAN_OBS_DIM + EXO_OBS_DIM] = config.tau_max_nm / TAU_MAX_PEAK_NM
+        self._obs_c[HUMAN_OBS_DIM + EXO_OBS_DIM + 1] = float(config.exo_attached)
+        self.exo_history = ExoObsHistory()
+        self._u = np.zeros(2)
+        self._u_prev = np.zeros(2)
+        self._ctrl = np.zeros(m.nu)
+        self._act_prev = np.zeros(m.na)
+        self._phase0 = 0.0
+        self._t = 0
+
+    def _exo_mass(self) -> float:
+        if not self.config.exo_attached:
+            return 0.0
+        return float(sum(self.model.body_subtreemass[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, b)]
+                         for b in ("exo_frame", "exo_thigh_r", "exo_thigh_l")))
+
+    # ---- gait phase ---------------------------------------------------------------------------------
+    @property
+    def phase(self) -> float:
+        """Reference gait phase in [0, 1) of the current state (advances dt / period per step)."""
+        return (self._phase0 + self._t * CONTROL_DT_S / self.reference.period_s) % 1.0
+
+    # ---- Gymnasium API ------------------------------------------------------------------------------
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        super().reset(seed=seed)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        phase = float(options["phase"]) % 1.0 if options and "phase" in options else float(self.np_random.random())
+        self._phase0, self._t = phase, 0
+        q_ref, dq_ref = self.reference.lookup(phase)
+        self.kin.set_reference_pose(d, q_ref, q_ref[0])
+        # Reference velocities, scaled by rho like the r_qvel target; forward root speed v*.
+        d.qvel[:] = 0.0
+        d.qvel[self.kin.ref_dadr] = self.rho * dq_ref[2:]
+        d.qvel[1] = -self.config.target_speed_m_s
+        d.qvel[2] = self.rho * dq_ref[0]
+        d.qvel[3] = -self.rho * dq_ref[1]  # pelvis tilt rate about world -x
+        mujoco.mj_forward(m, d)
+        self._u[:] = 0.0
+        self._u_prev[:] = 0.0
+        self._act_prev[:] = d.act
+        self.exo_history.reset(*d.qpos[self.hip_qadr], *d.qvel[self.hip_dadr])
+        return self._observation(), {"phase": phase}
+
+    def _check_action(self, action: Any) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        n = N_MUSCLES + self.n_exo
+        if a.shape != (n,):
+            parts = "26 muscle excitations" + (" + u_r, u_l" if self.n_exo else "")
+            raise ValueError(f"action has shape {a.shape}; stage {self.config.stage} expects ({n},) = {parts}")
+        if not np.all(np.isfinite(a)):
+            bad = np.flatnonzero(~np.isfinite(a)).tolist()
+            raise ValueError(f"action contains NaN or inf at indices {bad}")
+        return a
+
+    def step(self, action: Any):
+        a = self._check_action(action)
+        m, d = self.model, self.data
+        ctrl = self._ctrl
+        np.clip(a[:N_MUSCLES], 0.0, 1.0, out=ctrl[:N_MUSCLES])
+        self._u_prev[:] = self._u
+        if self.n_exo:
+            np.clip(a[N_MUSCLES:], -1.0, 1.0, out=self._u)
+            ctrl[N_MUSCLES:] = self._u
+        d.ctrl[:] = ctrl
+        self._act_prev[:] = d.act
+        mujoco.mj_step(m, d, nstep=FRAME_SKIP)
+        self._t += 1
+
+        self.exo_history.push_action(self._u[0], self._u[1])
+        qpos, qvel = d.qpos, d.qvel
+        self.exo_history.push_state(qpos[self.hip_qadr[0]], qpos[self.hip_qadr[1]],
+                                    qvel[self.hip_dadr[0]], qvel[self.hip_dadr[1]])
+        q_ref, dq_ref = self.reference.lookup(self.phase)
+        q, dq = self._imitation_coords()
+        terms = self._reward_terms(q, dq, q_ref, dq_ref)
+        reward = self._reward(terms)
+        terminated = bool(qpos[2] < self.config.fall_height_m
+                          or np.abs(q[self._angle_idx] - q_ref[self._angle_idx]).max() > self.config.max_joint_error_rad)
+        truncated = self._t >= self.config.max_episode_steps
+        info = {"reward_terms": dict(zip(REWARD_TERMS, terms)), "reward_weights": dict(self.weights),
+                "phase": self.phase}
+        return self._observation(), reward, terminated, truncated, info
+
+    # ---- rewards ------------------------------------------------------------------------------------
+    def _imitation_coords(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current IMITATION_COORDS values and rates: root height, pelvis tilt, hip/knee/ankle angles."""
+        qpos, qvel = self.data.qpos, self.data.qvel
+        w, x, y, z = qpos[3], qpos[4], qpos[5], qpos[6]
+        # z-component of the pelvis anterior axis R(q) @ (0, -1, 0): positive = tilted up (posterior).
+        tilt = math.asin(max(-1.0, min(1.0, -2.0 * (y * z + w * x))))
+        q = np.empty(len(IMITATION_COORDS))
+        dq = np.empty(len(IMITATION_COORDS))
+        q[0], q[1] = qpos[2], tilt
+        q[2:] = qpos[self.kin.ref_qadr]
+        dq[0], dq[1] = qvel[2], -qvel[3]  # tilt rate: local angular velocity about the pelvis right axis (-x)
+        dq[2:] = qvel[self.kin.ref_dadr]
+        return q, dq
+
+    def _reward_terms(self, q, dq, q_ref, dq_ref) -> list[float]:
+        """Every term of REWARD_TERMS, unweighted, for the transition that just happened."""
+        cfg, d, dt = self.config, self.data, CONTROL_DT_S
+        act = d.act[:N_MUSCLES]
+        omega = d.qvel[self.hip_dadr]
+        u, u_prev = self._u, self._u_prev
+        if cfg.exo_reward == "stage3":
+            exo = r_exo_stage3(u, omega, dt, cfg.alpha_d)
+        elif cfg.exo_reward == "stage4":
+            exo = r_exo_stage4(u, omega, dt, cfg.alpha, cfg.beta, cfg.lambda_s, cfg.delta, cfg.omega_s_rad_s)
+        else:
+            exo = 0.0
+        touch = d.sensordata[self.touch_adr]
+        return [
+            r_fwd(-d.qvel[1], cfg.target_speed_m_s, dt),
+            r_muscle(act, dt),
+            r_delta_a(act, self._act_prev[:N_MUSCLES], dt),
+            r_qpos(q, q_ref, self.w_qpos, dt),
+            r_qvel(dq, dq_ref, self.rho, self.w_qvel, dt),
+            r_hip_act(act[self.hip_muscle_idx], dt),
+            exo,
+            r_delta_tau(u, u_prev, dt),
+            r_constraint(d.sensordata[self.limit_adr], self.body_weight_n, dt),
+            r_foot(touch[0] + touch[1], touch[2] + touch[3], self.body_weight_n, dt, cfg.foot_force_threshold_bw),
+        ]
+
+    def _reward(self, terms: list[float]) -> float:
+        """The team reward: sum over REWARD_TERMS of weight * term (the one place weights are applied)."""
+        return float(self._w @ np.asarray(terms))
+
+    # ---- observations -------------------------------------------------------------------------------
+    def _observation(self) -> dict[str, np.ndarray]:
+        d, o = self.data, self._obs_h
+        qpos, qvel = d.qpos, d.qvel
+        o[0:12] = qpos[self.body_qadr]
+        o[12:24] = qvel[self.body_dadr]
+        o[24] = qpos[2]
+        o[25:29] = qpos[3:7]
+        o[29:35] = qvel[0:6]
+        o[35:61] = d.act[:N_MUSCLES]
+        o[61:87] = d.actuator_length[:N_MUSCLES]
+        o[87:113] = d.actuator_velocity[:N_MUSCLES]
+        o[113:139] = d.actuator_force[:N_MUSCLES] / self.muscle_peak_force
+        o[139:143] = d.sensordata[self.touch_adr] / self.body_weight_n
+        ph = 2.0 * math.pi * self.phase
+        o[143] = math.sin(ph)
+        o[144] = math.cos(ph)
+        if self.config.human_obs_exo_torque:
+            o[145:147] = self._u
+        c = self._obs_c
+        c[:HUMAN_OBS_DIM] = o[:HUMAN_OBS_DIM]
+        c[HUMAN_OBS_DIM:HUMAN_OBS_DIM + EXO_OBS_DIM] = self.exo_history._obs
+        if self.config.exo_attached:
+            k = HUMAN_OBS_DIM + EXO_OBS_DIM + 2
+            c[k:k + 2] = qpos[self.abd_qadr]
+            c[k + 2:k + 4] = qvel[self.abd_dadr]
+        return {"human": o.astype(np.float32), "exo": self.exo_history._obs.astype(np.float32),
+                "critic": c.astype(np.float32)}
+
+    # ---- rendering ----------------------------------------------------------------------------------
+    def render(self) -> Optional[np.ndarray]:
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            h, w = self._render_size
+            self._renderer = mujoco.Renderer(self.model, h, w)
+            self._camera = mujoco.MjvCamera()
+            self._camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+            self._camera.trackbodyid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "pelvis")
+            self._camera.distance, self._camera.azimuth, self._camera.elevation = 3.0, 0.0, -10.0
+        self._renderer.update_scene(self.data, camera=self._camera)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def make_env(stage: int, render_mode: Optional[str] = None, **overrides: Any) -> SmatEnv:
+    """The env of paper stage ``stage`` (1-4); ``overrides`` replace StageConfig fields (see stage_config)."""
+    return SmatEnv(stage_config(stage, **overrides), render_mode=render_mode)
+
+
+# --------------------------------------------------------------------------------------------------
+# Vector environment
+# --------------------------------------------------------------------------------------------------
+class _EnvBatch:
+    """A contiguous slice of a vector env's sub-envs, stepped in one process, writing into given arrays.
+
+    Autoreset is same-step: when a sub-env terminates or truncates, its final observation is written to the
+    ``final_*`` buffers, the env is reset immediately, and the returned observation is the new episode's
+    first one. ``reward``/``terminated``/``truncated``/``terms`` describe the transition that just ended.
+    """
+
+    def __init__(self, config: StageConfig, lo: int, hi: int, bufs: dict[str, np.ndarray]) -> None:
+        self.lo, self.hi = lo, hi
+        self.envs = [SmatEnv(config) for _ in range(lo, hi)]
+        self.b = bufs
+        self._ep_return = np.zeros(hi - lo)
+        self._ep_len = np.zeros(hi - lo, dtype=np.int64)
+        self._ep_terms = np.zeros((hi - lo, len(REWARD_TERMS)))
+
+    def _write_obs(self, kind: str, i: int, obs: dict[str, np.ndarray]) -> None:
+        for key in ("human", "exo", "critic"):
+            self.b[f"{kind}_{key}"][i] = obs[key]
+
+    def reset(self, seeds: list[Optional[int]]) -> None:
+        for k, env in enumerate(self.envs):
+            obs, _ = env.reset(seed=seeds[k])
+            self._write_obs("obs", self.lo + k, obs)
+        self._ep_return[:] = 0.0
+        self._ep_len[:] = 0
+        self._ep_terms[:] = 0.0
+
+    def step(self) -> None:
+        b = self.b
+        for k, env in enumerate(self.envs):
+            i = self.lo + k
+            obs, rew, term, trunc, info = env.step(b["actions"][i])
+            terms = list(info["reward_terms"].values())
+            b["reward"][i], b["terminated"][i], b["truncated"][i] = rew, term, trunc
+            b["terms"][i] = terms
+            self._ep_return[k] += rew
+            self._ep_len[k] += 1
+            self._ep_terms[k] += terms
+            done = term or trunc
+            b["done"][i] = done
+            if done:
+                self._write_obs("final", i, obs)
+                b["ep_return"][i], b["ep_length"][i] = self._ep_return[k], self._ep_len[k]
+                b["ep_terms"][i] = self._ep_terms[k]
+                self._ep_return[k], self._ep_len[k], self._ep_terms[k] = 0.0, 0, 0.0
+                obs, _ = env.reset()
+            self._write_obs("obs", i, obs)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def _buffer_specs(num_envs: int, hdim: int, adim: int) -> dict[str, tuple[tuple[int, ...], Any]]:
+    specs: dict[str, tuple[tuple[int, ...], Any]] = {
+        "actions": ((num_envs, adim), np.float64),
+        "reward": ((num_envs,), np.float64), "terminated": ((num_envs,), np.bool_),
+        "truncated": ((num_envs,), np.bool_), "done": ((num_envs,), np.bool_),
+        "terms": ((num_envs, len(REWARD_TERMS)), np.float64),
+        "ep_return": ((num_envs,), np.float64), "ep_length": ((num_envs,), np.int64),
+        "ep_terms": ((num_envs, len(REWARD_TERMS)), np.float64),
+    }
+    for kind in ("obs", "final"):
+        specs[f"{kind}_human"] = ((num_envs, hdim), np.float32)
+        specs[f"{kind}_exo"] = ((num_envs, EXO_OBS_DIM), np.float32)
+        specs[f"{kind}_critic"] = ((num_envs, CRITIC_OBS_DIM), np.float32)
+    return specs
+
+
+def _attach_buffers(shm: shared_memory.SharedMemory, specs) -> dict[str, np.ndarray]:
+    bufs, offset = {}, 0
+    for name, (shape, dtype) in specs.items():
+        arr = np.ndarray(shape, dtype=dtype, buffer=shm.buf, offset=offset)
+        bufs[name] = arr
+        offset += arr.nbytes
+        offset = (offset + 63) // 64 * 64
+    return bufs
+
+
+def _buffers_nbytes(specs) -> int:
+    total = 0
+    for shape, dtype in specs.values():
+        total += int(np.prod(shape)) * np.dtype(dtype).itemsize
+        total = (total + 63) // 64 * 64
+    return total
+
+
+def _worker(config: StageConfig, lo: int, hi: int, shm_name: str, specs, conn) -> None:
+    shm = shared_memory.SharedMemory(name=shm_name)
+    batch = None
+    try:
+        batch = _EnvBatch(config, lo, hi, _attach_buffers(shm, specs))
+        conn.send(("ready", None))
+        while True:
+            cmd, arg = conn.recv()
+            if cmd == "step":
+                batch.step()
+            elif cmd == "reset":
+                batch.reset(arg)
+            elif cmd == "close":
+                break
+            conn.send(("ok", None))
+    except (KeyboardInterrupt, EOFError):
+        pass
+    except Exception as exc:  # report to the parent instead of dying silently
+        import traceback
+
+        try:
+            conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
+        except (BrokenPipeError, OSError):
+            pass
+    finally:
+        if batch is not None:
+            batch.close()
+        del batch
+        shm.close()
+
+
+class SmatVecEnv(VectorEnv):
+    """``num_envs`` SmatEnvs stepped by ``num_workers`` processes (default: one per CPU core).
+
+    Each worker owns a contiguous block of sub-envs and steps them in turn; actions and results travel
+    through one shared-memory block, so a step costs one pipe message per worker, not per env. With
+    ``num_workers=0`` everything runs in this process (same results, handy for debugging).
+
+    Autoreset mode is ``AutoresetMode.SAME_STEP``: the step that ends an episode returns the *new* episode's
+    first observation, and ``infos["final_obs"]`` (mask ``infos["_final_obs"]``) holds the observation
+    that ended it. ``reward``, ``terminated`` and ``truncated`` belong to the ending transition, so GAE
+    never sees a fake transition across the reset: cut the return at ``terminated`` and bootstrap
+    truncated episodes from V(final_obs).
+
+    ``infos`` per step: ``reward_terms`` (dict of arrays, the unweighted terms), ``reward_weights``,
+    and at episode ends ``episode`` = {``r`` return, ``l`` length, ``reward_terms`` per-term sums} with mask
+    ``_episode``.
+    """
+
+    def __init__(self, config: StageConfig, num_envs: int, seed: Optional[int] = None,
+                 num_workers: Optional[int] = None) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.config = config
+        self.num_envs = num_envs
+        self._seed = seed
+        probe = SmatEnv(config)
+        self.single_observation_space = probe.observation_space
+        self.single_action_space = probe.action_space
+        self.reward_weights = dict(probe.weights)
+        probe.close()
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+        self.render_mode = None
+        self.closed = False
+        hdim = self.single_observation_space["human"].shape[0]
+        adim = self.single_action_space.shape[0]
+        specs = _buffer_specs(num_envs, hdim, adim)
+        if num_workers is None:
+            num_workers = min(num_envs, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                              else os.cpu_count() or 1)
+        self.num_workers = num_workers
+        self._procs: list[mp.Process] = []
+        self._conns: list[Any] = []
+        self._shm: Optional[shared_memory.SharedMemory] = None
+        self._batch: Optional[_EnvBatch] = None
+        if num_workers == 0:
+            self._bufs = {n: np.zeros(s, dt) for n, (s, dt) in specs.items()}
+            self._batch = _EnvBatch(config, 0, num_envs, self._bufs)
+        else:
+            self._shm = shared_memory.SharedMemory(create=True, size=_buffers_nbytes(specs))
+            self._bufs = _attach_buffers(self._shm, specs)
+            ctx = mp.get_context("spawn")  # no fork: the parent may hold torch threads
+            bounds = np.linspace(0, num_envs, num_workers + 1).round().astype(int)
+            for w in range(num_workers):
+                parent, child = ctx.Pipe()
+                p = ctx.Process(target=_worker, args=(config, int(bounds[w]), int(bounds[w + 1]),
+                                                      self._shm.name, specs, child), daemon=True)
+                p.start()
+                child.close()
+                self._procs.append(p)
+                self._conns.append(parent)
+            self._wait_all()
+
+    def _wait_all(self) -> None:
+        errors = []
+        for conn in self._conns:
+            try:
+                status, msg = conn.recv()
+            except EOFError:
+                status, msg = "error", "worker process died"
+            if status == "error":
+                errors.append(msg)
+        if errors:
+            self.close()
+            raise RuntimeError("SmatVecEnv worker failed:\n" + "\n".join(errors))
+
+    def _broadcast(self, cmd: str, arg_for=lambda w: None) -> None:
+        if self._batch is not None:
+            getattr(self._batch, cmd)(*(() if cmd == "step" else (arg_for(0),)))
+            return
+        for w, conn in enumerate(self._conns):
+            conn.send((cmd, arg_for(w)))
+        self._wait_all()
+
+    def _obs(self, kind: str) -> dict[str, np.ndarray]:
+        return {k: self._bufs[f"{kind}_{k}"].copy() for k in ("human", "exo", "critic")}
+
+    def reset(self, *, seed: Optional[int | list] = None, options: Optional[dict] = None):
+        if options:
+            raise ValueError("SmatVecEnv.reset takes no options")
+        if seed is None:
+            seeds = [None] * self.num_envs
+        elif isinstance(seed, int):
+            seeds = [seed + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"{len(seeds)} seeds for {self.num_envs} envs")
+        if self._batch is not None:
+            self._batch.reset(seeds)
+        else:
+            bounds = np.linspace(0, self.num_envs, len(self._conns) + 1).round().astype(int)
+            self._broadcast("reset", lambda w: seeds[bounds[w]:bounds[w + 1]])
+        return self._obs("obs"), {}
+
+    def step(self, actions: Any):
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"actions have shape {a.shape}, expected {self.action_space.shape}")
+        if not np.all(np.isfinite(a)):
+            rows = sorted(set(np.argwhere(~np.isfinite(a))[:, 0].tolist()))
+            raise ValueError(f"actions contain NaN or inf (envs {rows})")
+        b = self._bufs
+        b["actions"][:] = a
+        self._broadcast("step")
+        done = b["done"].copy()
+        infos: dict[str, Any] = {
+            "reward_terms": {k: b["terms"][:, j].copy() for j, k in enumerate(REWARD_TERMS)},
+            "_reward_terms": np.ones(self.num_envs, dtype=bool),
+            "reward_weights": {k: np.full(self.num_envs, v) for k, v in self.reward_weights.items()},
+            "_reward_weights": np.ones(self.num_envs, dtype=bool),
+        }
+        if done.any():
+            infos["final_obs"] = self._obs("final")
+            infos["_final_obs"] = done
+            infos["episode"] = {
+                "r": np.where(done, b["ep_return"], 0.0), "l": np.where(done, b["ep_length"], 0),
+                "reward_terms": {k: np.where(done, b["ep_terms"][:, j], 0.0) for j, k in enumerate(REWARD_TERMS)},
+            }
+            infos["_episode"] = done
+        return (self._obs("obs"), b["reward"].copy(), b["terminated"].copy(), b["truncated"].copy(), infos)
+
+    def close_extras(self, **kwargs: Any) -> None:
+        if self._batch is not None:
+            self._batch.close()
+            self._batch = None
+        for conn in self._conns:
+            try:
+                conn.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self._procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+        for conn in self._conns:
+            conn.close()
+        self._procs, self._conns = [], []
+        if self._shm is not None:
+            self._bufs = {}
+            self._shm.close()
+            self._shm.unlink()
+            self._shm = None
+
+    def __del__(self) -> None:
+        try:
+            if not self.closed:
+                self.close()
+        except Exception:
+            pass
+
+
+def make_vec_env(stage: int, num_envs: int, seed: Optional[int] = None, num_workers: Optional[int] = None,
+                 **overrides: Any) -> SmatVecEnv:
+    """A SmatVecEnv of ``num_envs`` stage-``stage`` envs (``overrides`` as in make_env)."""
+    return SmatVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, num_workers=num_workers)
