@@ -153,6 +153,111 @@ class ExoObsHistory:
         return self._obs[12:14]
 
 
+EXO_POLICY_FORMAT = "smat-exo-policy-v1"
+
+
+class ExoPolicy:
+    """The trained exo actor pi_e in plain NumPy (no torch), for deployment and offline evaluation.
+
+    Deterministic action: ``u = clip(MLP(clip((o - mean) / sqrt(var + eps), -clip, clip)), -1, 1)`` with the
+    MLP 18 -> 128 -> 64 -> 2, tanh hidden layers, linear output (the mean of the Gaussian policy trained by
+    the stage scripts). ``o`` is the 18-number observation of ``ExoObsHistory``.
+
+    Files: ``ExoPolicy.from_checkpoint("stage4.pt")`` reads a stage checkpoint (needs torch);
+    ``save(path)`` / ``load(path)`` use an ``.npz`` with keys ``format`` (= EXO_POLICY_FORMAT), ``W0 b0 W1
+    b1 W2 b2``, ``obs_mean obs_var obs_clip obs_eps``, ``stage`` and ``source``.
+    """
+
+    def __init__(self, weights: list[tuple[np.ndarray, np.ndarray]], obs_mean: np.ndarray, obs_var: np.ndarray,
+                 obs_clip: float = 10.0, obs_eps: float = 1e-8, stage: int = 0, source: str = "") -> None:
+        shapes = [(w.shape, b.shape) for w, b in weights]
+        expected = [((128, EXO_OBS_DIM), (128,)), ((64, 128), (64,)), ((2, 64), (2,))]
+        if shapes != expected:
+            raise ValueError(f"exo policy layers have shapes {shapes}; expected {expected}")
+        if np.shape(obs_mean) != (EXO_OBS_DIM,) or np.shape(obs_var) != (EXO_OBS_DIM,):
+            raise ValueError(f"exo normaliser statistics must have shape ({EXO_OBS_DIM},), got "
+                             f"{np.shape(obs_mean)} and {np.shape(obs_var)}")
+        arrays = [a for wb in weights for a in wb] + [np.asarray(obs_mean), np.asarray(obs_var)]
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            raise ValueError("exo policy weights or normaliser statistics contain NaN or inf")
+        self.weights = [(np.asarray(w, np.float64), np.asarray(b, np.float64)) for w, b in weights]
+        self.obs_mean = np.asarray(obs_mean, np.float64)
+        self.obs_scale = 1.0 / np.sqrt(np.asarray(obs_var, np.float64) + obs_eps)
+        self.obs_var = np.asarray(obs_var, np.float64)
+        self.obs_clip, self.obs_eps = float(obs_clip), float(obs_eps)
+        self.stage, self.source = int(stage), str(source)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """[u_r, u_l] in [-1, 1] for one 18-number observation (or a batch of shape (N, 18))."""
+        x = np.clip((np.asarray(obs, np.float64) - self.obs_mean) * self.obs_scale, -self.obs_clip, self.obs_clip)
+        (w0, b0), (w1, b1), (w2, b2) = self.weights
+        h = np.tanh(x @ w0.T + b0)
+        h = np.tanh(h @ w1.T + b1)
+        return np.clip(h @ w2.T + b2, -1.0, 1.0)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike) -> "ExoPolicy":
+        """Read the exo actor and its normaliser from a stage checkpoint (``stage3.pt`` / ``stage4.pt``)."""
+        import torch  # only the export needs torch
+
+        p = Path(path)
+        if not p.exists():
+            raise FileNotFoundError(f"checkpoint not found: {p}")
+        try:
+            ckpt = torch.load(p, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise ValueError(f"{p}: not a readable SMAT checkpoint ({type(exc).__name__}: {exc})") from exc
+        if not isinstance(ckpt, dict) or "exo" not in ckpt or "normalizer" not in ckpt:
+            raise ValueError(f"{p}: not a SMAT checkpoint (expected keys 'exo' and 'normalizer')")
+        if ckpt["exo"] is None:
+            raise ValueError(f"{p}: a stage {ckpt.get('stage')} checkpoint has no exo actor (train Stage 3 first)")
+        sd = ckpt["exo"]
+        try:
+            weights = [(sd[f"mean_net.{i}.weight"].double().numpy(), sd[f"mean_net.{i}.bias"].double().numpy())
+                       for i in (0, 2, 4)]
+            norm = ckpt["normalizer"]["exo"]
+            mean, var = norm["mean"].double().numpy(), norm["var"].double().numpy()
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise ValueError(f"{p}: exo actor or its normaliser is incomplete (missing {exc})") from exc
+        return cls(weights, mean, var, float(norm.get("clip", 10.0)), float(norm.get("epsilon", 1e-8)),
+                   stage=int(ckpt.get("stage", 0)), source=p.name)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the ``.npz`` form atomically (tmp file + rename)."""
+        p = Path(path)
+        tmp = p.with_name(p.name + ".tmp")
+        arrays = {f"{n}{i}": a for i, (w, b) in enumerate(self.weights) for n, a in (("W", w), ("b", b))}
+        with open(tmp, "wb") as f:
+            np.savez(f, format=np.array(EXO_POLICY_FORMAT), obs_mean=self.obs_mean, obs_var=self.obs_var,
+                     obs_clip=np.array(self.obs_clip), obs_eps=np.array(self.obs_eps),
+                     stage=np.array(self.stage), source=np.array(self.source), **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "ExoPolicy":
+        """Read an exported ``.npz`` (or a stage checkpoint ``.pt``, which needs torch)."""
+        p = Path(path)
+        if p.suffix == ".pt":
+            return cls.from_checkpoint(p)
+        if not p.exists():
+            raise FileNotFoundError(f"exo policy file not found: {p}")
+        try:
+            z = np.load(p, allow_pickle=False)
+        except Exception as exc:
+            raise ValueError(f"{p}: not a readable .npz exo policy ({exc})") from exc
+        with z:
+            fmt = str(z["format"]) if "format" in z.files else None
+            if fmt != EXO_POLICY_FORMAT:
+                raise ValueError(f"{p}: format {fmt!r}, expected {EXO_POLICY_FORMAT!r}")
+            missing = [k for k in ("W0", "b0", "W1", "b1", "W2", "b2", "obs_mean", "obs_var") if k not in z.files]
+            if missing:
+                raise ValueError(f"{p}: missing arrays {missing}")
+            return cls([(z[f"W{i}"], z[f"b{i}"]) for i in range(3)], z["obs_mean"], z["obs_var"],
+                       float(z["obs_clip"]), float(z["obs_eps"]), int(z["stage"]), str(z["source"]))
+
+
 # --------------------------------------------------------------------------------------------------
 # Reward terms (paper Eq. 2a-2e, 3-6 and Sec. II-B). Each returns the unweighted term.
 # --------------------------------------------------------------------------------------------------
