@@ -268,7 +268,7 @@ def r_fwd(v_m_s: float, v_target_m_s: float, dt: float) -> float:
 
 def r_muscle(act: np.ndarray, dt: float) -> float:
     """Eq. 2b: -dt * mean muscle activation."""
-    return -dt * float(act.mean())
+    return -dt * float(act.sum()) / act.size
 
 
 def r_qpos(q: np.ndarray, q_ref: np.ndarray, w: np.ndarray, dt: float) -> float:
@@ -286,12 +286,12 @@ def r_qvel(dq: np.ndarray, dq_ref: np.ndarray, rho: float, w: np.ndarray, dt: fl
 def r_delta_a(act: np.ndarray, act_prev: np.ndarray, dt: float) -> float:
     """Eq. 2e: dt * mean_j exp(-4 (a_j,t - a_j,t-1)^2)."""
     e = act - act_prev
-    return dt * float(np.exp(-4.0 * e * e).mean())
+    return dt * float(np.exp(-4.0 * e * e).sum()) / e.size
 
 
 def r_hip_act(act_hip: np.ndarray, dt: float) -> float:
     """Eq. 3: -dt * mean over the 8 hip muscles of a^2."""
-    return -dt * float((act_hip * act_hip).mean())
+    return -dt * float(act_hip @ act_hip) / act_hip.size
 
 
 def r_exo_stage3(u: np.ndarray, omega: np.ndarray, dt: float, alpha_d: float) -> float:
@@ -537,11 +537,13 @@ def _read_reference_csv(path: Path) -> tuple[dict[str, np.ndarray], float, Optio
     lines = text.splitlines()
     header_lines = [ln for ln in lines if ln.startswith("#")]
     body = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
-    # OpenSim storage files carry a header block ending in 'endheader'.
+    # OpenSim storage files carry a header block ending in 'endheader'; bare key=value lines also count.
     if any(ln.strip().lower() == "endheader" for ln in body):
         end = [i for i, ln in enumerate(body) if ln.strip().lower() == "endheader"][0]
         header_lines += body[:end]
         body = body[end + 1:]
+    while body and "=" in body[0] and "," not in body[0]:
+        header_lines.append(body.pop(0))
     if not body:
         raise ValueError(f"{path}: no data rows")
     delimiter = "," if "," in body[0] else None
@@ -872,6 +874,7 @@ class SmatEnv(gym.Env):
         self._u = np.zeros(2)
         self._u_prev = np.zeros(2)
         self._ctrl = np.zeros(m.nu)
+        self._action_low = low.astype(np.float64)
         self._act_prev = np.zeros(m.na)
         self._phase0 = 0.0
         self._t = 0
@@ -916,20 +919,20 @@ class SmatEnv(gym.Env):
         if a.shape != (n,):
             parts = "26 muscle excitations" + (" + u_r, u_l" if self.n_exo else "")
             raise ValueError(f"action has shape {a.shape}; stage {self.config.stage} expects ({n},) = {parts}")
-        if not np.all(np.isfinite(a)):
+        if not math.isfinite(a.sum()):  # cheap test first; the sum of finite values is finite unless huge
             bad = np.flatnonzero(~np.isfinite(a)).tolist()
-            raise ValueError(f"action contains NaN or inf at indices {bad}")
+            if bad:
+                raise ValueError(f"action contains NaN or inf at indices {bad}")
         return a
 
     def step(self, action: Any):
         a = self._check_action(action)
         m, d = self.model, self.data
         ctrl = self._ctrl
-        np.clip(a[:N_MUSCLES], 0.0, 1.0, out=ctrl[:N_MUSCLES])
+        np.minimum(np.maximum(a, self._action_low), 1.0, out=ctrl)  # clip into the action space
         self._u_prev[:] = self._u
         if self.n_exo:
-            np.clip(a[N_MUSCLES:], -1.0, 1.0, out=self._u)
-            ctrl[N_MUSCLES:] = self._u
+            self._u[:] = ctrl[N_MUSCLES:]
         d.ctrl[:] = ctrl
         self._act_prev[:] = d.act
         mujoco.mj_step(m, d, nstep=FRAME_SKIP)
