@@ -27,12 +27,14 @@ flexion.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import io
 import math
 import multiprocessing as mp
 import os
+import sys
 import warnings
 from dataclasses import dataclass, field
 from multiprocessing import shared_memory
@@ -198,17 +200,8 @@ class ExoPolicy:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike) -> "ExoPolicy":
         """Read the exo actor and its normaliser from a stage checkpoint (``stage3.pt`` / ``stage4.pt``)."""
-        import torch  # only the export needs torch
-
+        ckpt = load_checkpoint(path, expected_stage=(3, 4))
         p = Path(path)
-        if not p.exists():
-            raise FileNotFoundError(f"checkpoint not found: {p}")
-        try:
-            ckpt = torch.load(p, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            raise ValueError(f"{p}: not a readable SMAT checkpoint ({type(exc).__name__}: {exc})") from exc
-        if not isinstance(ckpt, dict) or "exo" not in ckpt or "normalizer" not in ckpt:
-            raise ValueError(f"{p}: not a SMAT checkpoint (expected keys 'exo' and 'normalizer')")
         if ckpt["exo"] is None:
             raise ValueError(f"{p}: a stage {ckpt.get('stage')} checkpoint has no exo actor (train Stage 3 first)")
         sd = ckpt["exo"]
@@ -224,16 +217,11 @@ class ExoPolicy:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the ``.npz`` form atomically (tmp file + rename)."""
-        p = Path(path)
-        tmp = p.with_name(p.name + ".tmp")
         arrays = {f"{n}{i}": a for i, (w, b) in enumerate(self.weights) for n, a in (("W", w), ("b", b))}
-        with open(tmp, "wb") as f:
-            np.savez(f, format=np.array(EXO_POLICY_FORMAT), obs_mean=self.obs_mean, obs_var=self.obs_var,
-                     obs_clip=np.array(self.obs_clip), obs_eps=np.array(self.obs_eps),
-                     stage=np.array(self.stage), source=np.array(self.source), **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
+        _atomic_write(Path(path), lambda f: np.savez(
+            f, format=np.array(EXO_POLICY_FORMAT), obs_mean=self.obs_mean, obs_var=self.obs_var,
+            obs_clip=np.array(self.obs_clip), obs_eps=np.array(self.obs_eps), stage=np.array(self.stage),
+            source=np.array(self.source), **arrays))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ExoPolicy":
@@ -1341,3 +1329,145 @@ def make_vec_env(stage: int, num_envs: int, seed: Optional[int] = None, num_work
                  **overrides: Any) -> SmatVecEnv:
     """A SmatVecEnv of ``num_envs`` stage-``stage`` envs (``overrides`` as in make_env)."""
     return SmatVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, num_workers=num_workers)
+
+
+# --------------------------------------------------------------------------------------------------
+# Checkpoints and run logs shared by the stage scripts (torch and tensorboard are imported lazily)
+# --------------------------------------------------------------------------------------------------
+CHECKPOINT_VERSION = 1
+CHECKPOINT_KEYS = ("version", "stage", "human", "exo", "critic", "normalizer", "args", "global_step", "optimizer")
+STAGE_SCRIPTS = {1: "stage1_gait.py", 2: "stage2_mass.py", 3: "stage3_exo.py", 4: "stage4_coadapt.py"}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, unreadable, of another stage or version, or whose shapes do not fit."""
+
+
+@contextlib.contextmanager
+def exit_on_checkpoint_error():
+    """In the stage scripts: report a CheckpointError as one line on stderr and exit with status 2."""
+    try:
+        yield
+    except CheckpointError as exc:
+        print(f"error: {exc}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Write via ``write(fileobj)`` to a temporary file beside ``path``, fsync, then rename over it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def save_checkpoint(path: str | os.PathLike, ckpt: dict) -> None:
+    """Atomically save a stage checkpoint (a dict of tensors and plain values with ``CHECKPOINT_KEYS``)."""
+    import torch
+
+    missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
+    if missing:
+        raise ValueError(f"checkpoint lacks keys {missing}")
+    _atomic_write(Path(path), lambda f: torch.save(ckpt, f))
+
+
+def load_checkpoint(path: str | os.PathLike, expected_stage: int | tuple[int, ...]) -> dict:
+    """Load a stage checkpoint with ``weights_only=True`` and check it is what the caller expects.
+
+    Raises CheckpointError naming the problem for a missing or corrupted file, a
+    file that is not a SMAT checkpoint, another version, or a checkpoint of the wrong stage.
+    """
+    import torch
+
+    p = Path(path)
+    expected = (expected_stage,) if isinstance(expected_stage, int) else tuple(expected_stage)
+    want = " or ".join(f"Stage {s} ({STAGE_SCRIPTS[s]} -> stage{s}.pt)" for s in expected)
+    if not p.exists():
+        raise CheckpointError(f"checkpoint not found: {p} (expected a {want} checkpoint)")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(f"{p}: cannot read the checkpoint, the file is corrupted or not a torch checkpoint "
+                         f"({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from exc
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{p}: not a SMAT checkpoint (a {type(ckpt).__name__}, expected a dict)")
+    missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{p}: not a SMAT checkpoint, missing keys {missing}")
+    if ckpt["version"] != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{p}: checkpoint version {ckpt['version']}, this code reads version {CHECKPOINT_VERSION}")
+    if ckpt["stage"] not in expected:
+        raise CheckpointError(f"{p}: this is a Stage {ckpt['stage']} checkpoint; expected a {want} checkpoint")
+    return ckpt
+
+
+def load_weights(module, state_dict: dict, what: str, path: str | os.PathLike) -> None:
+    """``module.load_state_dict(state_dict)`` with an error that names the expected and found shapes."""
+    expected = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+    found = {k: tuple(v.shape) for k, v in state_dict.items()}
+    if expected != found:
+        diff = {k: (expected.get(k), found.get(k)) for k in sorted(set(expected) | set(found))
+                if expected.get(k) != found.get(k)}
+        detail = "; ".join(f"{k}: expected {e}, found {f}" for k, (e, f) in list(diff.items())[:4])
+        raise CheckpointError(f"{path}: the {what} weights do not fit this network ({detail})")
+    module.load_state_dict(state_dict)
+
+
+def episode_statistics(episodes: list[tuple[float, int, dict[str, float]]]) -> dict[str, float]:
+    """Means over the episodes finished in one iteration: return, length, and every reward term's
+    per-episode sum (unweighted). NaN when no episode finished, so the log columns stay the same."""
+    out = {"charts/episodes": float(len(episodes))}
+    if episodes:
+        out["charts/episodic_return"] = float(np.mean([e[0] for e in episodes]))
+        out["charts/episodic_length"] = float(np.mean([e[1] for e in episodes]))
+    else:
+        out["charts/episodic_return"] = out["charts/episodic_length"] = float("nan")
+    for k in REWARD_TERMS:
+        out[f"episode/{k}"] = float(np.mean([e[2][k] for e in episodes])) if episodes else float("nan")
+    return out
+
+
+class RunLogger:
+    """TensorBoard event files plus ``progress.csv`` (one row per PPO iteration) in ``run_dir``, flushed
+    and fsynced after every row, and a one-line progress report on stdout."""
+
+    def __init__(self, run_dir: str | os.PathLike, hyperparameters: dict) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.dir = Path(run_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.writer = SummaryWriter(str(self.dir))
+        table = "\n".join(f"|{k}|{v}|" for k, v in hyperparameters.items())
+        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        self._csv = open(self.dir / "progress.csv", "w", buffering=1)
+        self._columns: Optional[list[str]] = None
+        self._t0 = None
+
+    def log(self, global_step: int, iteration: int, stats: dict[str, float]) -> None:
+        for k, v in stats.items():
+            self.writer.add_scalar(k, v, global_step)
+        self.writer.flush()
+        if self._columns is None:
+            self._columns = list(stats)
+            self._csv.write(",".join(["global_step", "iteration"] + self._columns) + "\n")
+        row = [str(global_step), str(iteration)] + [f"{stats.get(k, float('nan')):.6g}" for k in self._columns]
+        self._csv.write(",".join(row) + "\n")
+        self._csv.flush()
+        os.fsync(self._csv.fileno())
+        g = lambda k: stats.get(k, float("nan"))  # noqa: E731
+        print(f"iter {iteration:4d} | step {global_step:>11,d} | SPS {g('charts/SPS'):6.0f} | "
+              f"episodes {g('charts/episodes'):4.0f} | return {g('charts/episodic_return'):8.3f} | "
+              f"length {g('charts/episodic_length'):7.1f} | approx_kl {g('losses/approx_kl'):.4f} | "
+              f"clipfrac {g('losses/clipfrac'):.3f} | explained_var {g('losses/explained_variance'):6.3f}",
+              flush=True)
+
+    def close(self) -> None:
+        self.writer.close()
+        self._csv.close()

@@ -1,0 +1,208 @@
+"""Tests of the four stage scripts on tiny budgets: the 1 -> 2 -> 3 -> 4 hand-off, freezing, input widening,
+GAE, resume, checkpoint errors, the ablations and 2-process data parallelism."""
+
+import importlib
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import smat_env
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPTS = ["stage1_gait", "stage2_mass", "stage3_exo", "stage4_coadapt"]
+TINY = ["--num-envs", "2", "--num-steps", "32", "--total-timesteps", "64", "--env-workers", "0"]
+
+
+def run_script(name, *args, cwd, check=True, env_extra=None, module_runner=None):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    env.update(env_extra or {})
+    cmd = (module_runner or [sys.executable]) + [str(ROOT / f"{name}.py"), *map(str, args)]
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{name} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def load(path):
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+@pytest.fixture(scope="session")
+def chain(tmp_path_factory):
+    """Stage 1 -> 2 -> 3 -> 4 at a tiny budget (one PPO iteration each), plus the ablation checkpoints."""
+    d = tmp_path_factory.mktemp("chain")
+    common = TINY + ["--run-dir", d / "runs"]
+    run_script("stage1_gait", *common, "--save", d / "stage1.pt", cwd=d)
+    run_script("stage2_mass", *common, "--load", d / "stage1.pt", "--save", d / "stage2.pt", cwd=d)
+    run_script("stage3_exo", *common, "--load", d / "stage2.pt", "--save", d / "stage3.pt", cwd=d)
+    run_script("stage4_coadapt", *common, "--load", d / "stage3.pt", "--save", d / "stage4.pt", cwd=d)
+    out = run_script("stage4_coadapt", *common, "--load", d / "stage2.pt", "--save", d / "stage4_no_stage3.pt", cwd=d)
+    assert "starts from scratch" in out.stdout
+    run_script("stage4_coadapt", *common, "--load", d / "stage2.pt", "--weights", "r_exo", "0",
+               "--save", d / "stage4_no_rexo.pt", cwd=d)
+    return d
+
+
+def test_chain_writes_versioned_checkpoints(chain):
+    for stage in (1, 2, 3, 4):
+        ckpt = load(chain / f"stage{stage}.pt")
+        assert set(ckpt) == set(smat_env.CHECKPOINT_KEYS)
+        assert ckpt["version"] == smat_env.CHECKPOINT_VERSION and ckpt["stage"] == stage
+        assert (ckpt["exo"] is None) == (stage < 3)
+        assert ckpt["global_step"] == 64 and ckpt["args"]["num_envs"] == 2
+        assert ckpt["normalizer"]["reward"]["count"] < 1000  # reward scaling restarted in this stage
+    runs = list((chain / "runs").glob("*/progress.csv"))
+    assert len(runs) == 6
+    header = runs[0].read_text().splitlines()[0].split(",")
+    for column in ("charts/SPS", "losses/approx_kl", "losses/clipfrac", "losses/explained_variance",
+                   "charts/episodic_return", "charts/episodic_length", "episode/r_qpos"):
+        assert column in header
+    assert list((chain / "runs").glob("*/events.out.tfevents.*"))
+
+
+def test_stage3_leaves_the_human_bitwise_unchanged(chain):
+    s2, s3 = load(chain / "stage2.pt"), load(chain / "stage3.pt")
+    for k, v in s2["human"].items():
+        assert torch.equal(v, s3["human"][k]), k
+    for k in ("mean", "var"):
+        assert torch.equal(s2["normalizer"]["human"][k], s3["normalizer"]["human"][k])
+    assert s2["normalizer"]["human"]["count"] == s3["normalizer"]["human"]["count"]
+    assert all(not torch.equal(v, load(chain / "stage1.pt")["human"][k]) for k, v in s2["human"].items()
+               if k == "mean_net.0.weight")  # Stage 2 itself did train pi_h
+    assert s3["args"]["freeze_human"] and not s3["args"]["learn_human"]
+
+
+def test_stage4_widens_the_human_input_by_two(chain):
+    s3, s4 = load(chain / "stage3.pt"), load(chain / "stage4.pt")
+    assert s3["human"]["mean_net.0.weight"].shape == (256, smat_env.HUMAN_OBS_DIM)
+    assert s4["human"]["mean_net.0.weight"].shape == (256, smat_env.HUMAN_OBS_DIM + 2)
+    assert s4["normalizer"]["human_exo_torque"]["mean"].shape == (2,)
+    assert s4["normalizer"]["human_exo_torque"]["count"] != s4["normalizer"]["human"]["count"]
+    assert s4["args"]["learn_human"] and s4["args"]["learn_exo"]
+    # both actors learned in Stage 4
+    assert not torch.equal(s3["exo"]["mean_net.0.weight"], s4["exo"]["mean_net.0.weight"])
+    assert not torch.equal(s3["human"]["mean_net.2.weight"], s4["human"]["mean_net.2.weight"])
+    policy = smat_env.ExoPolicy.from_checkpoint(chain / "stage4.pt")
+    assert policy(np.zeros(18)).shape == (2,)
+
+
+def test_widening_keeps_the_old_outputs():
+    s4 = importlib.import_module("stage4_coadapt")
+    torch.manual_seed(0)
+    old = s4.HumanActor(smat_env.HUMAN_OBS_DIM)
+    with torch.no_grad():
+        old.mean_net[4].weight.normal_()  # make the outputs non-trivial
+    x = torch.randn(64, smat_env.HUMAN_OBS_DIM)
+    y_old = old.mean_net(x)
+    zero = s4.widen_human_actor(old, 2, "zero")
+    rand = s4.widen_human_actor(old, 2, "random")
+    assert zero.mean_net[0].in_features == smat_env.HUMAN_OBS_DIM + 2
+    x_new = torch.cat([x, torch.randn(64, 2)], 1)
+    x_zero = torch.cat([x, torch.zeros(64, 2)], 1)
+    torch.testing.assert_close(zero.mean_net(x_new), y_old)  # zero new weights: any new input
+    torch.testing.assert_close(rand.mean_net(x_zero), y_old)  # random new weights: zero new inputs
+    assert not torch.allclose(rand.mean_net(x_new), y_old)  # the new inputs are wired in
+    assert torch.equal(rand.log_std, old.log_std)
+    assert rand.mean_net[0].weight[:, -2:].abs().sum() > 0
+
+
+def reference_gae(rewards, values, next_value, terminated, truncated, final_values, gamma, lam):
+    """Per-environment loop written from the GAE definition, episode by episode."""
+    T, N = rewards.shape
+    adv = np.zeros((T, N))
+    for n in range(N):
+        running = 0.0
+        for t in range(T - 1, -1, -1):
+            if terminated[t, n]:
+                next_v, running = 0.0, 0.0
+            elif truncated[t, n]:
+                next_v, running = final_values[t, n], 0.0
+            else:
+                next_v = next_value[n] if t == T - 1 else values[t + 1, n]
+            delta = rewards[t, n] + gamma * next_v - values[t, n]
+            running = delta + gamma * lam * running
+            adv[t, n] = running
+    return adv, adv + values
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_gae_matches_reference_with_terminations_and_truncations(script):
+    compute_gae = importlib.import_module(script).compute_gae
+    rng = np.random.default_rng(0)
+    T, N = 50, 5
+    rewards, values = rng.normal(size=(T, N)), rng.normal(size=(T, N))
+    next_value, final_values = rng.normal(size=N), rng.normal(size=(T, N))
+    terminated = rng.random((T, N)) < 0.08
+    truncated = (rng.random((T, N)) < 0.08) & ~terminated
+    terminated[-1, 0], truncated[-1, 1] = True, True  # boundaries at the very last step too
+    as_t = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
+    adv, ret = compute_gae(as_t(rewards), as_t(values), as_t(next_value), as_t(terminated), as_t(truncated),
+                           as_t(final_values), 0.99, 0.95)
+    ref_adv, ref_ret = reference_gae(rewards, values, next_value, terminated, truncated, final_values, 0.99, 0.95)
+    np.testing.assert_allclose(adv.numpy(), ref_adv, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(ret.numpy(), ref_ret, rtol=1e-10, atol=1e-10)
+
+
+def test_resume_continues_from_the_saved_step(tmp_path):
+    args = ["--num-envs", "2", "--num-steps", "32", "--env-workers", "0", "--run-dir", tmp_path / "runs",
+            "--save", tmp_path / "stage1.pt"]
+    run_script("stage1_gait", *args, "--total-timesteps", "128", cwd=tmp_path)
+    assert load(tmp_path / "stage1.pt")["global_step"] == 128
+    out = run_script("stage1_gait", *args, "--total-timesteps", "192", "--resume", cwd=tmp_path)
+    assert "resuming" in out.stdout and "global step 128 (iteration 3)" in out.stdout
+    assert re.search(r"iter\s+3 \| step\s+192", out.stdout)
+    assert "iter    1 " not in out.stdout
+    assert load(tmp_path / "stage1.pt")["global_step"] == 192
+
+
+def test_checkpoint_errors_say_what_was_expected(chain, tmp_path):
+    wrong = run_script("stage2_mass", *TINY, "--load", chain / "stage3.pt", cwd=tmp_path, check=False)
+    assert wrong.returncode == 2 and "Traceback" not in wrong.stderr
+    assert "Stage 3 checkpoint; expected a Stage 1" in wrong.stderr
+    missing = run_script("stage3_exo", *TINY, "--load", tmp_path / "nope.pt", cwd=tmp_path, check=False)
+    assert missing.returncode == 2 and "checkpoint not found" in missing.stderr and "Stage 2" in missing.stderr
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(chain.joinpath("stage1.pt").read_bytes()[:500])
+    bad = run_script("stage2_mass", *TINY, "--load", corrupt, cwd=tmp_path, check=False)
+    assert bad.returncode == 2 and "corrupted" in bad.stderr
+    ckpt = load(chain / "stage1.pt")
+    ckpt["human"]["mean_net.0.weight"] = ckpt["human"]["mean_net.0.weight"][:, :100]
+    torch.save(ckpt, tmp_path / "shapes.pt")
+    shapes = run_script("stage2_mass", *TINY, "--load", tmp_path / "shapes.pt", cwd=tmp_path, check=False)
+    assert shapes.returncode == 2
+    assert "human actor weights do not fit" in shapes.stderr and "expected (256, 145), found (256, 100)" in shapes.stderr
+
+
+def test_ablation_checkpoints(chain):
+    no3, norexo = load(chain / "stage4_no_stage3.pt"), load(chain / "stage4_no_rexo.pt")
+    assert no3["stage"] == 4 and no3["exo"] is not None
+    assert norexo["args"]["weights"] == {"r_exo": 0.0}
+    # without Stage 3, pi_e and its normaliser started fresh: the normaliser saw this run's 64 steps only,
+    # while the SMAT Stage 4 one carries Stage 3's as well
+    assert no3["normalizer"]["exo"]["count"] == pytest.approx(64, abs=0.01)
+    assert load(chain / "stage4.pt")["normalizer"]["exo"]["count"] == pytest.approx(128, abs=0.01)
+
+
+def test_contradictory_options_are_refused(tmp_path, chain):
+    out = run_script("stage4_coadapt", *TINY, "--load", chain / "stage3.pt", "--freeze-exo", cwd=tmp_path,
+                     check=False)
+    assert out.returncode != 0 and "contradict" in out.stderr
+
+
+def test_torchrun_two_processes_end_with_identical_parameters(tmp_path):
+    runner = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    out = run_script("stage1_gait", "--num-envs", "4", "--num-steps", "32", "--total-timesteps", "256",
+                     "--minibatch-size", "64", "--env-workers", "0", "--torch-threads", "1",
+                     "--run-dir", tmp_path / "runs", "--save", tmp_path / "stage1.pt", cwd=tmp_path,
+                     env_extra={"GLOO_SOCKET_IFNAME": "lo", "OMP_NUM_THREADS": "1"}, module_runner=runner)
+    digests = dict(re.findall(r"rank (\d): parameter digest ([0-9a-f]+)", out.stdout + out.stderr))
+    assert set(digests) == {"0", "1"}, out.stdout + out.stderr
+    assert digests["0"] == digests["1"]
+    ckpt = load(tmp_path / "stage1.pt")
+    assert ckpt["global_step"] == 256  # 2 iterations x 4 envs (2 per process) x 32 steps
