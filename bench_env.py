@@ -34,7 +34,7 @@ class Args:
     """Vector-env steps per measurement (x num_envs control steps)."""
     num_envs: int = 32
     """Sub-envs of the vector env (the paper's 32)."""
-    repeats: int = 3
+    repeats: int = 5
     """Alternations of each A/B comparison."""
     seed: int = 0
     """Seed of the random excitations and of the resets."""

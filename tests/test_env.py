@@ -450,3 +450,31 @@ def test_render_rgb_array_offscreen():
 def test_stage_config_pickles_for_worker_processes():
     cfg = se.stage_config(4, weights={"r_exo": 0.0})
     assert pickle.loads(pickle.dumps(cfg)) == cfg
+
+
+def test_vec_env_shared_mjdata_is_bitwise_separate_envs():
+    """Sub-envs of one process swap their state through one MjData; that must not change a single bit."""
+    n, steps = 3, 40
+    rng = np.random.default_rng(1)
+    actions = np.c_[rng.uniform(0, 0.3, (steps, n, 26)), rng.uniform(-1, 1, (steps, n, 2))]
+    vec = se.make_vec_env(4, n, seed=5, num_workers=0, max_episode_steps=15)
+    obs, _ = vec.reset(seed=5)
+    got = [obs["critic"]]
+    for a in actions:
+        obs, r, term, trunc, _ = vec.step(a)
+        got.append(np.c_[obs["critic"], r])
+    vec.close()
+    envs = [se.make_env(4, max_episode_steps=15) for _ in range(n)]
+    first = [e.reset(seed=5 + i)[0]["critic"] for i, e in enumerate(envs)]
+    want = [np.array(first)]
+    for a in actions:
+        rows = []
+        for e, ai in zip(envs, a):
+            o, r, term, trunc, _ = e.step(ai)
+            if term or trunc:
+                o, _ = e.reset()
+            rows.append(np.r_[o["critic"].astype(np.float64), r])
+        want.append(np.array(rows))
+    np.testing.assert_array_equal(got[0], want[0])
+    for g, w in zip(got[1:], want[1:]):
+        np.testing.assert_array_equal(g, w)
