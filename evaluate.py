@@ -1,0 +1,1233 @@
+"""SMAT evaluation: the paper's analyses (Sec. II-E, Table IV, Figs. 6-7) as one script with subcommands.
+
+    python evaluate.py trial   --logs-dir LOGS --out-dir runs/eval/trial
+    python evaluate.py dataset --root GT2024 --policy stage4.pt --limit 15 --out-dir runs/eval/dataset
+
+Every subcommand writes three things into its ``--out-dir`` (atomically: tmp file + rename):
+``<job>_metrics.json`` (all numbers), ``<job>_table.md`` (our numbers beside the paper's) and PNG figures
+``<job>_fig*.png`` like the paper's.
+
+Subcommands
+-----------
+``trial``   deployment logs (the CSV ``deploy_exo.py`` writes, 50 Hz) -> per subject and assistance
+            condition tau_RMS, tau_MAX, MPP, MNP of the right leg (paper Table IV) and the group-mean hip
+            angle / exo torque / power over the gait cycle (paper Fig. 7). Velocity is One Euro filtered,
+            cycles are segmented at peak hip flexion, only ticks in the ``running`` state count.
+            Layout, either or both of:
+              ``--logs-dir LOGS`` with ``LOGS/<subject>/<limit>Nm.csv`` (e.g. ``LOGS/S1/10Nm.csv``,
+              ``LOGS/S1/0Nm.csv``; ``10Nm_part2.csv`` adds cycles to the same condition);
+              ``--log S1:10:path/to/log.csv`` (SUBJECT:LIMIT_NM:PATH, repeatable).
+            The columns it reads are named once, in ``LOG_COLUMNS``.
+``dataset`` a folder in the Georgia Tech 2024 layout (Molinaro et al., Nature 2024; never shipped here)
+            -> the exo policy's torque at ``--limit`` N m from each trial's measured hip kinematics, per
+            speed: peak torque, peak power and the lag behind the biological hip moment (paper Fig. 6).
+            Layout: ``ROOT/<subject>/<trial>/<file>.csv`` (extra folders above ``<subject>`` are fine),
+            trial folders like ``normal_walk_1_1-2_on`` (``0-6``/``1-2``/``1-8`` -> 0.6/1.2/1.8 m/s),
+            files ``angle_filt.csv``, ``velocity.csv``, ``moment_filt_bio.csv`` or the dataset's own
+            ``<subject>_<trial>_angle_filt.csv`` naming; see ``GT_FILES``.
+
+Analysis library (importable; every function documents its units and definition):
+``one_euro_filter``, ``segment_cycles``, ``normalize_cycles``, ``cycle_mean_sd``,
+``torque_power_metrics``, ``phase_lag``, ``run_exo_policy``.
+
+Adding a subcommand: write a dataclass of options (one docstring per field) and a ``run_<job>(args) ->
+dict`` that builds its numbers, a Markdown string and matplotlib Figures, and hands them to
+``write_outputs``; then register it in ``SUBCOMMANDS`` at the bottom. Shared helpers: ``write_json``,
+``markdown_table``, ``fmt_num``/``fmt_mean_sd``, ``new_figure``, ``plot_mean_band``, ``style_cycle_axis``,
+``save_figure``, ``stats``, ``read_csv_columns`` and the gait-cycle tools above.
+"""
+
+from __future__ import annotations
+
+import csv
+import fnmatch
+import json
+import math
+import os
+import re
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Callable, Collection, Literal, Mapping, Optional, Sequence
+
+import numpy as np
+import tyro
+# Figures are drawn on the Agg canvas directly (no pyplot): files only, headless, and importing this
+# module does not change the backend of the caller (e.g. a notebook).
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from scipy import signal as sps
+
+from smat_env import CONTROL_DT_S, EXO_OBS_LAYOUT, ExoObsHistory, ExoPolicy
+
+
+class EvaluationError(ValueError):
+    """Bad input for an analysis: the message names the file (or signal) and the problem."""
+
+
+# ==================================================================================================
+# The paper's numbers (for the side-by-side tables)
+# ==================================================================================================
+# Table IV: right leg, per subject and mean (+- SD over subjects), 10 and 15 N m torque limits.
+PAPER_TABLE_IV: dict[float, dict[str, dict[str, float]]] = {
+    10.0: {
+        "S1": dict(tau_rms=6.12, tau_max=8.12, mpp=14.93, mnp=-0.16),
+        "S2": dict(tau_rms=6.13, tau_max=8.14, mpp=17.26, mnp=-0.11),
+        "S3": dict(tau_rms=5.87, tau_max=8.07, mpp=11.74, mnp=-0.15),
+        "S4": dict(tau_rms=5.89, tau_max=7.95, mpp=12.90, mnp=-0.09),
+        "S5": dict(tau_rms=5.97, tau_max=8.02, mpp=11.27, mnp=-0.10),
+    },
+    15.0: {
+        "S1": dict(tau_rms=9.40, tau_max=12.25, mpp=26.58, mnp=-0.14),
+        "S2": dict(tau_rms=9.67, tau_max=12.13, mpp=29.91, mnp=-0.10),
+        "S3": dict(tau_rms=9.07, tau_max=12.39, mpp=20.02, mnp=-0.18),
+        "S4": dict(tau_rms=9.13, tau_max=12.03, mpp=22.01, mnp=-0.18),
+        "S5": dict(tau_rms=9.14, tau_max=12.30, mpp=20.51, mnp=-0.10),
+    },
+}
+PAPER_TABLE_IV_MEAN: dict[float, dict[str, tuple[float, float]]] = {
+    10.0: dict(tau_rms=(6.0, 0.1), tau_max=(8.1, 0.1), mpp=(13.6, 2.5), mnp=(-0.1, 0.0)),
+    15.0: dict(tau_rms=(9.3, 0.3), tau_max=(12.2, 0.1), mpp=(23.8, 4.3), mnp=(-0.1, 0.0)),
+}
+# Lim et al. 2019, delayed output feedback control, treadmill 4 km/h (as quoted in the paper's Results).
+LIM2019_DOFC = dict(mpp_w=(9.9, 11.6), tau_rms_nm=6.0)
+# Open-data validation (paper Sec. III-C, Fig. 6): ranges over the three speeds, at a 15 N m limit.
+PAPER_OPEN_DATA = dict(limit_nm=15.0, peak_torque_nm=(11.6, 12.3), peak_power_w=(38.0, 67.0),
+                       lag_pct=(9.0, 20.0), lag_ms=(156.0, 210.0))
+
+TRIAL_METRICS = ("tau_rms", "tau_max", "mpp", "mnp")
+METRIC_LABELS = dict(tau_rms="τ_RMS (N·m)", tau_max="τ_MAX (N·m)", mpp="MPP (W)", mnp="MNP (W)")
+
+# ==================================================================================================
+# Input formats
+# ==================================================================================================
+# Deployment log (deploy_exo.py): the one place naming the columns `trial` reads. Keys are used in this
+# file; values are the CSV header names. Only ticks whose `state` is in LOG_ACTIVE_STATES count.
+LOG_COLUMNS: dict[str, str] = {
+    "t_s": "t_s",  # tick time (s)
+    "q_r": "q_r_rad",  # right hip flexion angle (rad, flexion positive)
+    "q_l": "q_l_rad",
+    "dq_r": "dq_r_rad_s",  # right hip flexion velocity (rad/s), unfiltered
+    "dq_l": "dq_l_rad_s",
+    "tau_r": "tau_cmd_r_nm",  # commanded right hip torque (N m, flexion positive)
+    "tau_l": "tau_cmd_l_nm",
+    "state": "state",  # controller state; text
+}
+LOG_ACTIVE_STATES: frozenset[str] = frozenset({"running"})
+LOG_RATE_HZ = 1.0 / CONTROL_DT_S  # 50 Hz
+# `--logs-dir` file names: <limit>Nm[_anything].csv, e.g. 10Nm.csv, 7.5Nm.csv, 15Nm_part2.csv
+LOG_NAME_RE = re.compile(r"^(?P<limit>\d+(?:\.\d+)?)\s*nm(?:[_\-. ].*)?$", re.IGNORECASE)
+
+# Georgia Tech 2024 dataset (Molinaro et al., Nature 2024), 200 Hz per-trial CSVs. Per file kind: the
+# file name stem and the columns read (`time` in s; angles in deg; velocities in deg/s; moments in
+# N m/kg). The hip moment is taken as flexion positive (OpenSim inverse-dynamics convention: the
+# generalized force along the `hip_flexion_*` coordinate), the same sign as the angle; flip with
+# `--moment-sign -1` for a copy that stores extension positive.
+GT_FILES: dict[str, tuple[str, dict[str, str]]] = {
+    "angle": ("angle_filt", {"time": "time", "q_r": "hip_flexion_r", "q_l": "hip_flexion_l"}),
+    "velocity": ("velocity", {"time": "time", "dq_r": "hip_flexion_r_velocity",
+                              "dq_l": "hip_flexion_l_velocity"}),
+    "moment": ("moment_filt_bio", {"time": "time", "m_r": "hip_flexion_r_moment",
+                                   "m_l": "hip_flexion_l_moment"}),
+}
+# Trials without an exo (no `moment_filt_bio`) store the biological moment as `moment_filt`.
+GT_MOMENT_FALLBACK = "moment_filt"
+GT_SPEED_RE = re.compile(r"_(\d+)-(\d+)(?=_|$)")  # normal_walk_1_1-2_on -> 1.2 m/s
+GT_MAX_GAP_S = 0.1  # interior NaN runs up to this long are linearly interpolated
+
+# ==================================================================================================
+# Analysis library
+# ==================================================================================================
+# One Euro defaults, chosen for 50 Hz hip velocity: on a synthetic hip velocity (0.9 Hz stride, peak
+# ~2.3 rad/s, white noise 0.15 rad/s) they cut the jitter above 4 Hz about 3x with ~40 ms lag and no
+# loss of amplitude; a fixed 2 Hz low-pass (beta = 0) lags ~70 ms.
+ONE_EURO_MIN_CUTOFF_HZ = 2.0
+ONE_EURO_BETA = 0.3  # Hz of extra cutoff per unit of |dx/dt| (per rad/s^2 for a velocity signal)
+ONE_EURO_D_CUTOFF_HZ = 1.0  # cutoff of the derivative's own low-pass (Casiez et al.'s default)
+
+N_CYCLE_POINTS = 101  # 0, 1, ..., 100 % of the gait cycle
+
+
+def _smoothing_factor(cutoff_hz: float, fs_hz: float) -> float:
+    # exponential smoothing factor of a first-order low-pass: alpha = 1 / (1 + tau / T_e)
+    r = 2.0 * math.pi * cutoff_hz / fs_hz
+    return r / (r + 1.0)
+
+
+def one_euro_filter(x: np.ndarray, fs_hz: float, min_cutoff_hz: float = ONE_EURO_MIN_CUTOFF_HZ,
+                    beta: float = ONE_EURO_BETA, d_cutoff_hz: float = ONE_EURO_D_CUTOFF_HZ) -> np.ndarray:
+    """One Euro filter (Casiez, Roussel & Vogel, CHI 2012): a first-order low-pass whose cutoff adapts.
+
+    For each sample x_i (uniform rate fs_hz, Hz): the derivative d_i = (x_i - x_{i-1}) * fs_hz is low-passed
+    at ``d_cutoff_hz``, giving d̂_i; the cutoff is f_c = ``min_cutoff_hz`` + ``beta`` * |d̂_i| (Hz) and
+    x̂_i = x̂_{i-1} + alpha(f_c) (x_i - x̂_{i-1}) with alpha(f) = 1 / (1 + fs_hz / (2 pi f)). Slow signals are
+    smoothed hard (low jitter), fast ones followed closely (low lag). Causal, like the real-time filter;
+    starts at x̂_0 = x_0, d̂_0 = 0. Units of the output = units of ``x``; ``beta`` is in Hz per unit of
+    dx/dt. ``x`` is 1-D, or 2-D with time along axis 0 (each column filtered independently).
+    Defaults: ``ONE_EURO_MIN_CUTOFF_HZ`` = 2.0, ``ONE_EURO_BETA`` = 0.3, ``ONE_EURO_D_CUTOFF_HZ`` = 1.0.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim == 2:
+        return np.stack([one_euro_filter(c, fs_hz, min_cutoff_hz, beta, d_cutoff_hz) for c in x.T], axis=1)
+    if x.ndim != 1:
+        raise ValueError(f"one_euro_filter: expected a 1-D or 2-D array, got shape {x.shape}")
+    if not (fs_hz > 0 and min_cutoff_hz > 0 and d_cutoff_hz > 0 and beta >= 0):
+        raise ValueError("one_euro_filter: need fs_hz, min_cutoff_hz, d_cutoff_hz > 0 and beta >= 0")
+    if x.size == 0:
+        return x.copy()
+    if not np.all(np.isfinite(x)):
+        raise ValueError("one_euro_filter: the signal contains NaN or inf")
+    out = np.empty_like(x)
+    a_d = _smoothing_factor(d_cutoff_hz, fs_hz)
+    two_pi_over_fs = 2.0 * math.pi / fs_hz
+    xs = x.tolist()  # plain floats: this loop is the hot path
+    x_prev = x_hat = xs[0]
+    dx_hat = 0.0
+    out[0] = x_hat
+    for i in range(1, len(xs)):
+        xi = xs[i]
+        dx_hat += a_d * ((xi - x_prev) * fs_hz - dx_hat)
+        r = two_pi_over_fs * (min_cutoff_hz + beta * abs(dx_hat))
+        x_hat += r / (r + 1.0) * (xi - x_hat)
+        x_prev = xi
+        out[i] = x_hat
+    return out
+
+
+def segment_cycles(hip_angle: np.ndarray, fs_hz: float, *, min_cycle_s: float = 0.5, max_cycle_s: float = 3.0,
+                   smooth_hz: float = 4.0, min_prominence_frac: float = 0.3) -> list[tuple[int, int]]:
+    """Gait cycles from one peak hip flexion to the next, as (start, stop) sample-index pairs.
+
+    ``hip_angle`` is the hip flexion angle (any unit, flexion positive) sampled at ``fs_hz`` (Hz). Peaks
+    are found on a zero-phase low-passed copy (2nd-order Butterworth at ``smooth_hz``: noise makes no
+    extra peaks and moves none in time; only a strongly asymmetric peak shifts, by tens of ms), at least
+    ``min_cycle_s`` apart and standing out by at least ``min_prominence_frac`` of the signal's 5-95 %
+    range. A peak on the first or last sample is not detected (no neighbour on one side). ``start`` is
+    the sample of one peak, ``stop`` the sample of the next: the cycle's samples are ``x[start:stop]``
+    (n = stop - start) and ``x[stop]`` is the next cycle's first sample. Cycles shorter than
+    ``min_cycle_s`` or longer than ``max_cycle_s`` (s; pauses, dropouts) are left out, so consecutive
+    pairs need not touch. Returns [] if none is found.
+    """
+    x = np.asarray(hip_angle, dtype=np.float64)
+    if x.ndim != 1:
+        raise ValueError(f"segment_cycles: expected a 1-D hip angle, got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("segment_cycles: the hip angle contains NaN or inf")
+    min_dist = max(1, int(round(min_cycle_s * fs_hz)))
+    if x.size < 2 * min_dist or x.size < 16:
+        return []
+    if smooth_hz < 0.5 * fs_hz:
+        sos = sps.butter(2, smooth_hz, fs=fs_hz, output="sos")
+        x = sps.sosfiltfilt(sos, x)
+    span = float(np.percentile(x, 95) - np.percentile(x, 5))
+    if span <= 0:
+        return []
+    peaks, _ = sps.find_peaks(x, distance=min_dist, prominence=min_prominence_frac * span)
+    return [(int(a), int(b)) for a, b in zip(peaks[:-1], peaks[1:])
+            if min_cycle_s * fs_hz <= b - a <= max_cycle_s * fs_hz]
+
+
+def require_cycles(cycles: Sequence[tuple[int, int]], min_cycles: int, source: str, what: str = "") -> None:
+    """Raise EvaluationError naming ``source`` if fewer than ``min_cycles`` complete cycles were found."""
+    if len(cycles) < min_cycles:
+        raise EvaluationError(
+            f"{source}: only {len(cycles)} complete gait cycle(s) (peak hip flexion to the next){what}; "
+            f"need at least {min_cycles} - is the recording long enough and the hip angle a walking pattern?")
+
+
+def normalize_cycles(x: np.ndarray, cycles: Sequence[tuple[int, int]], n_points: int = N_CYCLE_POINTS) -> np.ndarray:
+    """Each cycle of ``x`` resampled to ``n_points`` from 0 to 100 % of the cycle: array (n_cycles, n_points).
+
+    Sample ``start + k`` sits at 100 k / (stop - start) %; 100 % is ``x[stop]`` (the next cycle's first
+    sample; the last available sample is held if ``stop`` is past the end). Linear interpolation.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    pct = np.linspace(0.0, 100.0, n_points)
+    out = np.empty((len(cycles), n_points))
+    for i, (a, b) in enumerate(cycles):
+        if not 0 <= a < b <= len(x):
+            raise ValueError(f"normalize_cycles: cycle ({a}, {b}) is outside a signal of {len(x)} samples")
+        k = np.arange(a, min(b, len(x) - 1) + 1)
+        out[i] = np.interp(pct, 100.0 * (k - a) / (b - a), x[k])
+    return out
+
+
+def cycle_mean_sd(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and sample SD (ddof = 1; zeros for a single curve) over axis 0 of (n_curves, n_points) curves."""
+    curves = np.atleast_2d(np.asarray(curves, dtype=np.float64))
+    if curves.shape[0] == 0:
+        raise ValueError("cycle_mean_sd: no curves")
+    sd = curves.std(axis=0, ddof=1) if curves.shape[0] > 1 else np.zeros(curves.shape[1])
+    return curves.mean(axis=0), sd
+
+
+def cycle_metrics(torque_nm: np.ndarray, velocity_rad_s: np.ndarray,
+                  cycles: Sequence[tuple[int, int]]) -> dict[str, np.ndarray]:
+    """Per-cycle torque and power metrics (arrays of length n_cycles); see ``torque_power_metrics``.
+
+    Keys ``tau_rms tau_max mpp mnp`` as defined there, ``peak_power_w`` (max of tau * q̇ in the cycle, W)
+    and ``n`` (samples in the cycle). ``cycles`` are (start, stop) pairs; a cycle is ``x[start:stop]``.
+    """
+    tau = np.asarray(torque_nm, dtype=np.float64)
+    dq = np.asarray(velocity_rad_s, dtype=np.float64)
+    if tau.shape != dq.shape or tau.ndim != 1:
+        raise ValueError(f"torque and velocity must be 1-D of equal length, got {tau.shape} and {dq.shape}")
+    keys = ("tau_rms", "tau_max", "mpp", "mnp", "peak_power_w", "n")
+    out = {k: np.empty(len(cycles)) for k in keys}
+    for i, (a, b) in enumerate(cycles):
+        t, p = tau[a:b], tau[a:b] * dq[a:b]
+        if t.size == 0 or not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+            raise ValueError(f"cycle ({a}, {b}) is empty or has NaN/inf torque or velocity")
+        out["tau_rms"][i] = math.sqrt(float(np.mean(t * t)))
+        out["tau_max"][i] = float(np.max(np.abs(t)))
+        out["mpp"][i] = float(np.sum(p[p > 0])) / p.size  # (1/n) sum over tau q̇ > 0, n = all samples
+        out["mnp"][i] = float(np.sum(p[p < 0])) / p.size
+        out["peak_power_w"][i] = float(np.max(p))
+        out["n"][i] = p.size
+    return out
+
+
+def torque_power_metrics(torque_nm: np.ndarray, velocity_rad_s: np.ndarray, hip_angle: np.ndarray, fs_hz: float,
+                         *, cycles: Optional[Sequence[tuple[int, int]]] = None, min_cycles: int = 1,
+                         source: str = "signal", **segment_kw: Any) -> dict[str, float]:
+    """The paper's exo torque and power metrics (Sec. II-E, Table IV), averaged over gait cycles.
+
+    Inputs share one uniform time base at ``fs_hz`` (Hz): joint torque ``torque_nm`` (N m) and angular
+    velocity ``velocity_rad_s`` (rad/s; pass it already filtered, e.g. by ``one_euro_filter``, as the
+    paper does) of the same hip, and its flexion angle ``hip_angle`` used to cut cycles at peak flexion
+    (``segment_cycles(hip_angle, fs_hz, **segment_kw)``; or give ``cycles`` directly). Per cycle of n
+    samples, with power P_i = tau_i q̇_i (W):
+
+    * ``tau_rms`` = sqrt((1/n) sum tau_i^2)  (N m)
+    * ``tau_max`` = max |tau_i|  (N m, the paper's "mean peak torque" once averaged)
+    * ``mpp`` = (1/n) sum_{P_i > 0} P_i  (W, mean positive power)
+    * ``mnp`` = (1/n) sum_{P_i < 0} P_i  (W, mean negative power, <= 0)
+
+    Returns their means over cycles, their SDs over cycles (``<name>_sd``), ``n_cycles`` and the mean
+    cycle duration ``cycle_s`` (s). Raises EvaluationError naming ``source`` if fewer than ``min_cycles``.
+    """
+    if cycles is None:
+        cycles = segment_cycles(hip_angle, fs_hz, **segment_kw)
+    require_cycles(cycles, max(1, min_cycles), source)
+    per = cycle_metrics(torque_nm, velocity_rad_s, cycles)
+    out: dict[str, float] = {}
+    for k in ("tau_rms", "tau_max", "mpp", "mnp"):
+        out[k] = float(np.mean(per[k]))
+    for k in ("tau_rms", "tau_max", "mpp", "mnp"):
+        out[f"{k}_sd"] = float(np.std(per[k], ddof=1)) if len(cycles) > 1 else 0.0
+    out["n_cycles"] = len(cycles)
+    out["cycle_s"] = float(np.mean([b - a for a, b in cycles])) / fs_hz
+    return out
+
+
+def phase_lag(reference: np.ndarray, signal: np.ndarray, fs_hz: float, *, max_lag_s: Optional[float] = None,
+              circular: bool = False) -> float:
+    """Delay (s) of ``signal`` behind ``reference`` by cross-correlation; positive when ``signal`` lags.
+
+    The lag is the shift k maximising c(k) = 1/(N - |k|) sum_n (s[n + k] - s̄)(r[n] - r̄), the mean over
+    the N - |k| overlapping samples, so s(t) = r(t - d) gives +d; refined below one sample by a parabola
+    through the peak and its neighbours. The search covers |k| <= N/2, and |k| <= ``max_lag_s`` * fs_hz
+    if given: for periodic signals pass at most half a period, as a lag is only defined modulo the
+    period. ``circular=True`` treats both inputs as exactly one period (e.g. gait-cycle-normalised mean
+    curves; with ``fs_hz`` = points per cycle the result is the lag as a fraction of the cycle). Inputs:
+    1-D, equal length, any units (the scale of either does not matter).
+    """
+    r = np.asarray(reference, dtype=np.float64)
+    s = np.asarray(signal, dtype=np.float64)
+    if r.ndim != 1 or r.shape != s.shape or r.size < 3:
+        raise ValueError(f"phase_lag: need two 1-D signals of equal length >= 3, got {r.shape} and {s.shape}")
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(s))):
+        raise ValueError("phase_lag: the signals contain NaN or inf")
+    r, s = r - r.mean(), s - s.mean()
+    if not (np.any(r) and np.any(s)):
+        raise ValueError("phase_lag: a constant signal has no lag")
+    n = r.size
+    if circular:
+        c = np.fft.irfft(np.fft.rfft(s) * np.conj(np.fft.rfft(r)), n=n)  # c[k] = sum_n s[n+k] r[n] (mod n)
+        lags = np.arange(n)
+        lags[lags > n // 2] -= n
+        order = np.argsort(lags)
+        c, lags = c[order], lags[order]
+    else:
+        lags = sps.correlation_lags(n, n, mode="full")
+        # divide by the overlap (unbiased estimate): the raw sum shrinks with |k| and would pull the peak
+        # of a periodic signal towards zero lag; keep at least half the samples overlapping
+        c = sps.correlate(s, r, mode="full", method="auto") / (n - np.abs(lags))
+        keep = np.abs(lags) <= n // 2
+        c, lags = c[keep], lags[keep]
+    if max_lag_s is not None:
+        keep = np.abs(lags) <= max_lag_s * fs_hz
+        if not np.any(keep):
+            raise ValueError(f"phase_lag: max_lag_s = {max_lag_s} s is shorter than one sample")
+        c, lags = c[keep], lags[keep]
+    i = int(np.argmax(c))
+    shift = float(lags[i])
+    if 0 < i < len(c) - 1:
+        y0, y1, y2 = c[i - 1], c[i], c[i + 1]
+        den = y0 - 2.0 * y1 + y2
+        if den < 0:
+            shift += 0.5 * (y0 - y2) / den
+    return shift / fs_hz
+
+
+def run_exo_policy(policy: Callable[[np.ndarray], np.ndarray], q_r: np.ndarray, q_l: np.ndarray,
+                   dq_r: np.ndarray, dq_l: np.ndarray) -> np.ndarray:
+    """Run the exo actor over recorded hip states, one control tick per sample, as the deployed controller.
+
+    Inputs: hip flexion angles (rad) and velocities (rad/s) of both sides sampled at the control rate
+    (``CONTROL_DT_S``, 50 Hz). At every tick: ``ExoObsHistory.push_state`` -> ``observation()`` -> policy
+    -> ``push_action`` (the history starts filled with the first state and zero actions, as
+    ``ExoObsHistory.reset``). Returns the normalised commands û (N, 2) = [û_r, û_l] in [-1, 1]; torque is
+    û × limit (N m). No hardware shaping (ramp, rate limit) is applied: this is the policy's own output.
+    """
+    states = np.stack([np.asarray(v, dtype=np.float64) for v in (q_r, q_l, dq_r, dq_l)], axis=1)
+    if states.ndim != 2 or states.shape[0] == 0 or not np.all(np.isfinite(states)):
+        raise ValueError("run_exo_policy: need equal-length, finite, non-empty hip states")
+    hist = ExoObsHistory()
+    hist.reset(*states[0])
+    u = np.empty((states.shape[0], 2))
+    for i, st in enumerate(states):
+        hist.push_state(*st)
+        a = np.clip(np.asarray(policy(hist.observation()), dtype=np.float64).reshape(2), -1.0, 1.0)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"run_exo_policy: the policy returned NaN/inf at tick {i}")
+        hist.push_action(a[0], a[1])
+        u[i] = a
+    return u
+
+
+def stats(values: Sequence[float]) -> dict[str, Optional[float]]:
+    """Mean, sample SD (ddof = 1, as the paper's Table IV), min, max and count of finite values."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return dict(mean=None, sd=None, min=None, max=None, n=0)
+    return dict(mean=float(v.mean()), sd=float(v.std(ddof=1)) if v.size > 1 else None,
+                min=float(v.min()), max=float(v.max()), n=int(v.size))
+
+
+# ==================================================================================================
+# Output helpers (shared by every subcommand)
+# ==================================================================================================
+FIG_DPI = 150
+FIG7_SIZE_IN = (6.4, 7.2)  # 960 x 1080 px
+FIG6_SIZE_IN = (6.4, 6.0)  # 960 x 900 px
+CONDITION_COLORS = {0.0: "tab:blue", 10.0: "tab:green", 15.0: "tab:red"}  # the paper's Fig. 7
+SPEED_COLORS = {0.6: "tab:blue", 1.2: "tab:green", 1.8: "tab:red"}  # the paper's Fig. 6
+CYCLE_XLABEL = "Gait cycle (%, 0 = peak hip flexion)"
+
+
+def _atomic_write(path: Path, write: Callable[[Any], None], mode: str = "wb") -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        # JSON has no NaN; 7 significant digits are far below any measurement error here
+        return float(f"{obj:.7g}") if math.isfinite(obj) else None
+    if isinstance(obj, (np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, (Path, frozenset, set)):
+        return str(obj) if isinstance(obj, Path) else sorted(obj)
+    return obj
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write ``data`` as indented JSON atomically (NumPy types converted, floats to 7 significant digits,
+    NaN/inf written as null)."""
+    text = json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n"
+    _atomic_write(path, lambda f: f.write(text), mode="w")
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write a text file atomically (UTF-8)."""
+    _atomic_write(path, lambda f: f.write(text), mode="w")
+
+
+def fmt_num(x: Optional[float], nd: int = 2) -> str:
+    """A number with ``nd`` decimals, or an em dash when missing."""
+    if x is None or not np.isfinite(x):
+        return "—"
+    return f"{x:.{nd}f}"
+
+
+def fmt_mean_sd(mean: Optional[float], sd: Optional[float], nd: int = 2) -> str:
+    """"mean ± sd" (just the mean when sd is missing)."""
+    if sd is None or not np.isfinite(sd):
+        return fmt_num(mean, nd)
+    return f"{fmt_num(mean, nd)} ± {fmt_num(sd, nd)}"
+
+
+def fmt_range(lo_hi: tuple[float, float], nd: int = 1) -> str:
+    return f"{lo_hi[0]:.{nd}f}–{lo_hi[1]:.{nd}f}"
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A GitHub Markdown table (first column left-aligned, the others right-aligned)."""
+    def cell(v: Any) -> str:
+        return fmt_num(v) if isinstance(v, (float, np.floating)) else str(v).replace("|", "\\|")
+    lines = ["| " + " | ".join(cell(h) for h in headers) + " |",
+             "|" + "|".join([":---"] + ["---:"] * (len(headers) - 1)) + "|"]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def new_figure(nrows: int, ncols: int = 1, size_in: tuple[float, float] = FIG7_SIZE_IN, title: str = "",
+               sharex: bool = True) -> tuple[Figure, np.ndarray]:
+    """A pyplot-free Agg Figure (no global state) of ``size_in`` inches at ``FIG_DPI``, and its axes."""
+    fig = Figure(figsize=size_in, dpi=FIG_DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, sharex=sharex, squeeze=False)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig, axes
+
+
+def plot_mean_band(ax: Any, pct: np.ndarray, mean: np.ndarray, sd: Optional[np.ndarray], color: str, label: str,
+                   linestyle: str = "-", linewidth: float = 2.0) -> None:
+    """A mean curve with a ±1 SD shaded band over the gait cycle."""
+    ax.plot(pct, mean, color=color, linestyle=linestyle, linewidth=linewidth, label=label)
+    if sd is not None and np.any(sd):
+        ax.fill_between(pct, mean - sd, mean + sd, color=color, alpha=0.2, linewidth=0)
+
+
+def style_cycle_axis(ax: Any, ylabel: str, title: str = "", xlabel: bool = False) -> None:
+    """Label a gait-cycle axis (units in the label), 0-100 %, grid and a zero line."""
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title, fontsize=9)
+    if xlabel:
+        ax.set_xlabel(CYCLE_XLABEL)
+    ax.set_xlim(0, 100)
+    ax.axhline(0.0, color="0.6", linewidth=0.6)
+    ax.grid(True, alpha=0.3)
+
+
+def save_figure(fig: Figure, path: Path) -> None:
+    """Save a Figure as PNG at ``FIG_DPI`` atomically (pixel size = figure inches × FIG_DPI)."""
+    _atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=FIG_DPI))
+
+
+def write_outputs(out_dir: Path, job: str, numbers: dict, markdown: str,
+                  figures: Mapping[str, Figure]) -> dict[str, Path]:
+    """Write ``<job>_metrics.json``, ``<job>_table.md`` and ``<job>_<name>.png`` into ``out_dir``."""
+    out_dir = Path(out_dir)
+    paths = {"json": out_dir / f"{job}_metrics.json", "markdown": out_dir / f"{job}_table.md"}
+    write_json(paths["json"], numbers)
+    write_text(paths["markdown"], markdown)
+    for name, fig in figures.items():
+        paths[name] = out_dir / f"{job}_{name}.png"
+        save_figure(fig, paths[name])
+    return paths
+
+
+def read_csv_columns(path: Path, columns: Mapping[str, str], *, text: Collection[str] = (),
+                     what: str = "") -> dict[str, np.ndarray]:
+    """Read the named columns of a CSV file with a header row.
+
+    ``columns`` maps our key -> header name (matched case-insensitively, surrounding spaces ignored);
+    keys in ``text`` stay strings, the others become float64 (empty cell -> NaN). Blank lines and lines
+    starting with ``#`` are skipped. Missing columns or a non-numeric cell raise EvaluationError naming
+    the file, the column and (``what``) what kind of file was expected.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise EvaluationError(f"{path}: file not found")
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            numbered = [(i, ln) for i, ln in enumerate(f, start=1) if ln.strip() and not ln.lstrip().startswith("#")]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise EvaluationError(f"{path}: cannot read as a text CSV ({exc})") from exc
+    if not numbered:
+        raise EvaluationError(f"{path}: empty file (no header row)")
+    rows = list(csv.reader(ln for _, ln in numbered))
+    header = [h.strip().lower() for h in rows[0]]
+    index = {h: i for i, h in enumerate(header)}
+    missing = [name for name in columns.values() if name.lower() not in index]
+    if missing:
+        kind = f" for {what}" if what else ""
+        raise EvaluationError(f"{path}: missing column(s) {', '.join(repr(m) for m in missing)}{kind}; "
+                              f"the header has {', '.join(repr(h) for h in rows[0][:20])}"
+                              f"{' ...' if len(rows[0]) > 20 else ''}")
+    idx = {key: index[name.lower()] for key, name in columns.items()}
+    need = max(idx.values()) + 1
+    cols: dict[str, list] = {key: [] for key in columns}
+    for (lineno, _), row in zip(numbered[1:], rows[1:]):
+        if len(row) < need:
+            raise EvaluationError(f"{path}, line {lineno}: {len(row)} fields, the header has {len(header)}")
+        for key, j in idx.items():
+            cell = row[j].strip()
+            if key in text:
+                cols[key].append(cell)
+                continue
+            try:
+                cols[key].append(float(cell) if cell else math.nan)
+            except ValueError:
+                raise EvaluationError(f"{path}, line {lineno}: column {columns[key]!r} has a non-numeric "
+                                      f"value {cell!r}") from None
+    if not rows[1:]:
+        raise EvaluationError(f"{path}: no data rows under the header")
+    return {k: np.asarray(v, dtype=object if k in text else np.float64) for k, v in cols.items()}
+
+
+def _contiguous_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) index ranges where ``mask`` is True."""
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
+    edges = np.flatnonzero(np.diff(m.astype(np.int8)))
+    return [(int(a), int(b)) for a, b in zip(edges[0::2], edges[1::2])]
+
+
+def _natural(name: str) -> list:
+    # "S2" sorts before "S10"
+    return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", name)]
+
+
+def _nanmean(values: Sequence[float]) -> float:
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else math.nan
+
+
+def _limit_key(limit_nm: float) -> str:
+    return f"{limit_nm:g}"
+
+
+def _color(table: Mapping[float, str], value: float, i: int) -> str:
+    for k, c in table.items():
+        if abs(k - value) < 1e-6:
+            return c
+    return f"C{(i + 3) % 10}"
+
+
+# ==================================================================================================
+# trial: hardware deployment logs -> Table IV and Fig. 7
+# ==================================================================================================
+@dataclass
+class TrialArgs:
+    """Hardware-trial metrics from deploy_exo.py logs: tau_RMS, tau_MAX, MPP, MNP per subject and condition
+    (paper Table IV) and the gait-cycle profiles of Fig. 7."""
+
+    logs_dir: Optional[Path] = None
+    """folder laid out as LOGS/<subject>/<limit>Nm.csv, e.g. LOGS/S1/10Nm.csv, LOGS/S1/0Nm.csv
+    (10Nm_part2.csv adds to the same condition)"""
+    log: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
+    """one log as SUBJECT:LIMIT_NM:PATH, e.g. --log S1:10:logs/s1_10.csv; repeat the flag for more (adds to
+    --logs-dir; the same subject and limit twice pools the files)"""
+    out_dir: Path = Path("runs/eval/trial")
+    """where trial_metrics.json, trial_table.md and trial_fig7.png are written"""
+    side: Literal["r", "l"] = "r"
+    """leg shown in the table and figure (the paper reports the right leg); the JSON has both"""
+    min_cycles: int = 3
+    """fewest complete gait cycles a log must contain (per leg) before it is accepted"""
+    one_euro_min_cutoff_hz: float = ONE_EURO_MIN_CUTOFF_HZ
+    """One Euro filter on the hip velocity: minimum cutoff (Hz)"""
+    one_euro_beta: float = ONE_EURO_BETA
+    """One Euro filter: cutoff increase per rad/s^2 of |acceleration| (Hz s^2/rad)"""
+    one_euro_d_cutoff_hz: float = ONE_EURO_D_CUTOFF_HZ
+    """One Euro filter: cutoff of the derivative's low-pass (Hz)"""
+    min_cycle_s: float = 0.5
+    """shortest accepted gait cycle (s)"""
+    max_cycle_s: float = 3.0
+    """longest accepted gait cycle (s); longer ones (pauses) are dropped"""
+
+
+def _parse_limit(text: str, source: str) -> float:
+    m = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*(?:nm)?\s*", text, flags=re.IGNORECASE)
+    if not m:
+        raise EvaluationError(f"{source}: cannot read a torque limit (N·m) from {text!r}; write e.g. 10 or 10Nm")
+    return float(m.group(1))
+
+
+def discover_logs(logs_dir: Optional[Path], log_specs: Sequence[str]) -> list[tuple[str, float, Path]]:
+    """(subject, limit N m, path) for every deployment log; EvaluationError on an unknown layout."""
+    expected = "expected LOGS/<subject>/<limit>Nm.csv, e.g. LOGS/S1/10Nm.csv"
+    found: list[tuple[str, float, Path]] = []
+    if logs_dir is not None:
+        root = Path(logs_dir)
+        if not root.is_dir():
+            raise EvaluationError(f"{root}: logs folder not found")
+        for p in sorted(root.iterdir()):
+            if p.is_file() and p.suffix.lower() == ".csv":
+                raise EvaluationError(f"{p}: unknown log layout - a log sits directly in the logs folder; "
+                                      f"{expected} (one folder per subject), or pass --log SUBJECT:LIMIT:PATH")
+            if not p.is_dir():
+                continue
+            for f in sorted(p.iterdir()):
+                if not (f.is_file() and f.suffix.lower() == ".csv"):
+                    continue
+                m = LOG_NAME_RE.match(f.stem)
+                if not m:
+                    raise EvaluationError(f"{f}: unknown log layout - cannot read the condition from the file "
+                                          f"name; {expected} (0Nm.csv, 10Nm.csv, 15Nm.csv, 10Nm_part2.csv)")
+                found.append((p.name, float(m.group("limit")), f))
+        if not found:
+            raise EvaluationError(f"{root}: no deployment logs found; {expected}")
+    for spec in log_specs:
+        parts = spec.split(":", 2)
+        if len(parts) != 3 or not parts[0].strip() or not parts[2].strip():
+            raise EvaluationError(f"--log {spec!r}: expected SUBJECT:LIMIT_NM:PATH, e.g. S1:10:logs/s1_10.csv")
+        found.append((parts[0].strip(), _parse_limit(parts[1], f"--log {spec!r}"), Path(parts[2].strip())))
+    if not found:
+        raise EvaluationError("no deployment logs given: pass --logs-dir LOGS (LOGS/<subject>/<limit>Nm.csv) "
+                              "or --log SUBJECT:LIMIT_NM:PATH")
+    seen = set()
+    for _, _, path in found:
+        if path.resolve() in seen:
+            raise EvaluationError(f"{path}: the same log is given twice")
+        seen.add(path.resolve())
+    return found
+
+
+def analyse_log(path: Path, limit_nm: float, args: TrialArgs) -> dict[str, Any]:
+    """One deployment log -> per leg: per-cycle metrics and gait-cycle curves, plus file facts.
+
+    Only ticks whose ``state`` is active and whose numbers are finite count; the log is split at any
+    other tick and at missed ticks (gaps > 1.5 nominal periods), the velocity is One Euro filtered within
+    each contiguous run (the filter restarts after a gap) and cycles never span a break.
+    """
+    path = Path(path)
+    cols = read_csv_columns(path, LOG_COLUMNS, text={"state"}, what="a deploy_exo.py log")
+    t = cols["t_s"]
+    n = t.size
+    state = np.array([str(s).strip().lower() for s in cols["state"]])
+    active = np.isin(state, list(LOG_ACTIVE_STATES))
+    if not np.any(active):
+        raise EvaluationError(f"{path}: no ticks in state {sorted(LOG_ACTIVE_STATES)} (column "
+                              f"{LOG_COLUMNS['state']!r}; found {sorted(set(state.tolist()))[:8]})")
+    numeric = np.stack([cols[k] for k in LOG_COLUMNS if k != "state"], axis=1)
+    ok = active & np.all(np.isfinite(numeric), axis=1)
+    dt = np.diff(t)
+    if np.any(np.isfinite(dt) & (dt <= 0)):
+        i = int(np.flatnonzero(dt <= 0)[0]) + 1
+        raise EvaluationError(f"{path}: column {LOG_COLUMNS['t_s']!r} is not increasing at data row {i + 1}")
+    pair_ok = ok[1:] & ok[:-1]
+    if not np.any(pair_ok):
+        raise EvaluationError(f"{path}: fewer than two consecutive valid ticks")
+    dt_nom = float(np.median(dt[pair_ok]))
+    fs = 1.0 / dt_nom
+    brk = np.zeros(n, bool)  # True where tick i does not follow tick i-1 closely
+    brk[1:] = ~(dt <= 1.5 * dt_nom)
+    warnings: list[str] = []
+    if abs(fs - LOG_RATE_HZ) > 0.05 * LOG_RATE_HZ:
+        warnings.append(f"{path}: tick rate {fs:.1f} Hz, expected {LOG_RATE_HZ:.0f} Hz")
+    runs = []
+    for a, b in _contiguous_runs(ok):
+        cuts = [a] + [int(i) for i in np.flatnonzero(brk[a + 1:b]) + a + 1] + [b]
+        runs += [(c0, c1) for c0, c1 in zip(cuts[:-1], cuts[1:]) if c1 - c0 >= 3]
+    tau_peak = float(np.max(np.abs(np.concatenate([cols["tau_r"][ok], cols["tau_l"][ok]]))))
+    if tau_peak > max(1.05 * limit_nm, limit_nm + 0.5):
+        warnings.append(f"{path}: commanded torque reaches {tau_peak:.2f} N·m, above this condition's limit "
+                        f"{limit_nm:g} N·m - is the file named for the right condition?")
+    out: dict[str, Any] = dict(file=str(path), limit_nm=limit_nm, fs_hz=fs, n_ticks=n,
+                               active_s=float(np.sum(ok)) * dt_nom, n_runs=len(runs), warnings=warnings)
+    for side in ("r", "l"):
+        q, dq, tau = cols[f"q_{side}"], cols[f"dq_{side}"], cols[f"tau_{side}"]
+        dq_f = np.full(n, np.nan)
+        cycles: list[tuple[int, int]] = []
+        for a, b in runs:
+            dq_f[a:b] = one_euro_filter(dq[a:b], fs, args.one_euro_min_cutoff_hz, args.one_euro_beta,
+                                        args.one_euro_d_cutoff_hz)
+            cycles += [(a + c0, a + c1) for c0, c1 in segment_cycles(
+                q[a:b], fs, min_cycle_s=args.min_cycle_s, max_cycle_s=args.max_cycle_s)]
+        leg = "right" if side == "r" else "left"
+        require_cycles(cycles, args.min_cycles, str(path), f" on the {leg} hip within active ticks")
+        power = tau * dq_f
+        out[side] = dict(
+            per_cycle=cycle_metrics(tau, dq_f, cycles),
+            cycle_s=np.array([b - a for a, b in cycles]) / fs,
+            curves=dict(hip_angle_deg=normalize_cycles(np.degrees(q), cycles),
+                        torque_nm=normalize_cycles(tau, cycles),
+                        power_w=normalize_cycles(power, cycles),
+                        velocity_rad_s=normalize_cycles(dq_f, cycles)),
+        )
+    return out
+
+
+def _summary_from_cycles(per_cycle_list: list[dict[str, np.ndarray]], cycle_s: list[np.ndarray]) -> dict[str, float]:
+    per = {k: np.concatenate([p[k] for p in per_cycle_list]) for k in ("tau_rms", "tau_max", "mpp", "mnp")}
+    out = {k: float(v.mean()) for k, v in per.items()}
+    out.update({f"{k}_sd": float(v.std(ddof=1)) if v.size > 1 else 0.0 for k, v in per.items()})
+    out["n_cycles"] = int(per["tau_rms"].size)
+    out["cycle_s"] = float(np.concatenate(cycle_s).mean())
+    return out
+
+
+def _profiles(subject_curves: list[dict[str, np.ndarray]], names: Sequence[str]) -> dict[str, Any]:
+    """Group profile per signal: mean and SD over subject means (over cycles if only one subject)."""
+    prof: dict[str, Any] = {"gait_cycle_pct": np.linspace(0, 100, N_CYCLE_POINTS)}
+    for name in names:
+        if len(subject_curves) > 1:
+            mean, sd = cycle_mean_sd(np.stack([c[name].mean(axis=0) for c in subject_curves]))
+        else:
+            mean, sd = cycle_mean_sd(subject_curves[0][name])
+        prof[name] = dict(mean=mean, sd=sd, subjects=[c[name].mean(axis=0) for c in subject_curves])
+    return prof
+
+
+def analyse_trials(entries: Sequence[tuple[str, float, Path]], args: TrialArgs) -> dict[str, Any]:
+    """All logs -> the JSON-ready result: per subject/condition metrics (both legs), group stats, profiles."""
+    by_key: dict[tuple[str, float], list[dict]] = {}
+    for subject, limit, path in entries:
+        by_key.setdefault((subject, limit), []).append(analyse_log(path, limit, args))
+    subjects: dict[str, dict] = {}
+    curves: dict[float, dict[str, dict[str, dict]]] = {}  # limit -> leg -> subject -> curves
+    warnings: list[str] = []
+    for (subject, limit), logs in sorted(by_key.items(), key=lambda kv: (_natural(kv[0][0]), kv[0][1])):
+        rec: dict[str, Any] = dict(files=[lg["file"] for lg in logs],
+                                   fs_hz=float(np.mean([lg["fs_hz"] for lg in logs])),
+                                   active_s=float(sum(lg["active_s"] for lg in logs)))
+        for lg in logs:
+            warnings += lg["warnings"]
+        for side, leg in (("r", "right"), ("l", "left")):
+            rec[leg] = _summary_from_cycles([lg[side]["per_cycle"] for lg in logs],
+                                            [lg[side]["cycle_s"] for lg in logs])
+            merged = {name: np.concatenate([lg[side]["curves"][name] for lg in logs])
+                      for name in logs[0][side]["curves"]}
+            curves.setdefault(limit, {}).setdefault(leg, {})[subject] = merged
+        subjects.setdefault(subject, {})[_limit_key(limit)] = rec
+    conditions: dict[str, dict] = {}
+    for limit in sorted(curves):
+        key = _limit_key(limit)
+        names = [s for s in subjects if key in subjects[s]]
+        cond: dict[str, Any] = dict(limit_nm=limit, subjects=names, n_subjects=len(names))
+        for leg in ("right", "left"):
+            cond[leg] = {m: stats([subjects[s][key][leg][m] for s in names]) for m in TRIAL_METRICS}
+            cond[leg]["n_cycles"] = int(sum(subjects[s][key][leg]["n_cycles"] for s in names))
+            cond[f"profiles_{leg}"] = _profiles([curves[limit][leg][s] for s in names],
+                                                ["hip_angle_deg", "torque_nm", "power_w", "velocity_rad_s"])
+        conditions[key] = cond
+    paper = dict(table_iv={_limit_key(k): v for k, v in PAPER_TABLE_IV.items()},
+                 table_iv_mean={_limit_key(k): v for k, v in PAPER_TABLE_IV_MEAN.items()}, lim2019_dofc=LIM2019_DOFC)
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()}
+    return dict(job="trial", settings=settings, log_columns=LOG_COLUMNS, active_states=sorted(LOG_ACTIVE_STATES),
+                subjects=subjects, conditions=conditions, warnings=warnings, paper=paper)
+
+
+def trial_markdown(result: dict[str, Any], side: str = "r") -> str:
+    """Table IV layout, one table per condition, each metric with the paper's value beside it."""
+    leg = "right" if side == "r" else "left"
+    metrics, cfg = TRIAL_METRICS, result["settings"]
+    headers = ["Subject", "cycles"] + [h for m in metrics for h in (METRIC_LABELS[m], "paper")]
+    md = [f"# Hardware trials: exo torque and power ({leg} leg; paper Table IV)\n",
+          "Cycles segmented at peak hip flexion; velocity One Euro filtered "
+          f"(min cutoff {cfg['one_euro_min_cutoff_hz']:g} Hz, beta {cfg['one_euro_beta']:g}, "
+          f"d cutoff {cfg['one_euro_d_cutoff_hz']:g} Hz); per cycle τ_RMS, τ_MAX = peak |τ|, "
+          "MPP/MNP = (1/n) Σ of positive/negative τ·q̇; averaged over cycles per subject; "
+          "group mean ± SD (sample SD) over subjects. Paper values are the right leg.\n"]
+    for key, cond in result["conditions"].items():
+        limit = cond["limit_nm"]
+        paper_rows = PAPER_TABLE_IV.get(limit, {})
+        paper_mean = PAPER_TABLE_IV_MEAN.get(limit)
+        rows = []
+        for s in cond["subjects"]:
+            rec = result["subjects"][s][key][leg]
+            pr = paper_rows.get(s) if side == "r" else None
+            rows.append([s, rec["n_cycles"]] + [v for m in metrics for v in (
+                fmt_num(rec[m]), fmt_num(pr[m]) if pr else "—")])
+        g = cond[leg]
+        rows.append(["**Mean ± SD**", g["n_cycles"]] + [v for m in metrics for v in (
+            fmt_mean_sd(g[m]["mean"], g[m]["sd"]),
+            fmt_mean_sd(*paper_mean[m], nd=1) if (paper_mean and side == "r") else "—")])
+        md.append(f"\n## {limit:g} N·m torque limit ({cond['n_subjects']} subject(s))\n\n")
+        md.append(markdown_table(headers, rows))
+        if limit not in PAPER_TABLE_IV:
+            md.append(f"\n(The paper's Table IV has no {limit:g} N·m condition.)\n")
+    md.append(f"\nLim et al. 2019 (delayed output feedback, 4 km/h): MPP {fmt_range(LIM2019_DOFC['mpp_w'])} W at "
+              f"τ_RMS ≈ {LIM2019_DOFC['tau_rms_nm']:g} N·m; the paper: 13.6 W at 6.0 N·m (10 N·m limit).")
+    ten = result["conditions"].get("10")
+    if ten:
+        md.append(f" Here (10 N·m): MPP {fmt_num(ten[leg]['mpp']['mean'])} W at τ_RMS "
+                  f"{fmt_num(ten[leg]['tau_rms']['mean'])} N·m.")
+    md.append("\n")
+    if result["warnings"]:
+        md.append("\n**Warnings**\n\n" + "".join(f"- {w}\n" for w in result["warnings"]))
+    return "".join(md)
+
+
+def trial_figure(result: dict[str, Any], side: str = "r") -> Figure:
+    """Fig. 7: group-mean hip angle, exo torque and power over the cycle per condition, ±1 SD bands."""
+    leg = "right" if side == "r" else "left"
+    n_sub = len(result["subjects"])
+    fig, axes = new_figure(3, 1, FIG7_SIZE_IN, title=(
+        f"Hardware trials, {n_sub} subject(s): {leg} hip angle, exo torque and power\n"
+        "over the gait cycle per torque limit (mean ± 1 SD; thin: subject means)"))
+    panels = (("hip_angle_deg", f"{leg.capitalize()} hip angle (deg)", "Hip flexion angle (flexion +)"),
+              ("torque_nm", "Exo torque (N·m)", "Commanded exo torque (flexion +)"),
+              ("power_w", "Power (W)", "Assistance power τ·q̇ (One Euro filtered q̇)"))
+    for i, (key, cond) in enumerate(result["conditions"].items()):
+        color = _color(CONDITION_COLORS, cond["limit_nm"], i)
+        prof = cond[f"profiles_{leg}"]
+        pct = np.asarray(prof["gait_cycle_pct"])
+        for ax, (name, _, _) in zip(axes[:, 0], panels):
+            p = prof[name]
+            for curve in p["subjects"]:
+                ax.plot(pct, curve, color=color, linewidth=0.6, alpha=0.5)
+            plot_mean_band(ax, pct, np.asarray(p["mean"]), np.asarray(p["sd"]), color,
+                           f"{cond['limit_nm']:g} N·m (n = {cond['n_subjects']})")
+    for j, (ax, (_, ylabel, title)) in enumerate(zip(axes[:, 0], panels)):
+        style_cycle_axis(ax, ylabel, title, xlabel=(j == len(panels) - 1))
+    axes[0, 0].legend(fontsize=8, loc="best")
+    return fig
+
+
+def run_trial(args: TrialArgs) -> dict[str, Any]:
+    """The `trial` job: discover logs, analyse, write JSON, Markdown and Fig. 7; returns the result."""
+    result = analyse_trials(discover_logs(args.logs_dir, args.log), args)
+    md = trial_markdown(result, args.side)
+    paths = write_outputs(args.out_dir, "trial", result, md, {"fig7": trial_figure(result, args.side)})
+    result["outputs"] = {k: str(v) for k, v in paths.items()}
+    for w in result["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
+    print(md)
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return result
+
+
+# ==================================================================================================
+# dataset: Georgia Tech 2024 open data -> Fig. 6
+# ==================================================================================================
+@dataclass
+class DatasetArgs:
+    """Open-data validation (paper Fig. 6): the exo policy's torque from each trial's measured hip kinematics
+    (Georgia Tech 2024 layout), per speed: peak torque, peak power and the lag behind the biological
+    hip moment."""
+
+    root: Path
+    """dataset folder: ROOT/<subject>/<trial>/angle_filt.csv, velocity.csv, moment_filt_bio.csv (or the
+    dataset's <subject>_<trial>_<file>.csv names; extra folders above <subject> are fine)"""
+    policy: Path
+    """exo policy: an exported .npz (ExoPolicy.save) or a stage checkpoint .pt (needs torch)"""
+    limit: float = 15.0
+    """torque limit (N·m): exo torque = û × limit (the paper's open-data analysis used 15)"""
+    out_dir: Path = Path("runs/eval/dataset")
+    """where dataset_metrics.json, dataset_table.md and dataset_fig6.png are written"""
+    speeds_m_s: tuple[float, ...] = (0.6, 1.2, 1.8)
+    """walking speeds (m/s) to analyse, read from trial folder names (_1-2 -> 1.2 m/s)"""
+    trial_glob: str = "normal_walk_*"
+    """trial folders to consider (shell pattern), e.g. 'normal_walk_*_off' for unpowered-exo trials"""
+    moment_sign: Literal[1, -1] = 1
+    """multiplies the dataset's hip moment to make it flexion positive (1: the file stores flexion +)"""
+    side: Literal["r", "l"] = "r"
+    """leg shown in the table and figure; the JSON has both"""
+    min_cycles: int = 3
+    """fewest complete gait cycles a trial must contain (per leg)"""
+    skip_bad_trials: bool = False
+    """report and skip trials that fail to load or analyse, instead of stopping at the first"""
+    min_cycle_s: float = 0.5
+    """shortest accepted gait cycle (s)"""
+    max_cycle_s: float = 3.0
+    """longest accepted gait cycle (s)"""
+
+
+def _find_gt_file(trial_dir: Path, subject: str, stem: str) -> Optional[Path]:
+    exact = [trial_dir / f"{subject}_{trial_dir.name}_{stem}.csv", trial_dir / f"{stem}.csv",
+             trial_dir / f"{trial_dir.name}_{stem}.csv"]
+    for p in exact:
+        if p.is_file():
+            return p
+    loose = sorted(trial_dir.glob(f"*_{stem}.csv"))
+    if len(loose) > 1:
+        raise EvaluationError(f"{trial_dir}: several files could be the {stem!r} file: {[p.name for p in loose]}")
+    return loose[0] if loose else None
+
+
+def discover_gt_trials(root: Path, trial_glob: str, speeds_m_s: Sequence[float]) -> tuple[list[dict], list[str]]:
+    """Trials (subject, trial, speed, folder) under ``root``; EvaluationError on an unknown layout.
+
+    A trial folder is any folder holding an ``angle_filt`` file; its parent folder names the subject and
+    must lie inside ``root`` (ROOT/<subject>/<trial>/). Trials matching ``trial_glob`` whose speed is not
+    in ``speeds_m_s`` (or has no speed in the name) are listed as skipped.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise EvaluationError(f"{root}: dataset folder not found")
+    layout = ("expected ROOT/<subject>/<trial>/angle_filt.csv (or <subject>_<trial>_angle_filt.csv), "
+              "e.g. ROOT/AB01/normal_walk_1_1-2_on/angle_filt.csv")
+    stem = GT_FILES["angle"][0]
+    trial_dirs = sorted({p.parent for p in root.rglob(f"*{stem}.csv")
+                         if p.name == f"{stem}.csv" or p.name.endswith(f"_{stem}.csv")})
+    if not trial_dirs:
+        raise EvaluationError(f"{root}: unknown dataset layout - no {stem}.csv files found; {layout}")
+    trials, skipped = [], []
+    for d in trial_dirs:
+        rel = d.relative_to(root)
+        if len(rel.parts) < 2:
+            raise EvaluationError(f"{d}: unknown dataset layout - trial files must sit in "
+                                  f"ROOT/<subject>/<trial>/, found them {len(rel.parts)} folder(s) deep; {layout}")
+        if not fnmatch.fnmatch(d.name, trial_glob):
+            continue
+        m = GT_SPEED_RE.search(d.name)
+        speed = float(f"{m.group(1)}.{m.group(2)}") if m else None
+        if speed is None or not any(abs(speed - s) < 1e-6 for s in speeds_m_s):
+            skipped.append(f"{rel}: speed {speed if speed is not None else 'not in the name'} not analysed")
+            continue
+        trials.append(dict(subject=d.parent.name, trial=d.name, speed_m_s=speed, folder=d))
+    if not trials:
+        raise EvaluationError(f"{root}: no trial folder matches {trial_glob!r} with a speed in "
+                              f"{list(speeds_m_s)} m/s ({len(trial_dirs)} trial folder(s) found, e.g. "
+                              f"{[d.name for d in trial_dirs[:5]]}); {layout}")
+    return trials, skipped
+
+
+def _clean_gaps(t: np.ndarray, x: np.ndarray, path: Path, column: str) -> np.ndarray:
+    """Interior NaN runs up to GT_MAX_GAP_S are interpolated; NaN at the ends is left for trimming."""
+    good = np.isfinite(x)
+    if not np.any(good):
+        raise EvaluationError(f"{path}: column {column!r} has no numeric values")
+    i0, i1 = np.flatnonzero(good)[[0, -1]]
+    inner = ~good[i0:i1 + 1]
+    for a, b in _contiguous_runs(inner):
+        gap_s = t[i0 + b] - t[i0 + a - 1]
+        if gap_s > GT_MAX_GAP_S:
+            raise EvaluationError(f"{path}: column {column!r} has a {gap_s:.2f} s gap of missing values at "
+                                  f"t = {t[i0 + a]:.2f} s (up to {GT_MAX_GAP_S} s is interpolated)")
+    if np.any(inner):
+        x = x.copy()
+        x[i0:i1 + 1] = np.interp(t[i0:i1 + 1], t[i0:i1 + 1][~inner], x[i0:i1 + 1][~inner])
+    return x
+
+
+def load_gt_trial(trial: dict, moment_sign: int = 1) -> dict[str, Any]:
+    """Read one trial's hip angle/velocity/moment and resample them to the 50 Hz control rate.
+
+    Returns ``t_s`` (s, from 0), ``q_r q_l`` (rad), ``dq_r dq_l`` (rad/s), ``m_r m_l`` (N m/kg, flexion +)
+    on a common uniform grid at 1 / CONTROL_DT_S over the span all three files cover, and the files used.
+    """
+    d, subject = Path(trial["folder"]), trial["subject"]
+    sig: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    files: dict[str, str] = {}
+    for kind, (stem, columns) in GT_FILES.items():
+        path = _find_gt_file(d, subject, stem)
+        if path is None and kind == "moment":
+            path = _find_gt_file(d, subject, GT_MOMENT_FALLBACK)
+        if path is None:
+            alt = f", or {GT_MOMENT_FALLBACK}.csv for a trial without an exo" if kind == "moment" else ""
+            raise EvaluationError(f"{d}: missing the {stem!r} file ({stem}.csv or "
+                                  f"{subject}_{d.name}_{stem}.csv{alt})")
+        files[kind] = str(path)
+        cols = read_csv_columns(path, columns, what=f"the dataset's {stem} file")
+        t = cols.pop("time")
+        if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+            raise EvaluationError(f"{path}: column 'time' must be finite and strictly increasing (s)")
+        for key, x in cols.items():
+            sig[key] = (t, _clean_gaps(t, x, path, columns[key]))
+    t0 = max(float(t[np.isfinite(x)][0]) for t, x in sig.values())
+    t1 = min(float(t[np.isfinite(x)][-1]) for t, x in sig.values())
+    if t1 - t0 < 2 * CONTROL_DT_S:
+        raise EvaluationError(f"{d}: the angle, velocity and moment files share no common time span")
+    grid = t0 + CONTROL_DT_S * np.arange(int(math.floor((t1 - t0) / CONTROL_DT_S + 1e-9)) + 1)
+    # the dataset's signals are already low-pass filtered (angle_filt, moment_filt), so plain linear
+    # interpolation to 50 Hz does not alias
+    res = {k: np.interp(grid, t[np.isfinite(x)], x[np.isfinite(x)]) for k, (t, x) in sig.items()}
+    out = dict(t_s=grid - t0, files=files)
+    for side in ("r", "l"):
+        out[f"q_{side}"] = np.radians(res[f"q_{side}"])
+        out[f"dq_{side}"] = np.radians(res[f"dq_{side}"])
+        out[f"m_{side}"] = moment_sign * res[f"m_{side}"]
+    return out
+
+
+def analyse_gt_trial(trial: dict, policy: Callable[[np.ndarray], np.ndarray], args: DatasetArgs) -> dict[str, Any]:
+    """One trial: policy torque û × limit, power τ·q̇, cycles at peak flexion, peaks and lag (both legs)."""
+    data = load_gt_trial(trial, args.moment_sign)
+    fs = 1.0 / CONTROL_DT_S
+    u = run_exo_policy(policy, data["q_r"], data["q_l"], data["dq_r"], data["dq_l"])
+    out: dict[str, Any] = dict(subject=trial["subject"], trial=trial["trial"], speed_m_s=trial["speed_m_s"],
+                               folder=str(trial["folder"]), files=data["files"], duration_s=float(data["t_s"][-1]))
+    for j, side in enumerate(("r", "l")):
+        leg = "right" if side == "r" else "left"
+        tau = u[:, j] * args.limit
+        dq, q, moment = data[f"dq_{side}"], data[f"q_{side}"], data[f"m_{side}"]
+        cycles = segment_cycles(q, fs, min_cycle_s=args.min_cycle_s, max_cycle_s=args.max_cycle_s)
+        require_cycles(cycles, args.min_cycles, data["files"]["angle"], f" on the {leg} hip")
+        per = cycle_metrics(tau, dq, cycles)
+        cycle_s = float(np.mean([b - a for a, b in cycles])) / fs
+        a0, b0 = cycles[0][0], cycles[-1][1]
+        # lag over the segmented span; a lag is defined modulo the cycle, so search +- half a cycle
+        lag_s = math.nan  # undefined for a constant torque (e.g. a policy saturated all the time)
+        if np.ptp(tau[a0:b0]) > 0 and np.ptp(moment[a0:b0]) > 0:
+            lag_s = phase_lag(moment[a0:b0], tau[a0:b0], fs, max_lag_s=0.5 * cycle_s)
+        out[leg] = dict(
+            n_cycles=len(cycles), cycle_s=cycle_s,
+            peak_torque_nm=float(per["tau_max"].mean()), peak_power_w=float(per["peak_power_w"].mean()),
+            tau_rms=float(per["tau_rms"].mean()), mpp=float(per["mpp"].mean()), mnp=float(per["mnp"].mean()),
+            lag_s=lag_s, lag_pct=100.0 * lag_s / cycle_s,
+            curves=dict(torque_nm=normalize_cycles(tau, cycles), moment_bio=normalize_cycles(moment, cycles),
+                        power_w=normalize_cycles(tau * dq, cycles),
+                        hip_angle_deg=normalize_cycles(np.degrees(q), cycles)),
+        )
+    return out
+
+
+DATASET_METRICS = ("peak_torque_nm", "peak_power_w", "lag_s", "lag_pct", "tau_rms", "mpp", "mnp", "cycle_s")
+
+
+def analyse_dataset(args: DatasetArgs) -> dict[str, Any]:
+    """The whole dataset -> JSON-ready result: per trial, per speed (mean/SD/range over subjects), profiles."""
+    trials, skipped = discover_gt_trials(args.root, args.trial_glob, args.speeds_m_s)
+    try:
+        policy = ExoPolicy.load(args.policy)
+    except (OSError, ValueError, KeyError, ImportError) as exc:
+        raise EvaluationError(f"{args.policy}: cannot load the exo policy ({exc})") from exc
+    results, failed = [], []
+    for tr in trials:
+        try:
+            results.append(analyse_gt_trial(tr, policy, args))
+        except EvaluationError as exc:
+            if not args.skip_bad_trials:
+                raise
+            failed.append(str(exc))
+            print(f"skipped: {exc}", file=sys.stderr)
+    if not results:
+        raise EvaluationError(f"{args.root}: every trial failed: {failed[:3]}")
+    speeds: dict[str, dict] = {}
+    for speed in sorted({r["speed_m_s"] for r in results}):
+        rs = [r for r in results if r["speed_m_s"] == speed]
+        subs = sorted({r["subject"] for r in rs}, key=_natural)
+        rec: dict[str, Any] = dict(speed_m_s=speed, subjects=subs, n_subjects=len(subs), n_trials=len(rs))
+        for leg in ("right", "left"):
+            # average trials within a subject first, so every subject weighs the same
+            per_sub = {s: {m: _nanmean([r[leg][m] for r in rs if r["subject"] == s]) for m in DATASET_METRICS}
+                       for s in subs}
+            rec[leg] = {m: stats([per_sub[s][m] for s in subs]) for m in DATASET_METRICS}
+            rec[leg]["per_subject"] = per_sub
+            rec[leg]["n_cycles"] = int(sum(r[leg]["n_cycles"] for r in rs))
+            sub_curves = [{k: np.concatenate([r[leg]["curves"][k] for r in rs if r["subject"] == s])
+                           for k in rs[0][leg]["curves"]} for s in subs]
+            prof = _profiles(sub_curves, ["torque_nm", "moment_bio", "power_w", "hip_angle_deg"])
+            peak_bio = float(np.max(np.abs(prof["moment_bio"]["mean"])))
+            peak_exo = float(np.max(np.abs(prof["torque_nm"]["mean"])))
+            prof["moment_bio_scale"] = peak_exo / peak_bio if peak_bio > 0 else 0.0  # for the figure only
+            rec[f"profiles_{leg}"] = prof
+        speeds[f"{speed:g}"] = rec
+    per_trial = [{k: v for k, v in r.items() if k not in ("right", "left")}
+                 | {leg: {k: v for k, v in r[leg].items() if k != "curves"} for leg in ("right", "left")}
+                 for r in results]
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()}
+    return dict(job="dataset", settings=settings,
+                policy=dict(path=str(args.policy), stage=policy.stage, source=policy.source),
+                obs_layout=list(EXO_OBS_LAYOUT), files=GT_FILES, trials=per_trial, speeds=speeds,
+                skipped=skipped, failed=failed, paper=PAPER_OPEN_DATA)
+
+
+def dataset_markdown(result: dict[str, Any], side: str = "r") -> str:
+    """Per-speed table: ours (mean ± SD, [min–max] over subjects) beside the paper's ranges."""
+    leg = "right" if side == "r" else "left"
+    lim = result["settings"]["limit"]
+    p = PAPER_OPEN_DATA
+
+    def cell(s: dict, scale: float = 1.0, nd: int = 1) -> str:
+        if s["mean"] is None:
+            return "—"
+        sd = s["sd"] * scale if s["sd"] is not None else None
+        lo, hi = fmt_num(s["min"] * scale, nd), fmt_num(s["max"] * scale, nd)
+        return f"{fmt_mean_sd(s['mean'] * scale, sd, nd)} [{lo}–{hi}]"
+
+    headers = ["Speed (m/s)", "subjects", "trials", "cycles", "peak torque (N·m)", "paper", "peak power (W)",
+               "paper", "lag (ms)", "paper", "lag (% cycle)", "paper"]
+    rows = []
+    for rec in result["speeds"].values():
+        g = rec[leg]
+        rows.append([f"{rec['speed_m_s']:g}", rec["n_subjects"], rec["n_trials"], g["n_cycles"],
+                     cell(g["peak_torque_nm"]), fmt_range(p["peak_torque_nm"]), cell(g["peak_power_w"]),
+                     fmt_range(p["peak_power_w"], 0), cell(g["lag_s"], 1000.0, 0), f"~{fmt_range(p['lag_ms'], 0)}",
+                     cell(g["lag_pct"]), fmt_range(p["lag_pct"], 0)])
+    md = [f"# Open-data validation: exo policy on measured gait ({leg} leg; paper Fig. 6)\n\n",
+          f"Policy `{Path(result['policy']['path']).name}` at a {lim:g} N·m limit; hip angles/velocities resampled "
+          "to 50 Hz and fed tick by tick through ExoObsHistory; cycles from peak hip flexion; per trial the "
+          "cycle means of peak |τ| and peak τ·q̇, and the lag of the exo torque behind the biological hip "
+          "moment by cross-correlation (positive = exo later). Ours: mean ± SD [min–max] over subjects. "
+          f"Paper: ranges over the three speeds at a {p['limit_nm']:g} N·m limit.\n\n",
+          markdown_table(headers, rows)]
+    if abs(lim - p["limit_nm"]) > 1e-9:
+        md.append(f"\nNote: the paper's torque and power were at {p['limit_nm']:g} N·m, these at {lim:g} N·m.\n")
+    if result["skipped"]:
+        md.append(f"\n{len(result['skipped'])} matching trial folder(s) had no requested speed in the name "
+                  "(see `skipped` in the JSON).\n")
+    if result["failed"]:
+        md.append("\n**Failed trials (skipped)**\n\n" + "".join(f"- {f}\n" for f in result["failed"]))
+    return "".join(md)
+
+
+def dataset_figure(result: dict[str, Any], side: str = "r") -> Figure:
+    """Fig. 6: per speed, cycle-normalised mean exo torque (solid) vs biological moment scaled to the exo
+    peak (dashed); exo power (thin: subjects, bold: mean)."""
+    leg = "right" if side == "r" else "left"
+    fig, axes = new_figure(2, 1, FIG6_SIZE_IN, title=(
+        f"Open-data validation ({leg} hip, limit {result['settings']['limit']:g} N·m): exo torque vs biological "
+        "hip moment\n(dashed, scaled to the exo peak) and exo power per walking speed"))
+    ax_t, ax_p = axes[0, 0], axes[1, 0]
+    for i, rec in enumerate(result["speeds"].values()):
+        color = _color(SPEED_COLORS, rec["speed_m_s"], i)
+        prof = rec[f"profiles_{leg}"]
+        pct = np.asarray(prof["gait_cycle_pct"])
+        lag = rec[leg]["lag_pct"]["mean"]
+        lag_txt = f", lag {lag:.0f} %" if lag is not None else ""
+        plot_mean_band(ax_t, pct, np.asarray(prof["torque_nm"]["mean"]), np.asarray(prof["torque_nm"]["sd"]), color,
+                       f"{rec['speed_m_s']:g} m/s exo (n = {rec['n_subjects']}{lag_txt})")
+        ax_t.plot(pct, prof["moment_bio_scale"] * np.asarray(prof["moment_bio"]["mean"]), color=color,
+                  linestyle="--", linewidth=1.5, label=f"{rec['speed_m_s']:g} m/s biological (scaled)")
+        for curve in prof["power_w"]["subjects"]:
+            ax_p.plot(pct, curve, color=color, linewidth=0.6, alpha=0.5)
+        ax_p.plot(pct, prof["power_w"]["mean"], color=color, linewidth=2.2, label=f"{rec['speed_m_s']:g} m/s")
+    style_cycle_axis(ax_t, "Hip torque (N·m)",
+                     "Exo torque (solid) and biological hip moment (dashed, scaled), flexion +")
+    style_cycle_axis(ax_p, "Exo power (W)", "Exo power τ·q̇ (thin: subject means, bold: group mean)", xlabel=True)
+    ax_t.legend(fontsize=7, loc="best", ncol=2)
+    ax_p.legend(fontsize=8, loc="best")
+    return fig
+
+
+def run_dataset(args: DatasetArgs) -> dict[str, Any]:
+    """The `dataset` job: analyse every trial, write JSON, Markdown and Fig. 6; returns the result."""
+    result = analyse_dataset(args)
+    md = dataset_markdown(result, args.side)
+    paths = write_outputs(args.out_dir, "dataset", result, md, {"fig6": dataset_figure(result, args.side)})
+    result["outputs"] = {k: str(v) for k, v in paths.items()}
+    print(md)
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return result
+
+
+# ==================================================================================================
+# Command line
+# ==================================================================================================
+# name -> (options dataclass, runner). Add a job here.
+SUBCOMMANDS: dict[str, tuple[type, Callable[[Any], dict]]] = {
+    "trial": (TrialArgs, run_trial),
+    "dataset": (DatasetArgs, run_dataset),
+}
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Parse the subcommand and its options, run it; a bad input prints one clear error line (exit 2)."""
+    args = tyro.extras.subcommand_cli_from_dict({name: cls for name, (cls, _) in SUBCOMMANDS.items()},
+                                                args=argv, prog="evaluate.py",
+                                                description=__doc__.split("\n\n")[0])
+    runner = next(fn for cls, fn in SUBCOMMANDS.values() if isinstance(args, cls))
+    try:
+        runner(args)
+    except EvaluationError as exc:
+        print(f"evaluate.py: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
