@@ -1206,10 +1206,513 @@ def run_dataset(args: DatasetArgs) -> dict[str, Any]:
 
 
 # ==================================================================================================
+# Simulation: stage checkpoints rolled out in smat_env (sim, ablation)
+# ==================================================================================================
+# The paper's simulation results (Sec. III-A, III-B, Figs. 2-5).
+PAPER_SIM = dict(
+    hip_activation_change_pct=dict(rectfem=-13.5, iliopsoas=-10.5, hamstrings=-9.7, glutmax=-6.6, mean=-10.1),
+    peak_normalized_torque=0.83, peak_torque_pct=75.0, negative_work_fraction=0.10,
+    toe_off_pct=dict(r=(57.8, 1.1), l=(58.5, 0.9)), symmetry_r_min=0.92, rmse_stage1_2_deg_max=3.6,
+)
+PAPER_ABLATION = {  # Fig. 5 and its text
+    "SMAT (Stage 3 + Stage 4)": dict(peak_normalized_torque=0.84, opposing_fraction=0.10),
+    "Stage 4 only (no Stage 3)": dict(peak_normalized_torque=0.14, opposing_fraction=0.32),
+    "Stage 4 only w/o r_exo(4)": dict(negative_power_fraction=0.40),
+    "Stage 3 only": dict(note="saturates at ±1 most of the cycle"),
+}
+SIM_JOINTS = ("hip_flexion", "knee_angle", "ankle_angle")
+SIM_HIP_MUSCLES = ("iliopsoas", "glutmax", "rectfem", "hamstrings")
+SIM_CONTACT_BW = 0.05  # a foot is on the ground above 5 % body weight (touch sensors, foot + toes)
+SIM_CYCLE_S = (0.6, 2.0)  # a heel strike to the next outside this is not a stride (s)
+SIM_XLABEL = "Gait cycle (%, 0 = heel strike)"
+
+
+class CheckpointPolicy:
+    """The deterministic policy of a stage checkpoint: the means of pi_h (and pi_e) on normalised inputs.
+
+    The networks are the stage scripts' own classes (identical in every script; taken from
+    ``stage4_coadapt``). Call with the env's observation dict; returns the env action.
+    """
+
+    def __init__(self, path: Path) -> None:
+        import torch
+
+        import stage4_coadapt as nets
+        import smat_env
+
+        try:
+            ckpt = smat_env.load_checkpoint(path, expected_stage=(1, 2, 3, 4))
+        except smat_env.CheckpointError as exc:
+            raise EvaluationError(str(exc)) from None
+        self.path, self.stage, self.args = Path(path), int(ckpt["stage"]), dict(ckpt["args"])
+        self._torch = torch
+        human_dim = ckpt["human"]["mean_net.0.weight"].shape[1]
+        self.human = nets.HumanActor(human_dim)
+        self.human.load_state_dict(ckpt["human"])
+        norm = ckpt["normalizer"]
+        self.human_rms = nets.RunningMeanStd(tuple(norm["human"]["mean"].shape))
+        self.human_rms.load_state_dict(norm["human"])
+        self.torque_rms = None
+        if norm["human_exo_torque"] is not None:
+            self.torque_rms = nets.RunningMeanStd((2,))
+            self.torque_rms.load_state_dict(norm["human_exo_torque"])
+        self.exo = None
+        if ckpt["exo"] is not None:
+            self.exo = nets.ExoActor()
+            self.exo.load_state_dict(ckpt["exo"])
+            self.exo_rms = nets.RunningMeanStd((smat_env.EXO_OBS_DIM,))
+            self.exo_rms.load_state_dict(norm["exo"])
+        self.body_dim = self.human_rms.mean.shape[0]
+        # the env this checkpoint was trained in: its stage, reward weights, reference, input widening
+        self.env_overrides = dict(weights=self.args.get("weights") or {}, reference_path=self.args.get("reference"))
+        if self.stage == 4:
+            self.env_overrides["human_obs_exo_torque"] = human_dim > self.body_dim
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        torch = self._torch
+        with torch.no_grad():
+            x = torch.as_tensor(obs["human"][None], dtype=torch.float32)
+            h = self.human_rms.normalize(x[:, :self.body_dim])
+            if self.torque_rms is not None:
+                h = torch.cat([h, self.torque_rms.normalize(x[:, self.body_dim:])], -1)
+            action = [self.human.mean_net(h)[0].clamp(0.0, 1.0).numpy()]
+            if self.stage >= 2:
+                if self.exo is not None:
+                    e = self.exo_rms.normalize(torch.as_tensor(obs["exo"][None], dtype=torch.float32))
+                    action.append(self.exo.mean_net(e)[0].clamp(-1.0, 1.0).numpy())
+                else:
+                    action.append(np.zeros(2, np.float32))
+        return np.concatenate(action).astype(np.float64)
+
+
+def simulate(policy: Callable[[dict], np.ndarray], stage: int, seconds: float, seed: int,
+             env_overrides: Optional[dict] = None) -> dict[str, Any]:
+    """Roll ``policy`` out in the stage-``stage`` env for ``seconds`` of simulated time (50 Hz), restarting
+    (reference-state initialisation, seeds ``seed``, ``seed`` + 1, ...) after each fall.
+
+    Returns per control step: ``q`` (N, 6) hip/knee/ankle angles r then l (rad, model signs), ``dq_hip``
+    (N, 2) hip flexion velocities (rad/s), ``u`` (N, 2) exo commands in [-1, 1], ``tau`` (N, 2) exo torque
+    (N m), ``act`` (N, 26) muscle activations, ``foot_bw`` (N, 2) right/left ground contact force (body
+    weights), ``speed`` (N,) forward pelvis speed (m/s), ``episode`` (N,) episode index; plus ``tau_max_nm``,
+    ``episode_lengths`` (steps) and ``episode_ended`` (True where the episode terminated, not truncated).
+    """
+    import smat_env
+
+    n = int(round(seconds / CONTROL_DT_S))
+    overrides = dict(env_overrides or {})
+    overrides["max_episode_steps"] = n
+    env = smat_env.make_env(stage, **overrides)
+    d, m = env.data, env.model
+    joints = [f"{j}_{s}" for s in "rl" for j in SIM_JOINTS]
+    qadr = [env.kin.qadr(j) for j in joints]
+    sens = lambda name: int(m.sensor_adr[m.sensor(name).id])  # noqa: E731
+    feet = [(sens(f"{s}_foot"), sens(f"{s}_toes")) for s in "rl"]
+    rec = {k: [] for k in ("q", "dq_hip", "u", "act", "foot_bw", "speed", "episode")}
+    lengths, ended = [], []
+    episode, obs = 0, env.reset(seed=seed)[0]
+    length = 0
+    for _ in range(n):
+        obs, _, term, trunc, _ = env.step(policy(obs))
+        length += 1
+        rec["q"].append(d.qpos[qadr].copy())
+        rec["dq_hip"].append(d.qvel[env.hip_dadr].copy())
+        rec["u"].append(env.exo_history.last_action.copy())
+        rec["act"].append(d.act[:smat_env.N_MUSCLES].copy())
+        rec["foot_bw"].append([(d.sensordata[a] + d.sensordata[b]) / env.body_weight_n for a, b in feet])
+        rec["speed"].append(-d.qvel[1])
+        rec["episode"].append(episode)
+        if term or trunc:
+            lengths.append(length)
+            ended.append(bool(term))
+            episode, length = episode + 1, 0
+            obs = env.reset(seed=seed + episode)[0]
+    if length:
+        lengths.append(length)
+        ended.append(False)
+    out = {k: np.asarray(v, dtype=np.float64) for k, v in rec.items()}
+    out["tau_max_nm"] = env.config.tau_max_nm
+    out["tau"] = out["u"] * env.config.tau_max_nm
+    out["episode_lengths"], out["episode_ended"] = lengths, ended
+    env.close()
+    return out
+
+
+def heel_strike_cycles(foot_bw: np.ndarray, episode: np.ndarray, threshold_bw: float = SIM_CONTACT_BW,
+                       cycle_s: tuple[float, float] = SIM_CYCLE_S) -> list[tuple[int, int, int]]:
+    """Gait cycles of one foot from simulated contact forces: (start, stop, toe_off) sample indices.
+
+    A heel strike is the first sample of contact (force > ``threshold_bw`` body weights) after at least
+    0.1 s in the air; a cycle runs from one heel strike to the next within the same episode, lasting
+    ``cycle_s`` (s); toe-off is the first sample of the cycle's last flight phase.
+    """
+    contact = np.asarray(foot_bw) > threshold_bw
+    min_air = int(round(0.1 / CONTROL_DT_S))
+    strikes = [i for i in range(min_air, len(contact))
+               if contact[i] and not contact[i - min_air:i].any() and episode[i - min_air] == episode[i]]
+    cycles = []
+    for a, b in zip(strikes, strikes[1:]):
+        if episode[a] != episode[b] or not cycle_s[0] <= (b - a) * CONTROL_DT_S <= cycle_s[1]:
+            continue
+        air = np.flatnonzero(~contact[a:b])
+        if air.size:
+            cycles.append((a, b, a + int(air[0])))
+    return cycles
+
+
+def _side_cycles(run: dict[str, Any]) -> dict[str, list[tuple[int, int, int]]]:
+    return {s: heel_strike_cycles(run["foot_bw"][:, k], run["episode"]) for k, s in enumerate("rl")}
+
+
+def sim_summary(run: dict[str, Any], min_cycles: int) -> dict[str, Any]:
+    """Gait and assistance measures of one rollout; cycle-based ones are None below ``min_cycles`` cycles."""
+    import smat_env
+
+    cycles = _side_cycles(run)
+    enough = {s: len(c) >= min_cycles for s, c in cycles.items()}
+    power = run["tau"] * run["dq_hip"]
+    u, omega = run["u"], run["dq_hip"]
+    assisting = np.abs(u) > 0.05
+    out: dict[str, Any] = {
+        "seconds": len(run["speed"]) * CONTROL_DT_S, "episodes": len(run["episode_lengths"]),
+        "falls": int(sum(run["episode_ended"])),
+        "mean_episode_s": float(np.mean(run["episode_lengths"])) * CONTROL_DT_S,
+        "mean_speed_m_s": float(np.mean(run["speed"])), "tau_max_nm": run["tau_max_nm"],
+        "n_cycles": {s: len(c) for s, c in cycles.items()},
+        # over every sample, both legs: these need no gait cycles
+        "mean_abs_u": float(np.mean(np.abs(u))), "max_abs_u": float(np.max(np.abs(u))),
+        "negative_work_fraction": float(np.mean(power < 0)) if run["tau_max_nm"] > 0 else None,
+        "opposing_fraction": float(np.mean((u * omega)[assisting] < 0)) if assisting.any() else None,
+        "hip_activation": {},
+    }
+    for side in "rl":
+        for mus in SIM_HIP_MUSCLES:
+            out["hip_activation"][f"{mus}_{side}"] = float(run["act"][:, smat_env.MUSCLES.index(f"{mus}_{side}")].mean())
+    for side in "rl":
+        ok = enough[side]
+        out[f"toe_off_pct_{side}"] = stats([100.0 * (t - a) / (b - a) for a, b, t in cycles[side]]) if ok else None
+    profiles = cycle_profiles(run, cycles, min_cycles)
+    if profiles is not None:
+        bil = profiles["bilateral"]
+        k = int(np.argmax(np.abs(bil["u_mean"])))
+        out["peak_normalized_torque"] = float(np.abs(bil["u_mean"][k]))
+        out["peak_torque_pct"] = float(bil["pct"][k])
+        out["negative_work_fraction_cycles"] = bil["negative_work_fraction"]
+        out["symmetry_r"] = {j: _pearson(profiles["r"][f"{j}_mean"], profiles["l"][f"{j}_mean"]) for j in SIM_JOINTS}
+    else:
+        out["peak_normalized_torque"] = out["peak_torque_pct"] = out["symmetry_r"] = None
+    out["profiles"] = profiles
+    return out
+
+
+def _pearson(x: np.ndarray, y: np.ndarray) -> Optional[float]:
+    """Pearson correlation, None when either curve is constant (undefined)."""
+    if np.std(x) == 0 or np.std(y) == 0:
+        return None
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def cycle_profiles(run: dict[str, Any], cycles: dict[str, list], min_cycles: int) -> Optional[dict[str, Any]]:
+    """Mean ± SD over gait cycles (0-100 %) per side of the joint angles (deg), hip velocity, u, power and
+    hip-muscle activations, plus their bilateral average; None if a side has fewer than ``min_cycles``."""
+    if any(len(c) < min_cycles for c in cycles.values()):
+        return None
+    import smat_env
+
+    out: dict[str, Any] = {}
+    power = run["tau"] * run["dq_hip"]
+    for k, side in enumerate("rl"):
+        cyc = [(a, b) for a, b, _ in cycles[side]]
+        prof: dict[str, Any] = {"pct": np.linspace(0, 100, N_CYCLE_POINTS), "n": len(cyc)}
+        series = {j: np.degrees(run["q"][:, k * len(SIM_JOINTS) + i]) for i, j in enumerate(SIM_JOINTS)}
+        series.update(dq_hip=run["dq_hip"][:, k], u=run["u"][:, k], power=power[:, k])
+        for mus in SIM_HIP_MUSCLES:
+            series[mus] = run["act"][:, smat_env.MUSCLES.index(f"{mus}_{side}")]
+        for name, x in series.items():
+            prof[f"{name}_mean"], prof[f"{name}_sd"] = cycle_mean_sd(normalize_cycles(x, cyc))
+        prof["toe_off_pct"] = float(np.mean([100.0 * (t - a) / (b - a) for a, b, t in cycles[side]]))
+        prof["negative_work_fraction"] = float(np.mean(np.concatenate([power[a:b, k] for a, b in cyc]) < 0))
+        out[side] = prof
+    bil: dict[str, Any] = {"pct": out["r"]["pct"]}
+    for name, x in (("dq_hip", run["dq_hip"]), ("u", run["u"]), ("power", power)):
+        curves = np.concatenate([normalize_cycles(x[:, k], [(a, b) for a, b, _ in cycles[side]])
+                                 for k, side in enumerate("rl")])
+        bil[f"{name}_mean"], bil[f"{name}_sd"] = cycle_mean_sd(curves)
+    bil["toe_off_pct"] = 0.5 * (out["r"]["toe_off_pct"] + out["l"]["toe_off_pct"])
+    bil["negative_work_fraction"] = 0.5 * (out["r"]["negative_work_fraction"] + out["l"]["negative_work_fraction"])
+    out["bilateral"] = bil
+    return out
+
+
+def _joint_rmse(a: dict[str, Any], b: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """RMSE (deg) and Pearson r between two rollouts' mean joint profiles, per joint and side."""
+    out = {}
+    for side in "rl":
+        for j in SIM_JOINTS:
+            x, y = a[side][f"{j}_mean"], b[side][f"{j}_mean"]
+            out[f"{j}_{side}"] = dict(rmse_deg=float(np.sqrt(np.mean((x - y) ** 2))), pearson_r=_pearson(x, y))
+    return out
+
+
+@dataclass
+class SimArgs:
+    """Roll stage checkpoints out deterministically in smat_env: paper Sec. III-A/B, Figs. 2-4."""
+
+    stage2: Optional[Path] = None
+    """Stage 2 checkpoint (the human with the passive exo: the no-assistance baseline)"""
+    stage4: Optional[Path] = None
+    """Stage 4 checkpoint (co-adapted human and exo at 25 N m)"""
+    stage1: Optional[Path] = None
+    """Stage 1 checkpoint (unassisted gait; Fig. 2 and the Stage 1 -> 2 joint RMSE)"""
+    seconds: float = 20.0
+    """simulated seconds per checkpoint (50 Hz); an episode that falls restarts from the reference"""
+    seed: int = 0
+    """seed of the reference-state initialisations"""
+    min_cycles: int = 3
+    """gait cycles per leg needed for the cycle-based measures (fewer: reported as not available)"""
+    out_dir: Path = Path("runs/eval/sim")
+    """folder for sim_metrics.json, sim_table.md and the figures"""
+
+
+def _gait_axes_plot(ax: Any, runs: dict[str, dict], key: str, ylabel: str, title: str, scale: float = 1.0) -> None:
+    """Right (solid) and left (dashed) mean ± SD over the cycle of ``key`` for each run, or, without enough
+    cycles, the right side's time series of the first 4 s."""
+    colors = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+    for i, (label, res) in enumerate(runs.items()):
+        prof = res["summary"]["profiles"]
+        if prof is not None:
+            for side, ls in (("r", "-"), ("l", "--")):
+                plot_mean_band(ax, prof[side]["pct"], scale * prof[side][f"{key}_mean"], scale * prof[side][f"{key}_sd"],
+                               colors[i], f"{label} ({side})", linestyle=ls, linewidth=1.5)
+            ax.axvline(prof["r"]["toe_off_pct"], color=colors[i], linestyle=":", linewidth=1)
+            ax.set_xlim(0, 100)
+        else:
+            series = res["series"][key][: int(4.0 / CONTROL_DT_S)]
+            ax.plot(np.arange(series.size) * CONTROL_DT_S, scale * series, color=colors[i], label=f"{label} (r, time)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    ax.grid(True, alpha=0.3)
+
+
+def _series(run: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Right-leg time series for the fallback plots (no gait cycles)."""
+    import smat_env
+
+    s = {j: np.degrees(run["q"][:, i]) for i, j in enumerate(SIM_JOINTS)}
+    s.update(dq_hip=run["dq_hip"][:, 0], u=run["u"][:, 0], power=(run["tau"] * run["dq_hip"])[:, 0])
+    s.update({mus: run["act"][:, smat_env.MUSCLES.index(f"{mus}_r")] for mus in SIM_HIP_MUSCLES})
+    return s
+
+
+def _xlabel(ax: Any, runs: dict[str, dict]) -> None:
+    cyc = all(r["summary"]["profiles"] is not None for r in runs.values())
+    ax.set_xlabel(SIM_XLABEL if cyc else "Time (s) — too few complete gait cycles for a cycle average")
+
+
+def sim_figures(runs: dict[str, dict]) -> dict[str, Figure]:
+    figs = {}
+    kin = {k: v for k, v in runs.items() if k in ("Stage 1", "Stage 2")} or runs
+    fig, axes = new_figure(3, 1, title="Fig. 2 — joint kinematics over the gait cycle (right solid, left dashed)")
+    for ax, (j, name) in zip(axes[:, 0], zip(SIM_JOINTS, ("Hip flexion", "Knee angle (flexion < 0)", "Ankle dorsiflexion"))):
+        _gait_axes_plot(ax, kin, j, f"{name} (deg)", name)
+    _xlabel(axes[-1, 0], kin)
+    axes[0, 0].legend(fontsize=6, ncol=2)
+    figs["fig2_kinematics"] = fig
+    if "Stage 4" in runs:
+        s4 = {"Stage 4": runs["Stage 4"]}
+        fig, axes = new_figure(3, 1, title="Fig. 3 — Stage 4 hip velocity, normalized exo torque and exo power")
+        _gait_axes_plot(axes[0, 0], s4, "dq_hip", "Hip velocity (rad/s)", "(b) hip angular velocity (+ flexion)")
+        _gait_axes_plot(axes[1, 0], s4, "u", "Normalized torque (–)", "(c) normalized exo torque û")
+        _gait_axes_plot(axes[2, 0], s4, "power", "Exo power (W)", "(d) exo mechanical power τω")
+        _xlabel(axes[-1, 0], s4)
+        axes[0, 0].legend(fontsize=6)
+        figs["fig3_stage4_profiles"] = fig
+    act = {k: v for k, v in runs.items() if k in ("Stage 2", "Stage 4")}
+    if act:
+        fig, axes = new_figure(4, 1, size_in=(6.4, 8.0), title="Fig. 4 — hip muscle activation, Stage 2 vs Stage 4")
+        for ax, mus in zip(axes[:, 0], SIM_HIP_MUSCLES):
+            _gait_axes_plot(ax, act, mus, "Activation (–)", mus)
+        _xlabel(axes[-1, 0], act)
+        axes[0, 0].legend(fontsize=6, ncol=2)
+        figs["fig4_hip_muscles"] = fig
+    return figs
+
+
+def sim_markdown(result: dict[str, Any]) -> str:
+    runs = result["runs"]
+    lines = ["# SMAT simulation evaluation\n\n",
+             f"Deterministic rollouts, {result['seconds']:.0f} s of simulated walking per checkpoint "
+             f"(falls restart from the reference). Paper values: Sec. III-A/B.\n"]
+    rows = []
+    for label, r in runs.items():
+        s = r["summary"]
+        rows.append([label, r["checkpoint"], s["episodes"], s["falls"], fmt_num(s["mean_episode_s"], 1),
+                     fmt_num(s["mean_speed_m_s"], 2), f"{s['n_cycles']['r']}/{s['n_cycles']['l']}"])
+    lines += ["\n## Rollouts\n\n", markdown_table(["run", "checkpoint", "episodes", "falls", "mean episode (s)",
+                                                 "mean speed (m/s)", "gait cycles r/l"], rows)]
+    if "activation_change_pct" in result:
+        ch = result["activation_change_pct"]
+        rows = [[m, fmt_num(runs["Stage 2"]["summary"]["hip_activation"][f"{m}_r"], 3),
+                 fmt_num(runs["Stage 4"]["summary"]["hip_activation"][f"{m}_r"], 3), fmt_num(ch[m], 1),
+                 fmt_num(PAPER_SIM["hip_activation_change_pct"][m], 1)] for m in SIM_HIP_MUSCLES]
+        rows.append(["mean of the four", "", "", fmt_num(ch["mean"], 1), fmt_num(PAPER_SIM["hip_activation_change_pct"]["mean"], 1)])
+        lines += ["\n## Right hip muscle activation, Stage 2 → Stage 4 (paper Fig. 4)\n\n",
+                  markdown_table(["muscle", "Stage 2 mean a", "Stage 4 mean a", "change (%)", "paper (%)"], rows)]
+    rows = []
+    for label, r in runs.items():
+        s = r["summary"]
+        toe = lambda side: fmt_mean_sd(s[f"toe_off_pct_{side}"]["mean"], s[f"toe_off_pct_{side}"]["sd"], 1) \
+            if s[f"toe_off_pct_{side}"] else "n/a"  # noqa: E731
+        sym = s["symmetry_r"]
+        defined = [v for v in (sym or {}).values() if v is not None]
+        rows.append([label, toe("r"), toe("l"), fmt_num(min(defined), 3) if defined else "n/a",
+                     fmt_num(s["peak_normalized_torque"], 2), fmt_num(s["peak_torque_pct"], 0),
+                     fmt_num(s["negative_work_fraction"], 2), fmt_num(s["mean_abs_u"], 2)])
+    rows.append(["paper", "57.8 ± 1.1", "58.5 ± 0.9", "> 0.92", "0.83", "75", "0.10", "—"])
+    lines += ["\n## Gait and assistance (paper Sec. III-A/B, Figs. 2-3)\n\n",
+              markdown_table(["run", "toe-off r (%)", "toe-off l (%)", "symmetry r (min)", "peak |û| (cycle mean)",
+                              "at (% cycle)", "negative-work fraction", "mean |û|"], rows),
+              "\nNegative-work fraction: share of samples (both legs) with exo power τω < 0. "
+              "n/a: fewer than the required complete gait cycles per leg.\n"]
+    if "rmse_stage1_2" in result:
+        rows = [[k, fmt_num(v["rmse_deg"], 2), fmt_num(v["pearson_r"], 3)] for k, v in result["rmse_stage1_2"].items()]
+        lines += ["\n## Stage 1 → Stage 2 joint trajectories (paper: RMSE < 3.6°, r > 0.92)\n\n",
+                  markdown_table(["joint", "RMSE (deg)", "Pearson r"], rows)]
+    lines += [f"\n{n}\n" for n in result.get("notes", [])]
+    return "".join(lines)
+
+
+def run_sim(args: SimArgs) -> dict[str, Any]:
+    given = {label: p for label, p in (("Stage 1", args.stage1), ("Stage 2", args.stage2), ("Stage 4", args.stage4))
+             if p is not None}
+    if not given:
+        raise EvaluationError("sim: give at least one of --stage1, --stage2, --stage4 (stage checkpoints)")
+    runs: dict[str, dict] = {}
+    for label, path in given.items():
+        policy = CheckpointPolicy(path)
+        want = int(label.split()[1])
+        if policy.stage != want:
+            raise EvaluationError(f"{path}: a Stage {policy.stage} checkpoint was given as --stage{want}")
+        run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides)
+        runs[label] = {"checkpoint": str(path), "summary": sim_summary(run, args.min_cycles), "series": _series(run)}
+    result: dict[str, Any] = {"seconds": args.seconds, "seed": args.seed, "runs": runs, "notes": [],
+                              "paper": PAPER_SIM}
+    if "Stage 2" in runs and "Stage 4" in runs:
+        a2, a4 = runs["Stage 2"]["summary"]["hip_activation"], runs["Stage 4"]["summary"]["hip_activation"]
+        ch = {m: 100.0 * (a4[f"{m}_r"] - a2[f"{m}_r"]) / a2[f"{m}_r"] for m in SIM_HIP_MUSCLES}
+        ch["mean"] = float(np.mean(list(ch.values())))
+        result["activation_change_pct"] = ch
+    if "Stage 1" in runs and "Stage 2" in runs:
+        p1, p2 = runs["Stage 1"]["summary"]["profiles"], runs["Stage 2"]["summary"]["profiles"]
+        if p1 is not None and p2 is not None:
+            result["rmse_stage1_2"] = _joint_rmse(p1, p2)
+    for label, r in runs.items():
+        s = r["summary"]
+        if s["profiles"] is None:
+            result["notes"].append(
+                f"{label}: only {s['n_cycles']['r']}/{s['n_cycles']['l']} complete gait cycles (r/l) in "
+                f"{s['seconds']:.0f} s ({s['falls']} falls, mean episode {s['mean_episode_s']:.1f} s); the "
+                f"cycle-based measures need {args.min_cycles} per leg: train longer (the paper: ~320 M + 160 M "
+                f"+ 1.1 M + 66 M steps).")
+    figures = sim_figures(runs)
+    md = sim_markdown(result)
+    numbers = {k: v for k, v in result.items() if k != "runs"}
+    numbers["runs"] = {k: {"checkpoint": v["checkpoint"], "summary": v["summary"]} for k, v in runs.items()}
+    paths = write_outputs(args.out_dir, "sim", numbers, md, figures)
+    print(md)
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    result["outputs"] = {k: str(v) for k, v in paths.items()}
+    return result
+
+
+@dataclass
+class AblationArgs:
+    """The ablation measures of the paper's Fig. 5 for checkpoints side by side."""
+
+    checkpoint: list[str] = field(default_factory=list)
+    """LABEL=PATH, repeat per checkpoint; repeated labels are averaged (e.g. three seeds), as in Fig. 5"""
+    seconds: float = 20.0
+    """simulated seconds per checkpoint (50 Hz)"""
+    seed: int = 0
+    """seed of the reference-state initialisations"""
+    min_cycles: int = 3
+    """gait cycles per leg needed for the cycle profile (fewer: time-based measures only)"""
+    out_dir: Path = Path("runs/eval/ablation")
+    """folder for ablation_metrics.json, ablation_table.md and ablation_fig5.png"""
+
+
+def run_ablation(args: AblationArgs) -> dict[str, Any]:
+    if not args.checkpoint:
+        raise EvaluationError("ablation: give checkpoints as --checkpoint LABEL=PATH (repeat)")
+    groups: dict[str, list[Path]] = {}
+    for spec in args.checkpoint:
+        label, sep, path = spec.partition("=")
+        if not sep or not label.strip() or not path.strip():
+            raise EvaluationError(f"ablation: {spec!r} is not LABEL=PATH")
+        groups.setdefault(label.strip(), []).append(Path(path.strip()))
+    result: dict[str, Any] = {"seconds": args.seconds, "conditions": {}, "paper": PAPER_ABLATION}
+    fig, axes = new_figure(1, 1, size_in=(6.4, 3.6), title="Fig. 5 — right-hip normalized exo torque per condition")
+    ax = axes[0, 0]
+    colors = ("tab:blue", "tab:green", "tab:red", "tab:orange", "tab:purple", "tab:brown")
+    cycle_plot = False
+    for i, (label, paths) in enumerate(groups.items()):
+        per_run, curves = [], []
+        for path in paths:
+            policy = CheckpointPolicy(path)
+            if policy.exo is None:
+                raise EvaluationError(f"{path}: a Stage {policy.stage} checkpoint has no exo policy to ablate")
+            run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides)
+            summ = sim_summary(run, args.min_cycles)
+            prof = summ.pop("profiles")
+            if prof is not None:
+                curves.append(prof["r"]["u_mean"])
+                summ["peak_normalized_torque_r"] = float(np.max(np.abs(prof["r"]["u_mean"])))
+                summ["negative_power_fraction_r"] = prof["r"]["negative_work_fraction"]
+            per_run.append(dict(checkpoint=str(path), stage=policy.stage, **summ))
+        keys = ("peak_normalized_torque_r", "max_abs_u", "mean_abs_u", "opposing_fraction", "negative_work_fraction")
+        cond = {k: stats([r.get(k) for r in per_run]) for k in keys}
+        cond["runs"] = per_run
+        result["conditions"][label] = cond
+        color = colors[i % len(colors)]
+        if len(curves) == len(paths):
+            cycle_plot = True
+            mean, sd = cycle_mean_sd(np.array(curves))
+            plot_mean_band(ax, np.linspace(0, 100, N_CYCLE_POINTS), mean, sd, color, f"{label} (n={len(paths)})")
+        else:
+            u = run["u"][: int(4.0 / CONTROL_DT_S), 0]
+            ax.plot(np.arange(u.size) * CONTROL_DT_S, u, color=color, label=f"{label} (time series)")
+    ax.set_ylabel("Normalized torque û (–)")
+    ax.set_xlabel(SIM_XLABEL if cycle_plot else "Time (s) — too few complete gait cycles for a cycle average")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    rows = []
+    for label, c in result["conditions"].items():
+        g = lambda k: fmt_mean_sd(c[k]["mean"], c[k]["sd"], 2)  # noqa: E731
+        rows.append([label, len(c["runs"]), g("peak_normalized_torque_r"), g("max_abs_u"), g("mean_abs_u"),
+                     g("opposing_fraction"), g("negative_work_fraction")])
+    for label, p in PAPER_ABLATION.items():
+        rows.append([f"paper: {label}", "", fmt_num(p.get("peak_normalized_torque")), "", "",
+                     fmt_num(p.get("opposing_fraction")), fmt_num(p.get("negative_power_fraction"))])
+    md = ("# SMAT ablations (paper Fig. 5)\n\n"
+          f"Deterministic rollouts, {args.seconds:.0f} s per checkpoint; mean ± SD over the runs of a condition.\n\n"
+          + markdown_table(["condition", "runs", "peak |û| r (cycle mean)", "max |û|", "mean |û|",
+                            "opposing fraction", "negative-power fraction"], rows)
+          + "\nOpposing fraction: share of samples with |û| > 0.05 whose torque opposes the hip velocity (ûω < 0). "
+            "Negative-power fraction: share of samples with τω < 0. The paper's 0.40 for the run without r_exo(4) "
+            "is the fraction of the gait cycle with negative exo power.\n")
+    paths = write_outputs(args.out_dir, "ablation", result, md, {"fig5": fig})
+    print(md)
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    result["outputs"] = {k: str(v) for k, v in paths.items()}
+    return result
+
+
+# ==================================================================================================
 # Command line
 # ==================================================================================================
 # name -> (options dataclass, runner). Add a job here.
 SUBCOMMANDS: dict[str, tuple[type, Callable[[Any], dict]]] = {
+    "sim": (SimArgs, run_sim),
+    "ablation": (AblationArgs, run_ablation),
     "trial": (TrialArgs, run_trial),
     "dataset": (DatasetArgs, run_dataset),
 }

@@ -1,0 +1,369 @@
+"""Fault injection and dry runs on python-can's virtual bus, watched by a second bus on the same channel.
+
+Each injected fault must give, at the tick that detects it: zero commanded torque, 0x80 to both motor IDs
+on the bus before any further poll, a latched fault state and its cause in the log, and no traceback.
+"""
+
+import csv
+import itertools
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+import deploy_exo as d
+from smat_env import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
+
+ROOT = Path(d.__file__).resolve().parent
+TORQUE_STATES = ("ramp", "assist", "fade")
+_channels = itertools.count()
+
+
+def dry_args(tmp_path, **overrides) -> d.Args:
+    # stale_ticks 10 outside the stale test: this CI VM sometimes stalls a thread for ~0.1 s
+    base = dict(limit_nm=10.0, dry_run=True, controller="dofc", zero_s=0.3, ramp_s=0.3, duration_s=2.5,
+                frozen_s=0.3, stale_ticks=10, reply_timeout_ms=8.0, log=tmp_path / "run.csv")
+    args = d.Args(**{**base, **overrides})
+    d.validate(args)
+    return args
+
+
+def read_log(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+class Sniffer:
+    """A second virtual bus on the loop's channel: sees every frame of the loop and the motors."""
+
+    def __init__(self):
+        self.channel = f"deploy-test-{os.getpid()}-{next(_channels)}"
+        self.bus = can.Bus(interface="virtual", channel=self.channel)
+
+    def frames(self):
+        out = []
+        while (m := self.bus.recv(timeout=0.0)) is not None:
+            out.append(m)
+        self.bus.shutdown()
+        return out
+
+
+def requests(frames, cmd):
+    return [m.arbitration_id for m in frames if m.arbitration_id in (0x141, 0x142) and m.data[0] == cmd]
+
+
+def run_dry(args, install_signals=False):
+    sniffer = Sniffer()
+    result = d.run_session(args, channel=sniffer.channel, install_signals=install_signals)
+    return result, sniffer.frames(), read_log(args.log)
+
+
+def assert_switched_off_right_after_last_torque_frame(frames, polls_between_max):
+    """After the last 0xA1: both motors get 0x80, with at most one tick's polls in between (within one tick)."""
+    sent = [m for m in frames if m.arbitration_id in (0x141, 0x142)]
+    last_a1 = max(i for i, m in enumerate(sent) if m.data[0] == 0xA1)
+    after = sent[last_a1 + 1:]
+    first_off = next(i for i, m in enumerate(after) if m.data[0] == 0x80)
+    assert len(after[:first_off]) <= polls_between_max
+    assert all(m.data[0] in d.POLL_COMMANDS for m in after[:first_off])
+    assert {m.arbitration_id for m in after[first_off:first_off + 2]} == {0x141, 0x142}
+    assert all(m.data[0] != 0xA1 for m in after)
+
+
+def fresh_ticks(rows, side, start):
+    """Ticks >= start at which motor `side` (0 right, 1 left) answered all its polls."""
+    return [int(r["tick"]) for r in rows if int(r["tick"]) >= start and r["fresh"][side] != "-"]
+
+
+def expected_detection(fault, rows, k, args):
+    """The tick at which the loop must see the fault injected at the start of tick k (right motor)."""
+    if fault in ("send_failed", "non_finite_output"):
+        return k, k  # hits the loop itself at tick k
+    if fault == "stale_reply":
+        return k, k + args.stale_ticks - 1
+    fresh = fresh_ticks(rows, 0, k)
+    if fault == "frozen_encoder":
+        n = round(args.frozen_s / d.CONTROL_DT_S)
+        return fresh[n - 1], fresh[n]  # n more identical readings after the first frozen one
+    return fresh[0], fresh[0]  # the first reply after the injection shows it
+
+
+@pytest.mark.parametrize("fault", d.FAULT_CODES)
+def test_injected_fault_latches_zero_torque_and_motors_off(fault, tmp_path, capsys):
+    args = dry_args(tmp_path, inject=fault, inject_at_s=1.2, stale_ticks=3 if fault == "stale_reply" else 10)
+    result, frames, rows = run_dry(args)
+
+    assert result.exit_code == 3
+    assert result.loop.state is d.LoopState.FAULT and result.loop.fault.code == fault  # latched
+    k = result.injector.injected_at_tick
+    lo, hi = expected_detection(fault, rows, k, args)
+    last = rows[-1]
+    assert last["state"] == "fault" and last["cause"].startswith(fault + ":")
+    assert lo <= int(last["tick"]) <= hi
+    assert float(last["tau_r_nm"]) == 0.0 and float(last["tau_l_nm"]) == 0.0
+    assert np.all(result.loop.commanded_torque_nm == 0.0)
+    before = rows[-11:-1]  # torque was flowing right up to the fault
+    assert all(r["state"] in ("ramp", "assist") for r in before)
+    assert max(abs(float(r["tau_r_nm"])) for r in before) > 1.0
+    if fault == "stale_reply":
+        assert all(r["fresh"][0] == "-" for r in rows[-args.stale_ticks:])
+
+    # The bus: one 0xA1 per motor per torque tick before the fault, none at or after it; then 0x80 to both.
+    torque_ticks = sum(r["state"] in TORQUE_STATES for r in rows)
+    assert requests(frames, 0xA1).count(0x141) == torque_ticks
+    assert requests(frames, 0xA1).count(0x142) == torque_ticks
+    assert_switched_off_right_after_last_torque_frame(frames, polls_between_max=2 * len(d.POLL_COMMANDS))
+    # The simulated motors heard it too (set-up's 0x80, the fault's, the exit's) and are off.
+    assert result.sim.off_received.count(1) >= 3 and result.sim.off_received.count(2) >= 3
+    assert not any(result.sim.enabled)
+
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.out + captured.err
+    assert result.loop.internal_error_traceback is None
+
+
+def test_cli_reports_a_fault_with_a_message_and_exit_status_3(tmp_path, capsys):
+    code = d.main(["--dry-run", "--limit", "8", "--controller", "dofc", "--zero-s", "0.3", "--ramp-s", "0.3",
+                   "--inject", "motor_error", "--inject-at", "0.2", "--log", str(tmp_path / "f.csv"),
+                   "--stale-ticks", "10"])
+    captured = capsys.readouterr()
+    assert code == 3
+    assert "FAULT: motor_error: right motor (id 1) reports error flags 0x0010 (over-current)" in captured.err
+    assert "simulated motors received 0x80 (motor off): id 1, id 2" in captured.out
+    assert "Traceback" not in captured.out + captured.err
+
+
+class ConstantController:
+    name = "constant"
+
+    def reset(self, hip):
+        pass
+
+    def __call__(self, hip):
+        return np.array([0.5, -0.5])
+
+
+def test_fault_stays_latched_until_an_operator_resets(tmp_path):
+    sniffer = Sniffer()
+    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0)
+    bus = can.Bus(interface="virtual", channel=sniffer.channel)
+    settings = d.LoopSettings(zero_ticks=0, ramp_s=0.1, stale_ticks=10, exit_on_fault=False)
+
+    def ticks(loop, n):
+        for _ in range(n):
+            loop.tick()
+            time.sleep(d.CONTROL_DT_S)
+
+    with sim, d.MotorPair(bus, (1, 2), 0.008) as motors:
+        motors.start(100)
+        loop = d.DeployLoop(motors, ConstantController(), d.TorqueShaper(10.0, 2.5, 1e3),
+                            d.Calibration([10.0, 20.0], (1, 1), 2.5), settings)
+        ticks(loop, 10)
+        assert loop.state is d.LoopState.ASSIST and np.allclose(loop.commanded_torque_nm, [5.0, -5.0])
+        with pytest.raises(RuntimeError):
+            loop.operator_reset()  # nothing to reset
+
+        sim.inject("over_temperature", 1)
+        ticks(loop, 1)
+        assert loop.state is d.LoopState.FAULT and loop.fault.code == "over_temperature"
+        assert np.all(loop.commanded_torque_nm == 0) and not any(sim.enabled)
+        a1_at_fault = list(sim.torque_commands)
+        sim.clear_faults()  # the cause goes away ...
+        ticks(loop, 10)
+        assert loop.state is d.LoopState.FAULT  # ... and the fault stays: no automatic re-arm
+        assert sim.torque_commands == a1_at_fault and not any(sim.enabled)
+
+        loop.operator_reset()
+        ticks(loop, 1)
+        assert loop.state is d.LoopState.RAMP  # fresh soft start
+        assert sim.torque_commands == [n + 1 for n in a1_at_fault] and all(sim.enabled)
+        assert 0 < abs(loop.commanded_torque_nm[0]) < 5.0
+        ticks(loop, 10)
+        assert loop.state is d.LoopState.ASSIST
+    bus.shutdown()
+    frames = sniffer.frames()
+    assert requests(frames, 0x80).count(0x141) >= 3 and requests(frames, 0x80).count(0x142) >= 3
+
+
+def test_crashed_computer_motor_watchdog_cuts_torque():
+    """0xB3 is set at start, so motors that stop hearing from the loop switch themselves off."""
+    sniffer = Sniffer()
+    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2))
+    bus = can.Bus(interface="virtual", channel=sniffer.channel)
+    with sim:
+        motors = d.MotorPair(bus, (1, 2), 0.008)
+        motors.start(watchdog_ms=60)
+        motors.command_current([200, 200])
+        time.sleep(0.01)
+        assert all(sim.enabled) and sim.iq_counts == [200, 200]
+        time.sleep(0.3)  # the "crash": no 0x80, no more frames
+        assert not any(sim.enabled) and sim.iq_counts == [0, 0] and sim.watchdog_trips == [1, 1]
+    bus.shutdown()
+    sniffer.frames()
+
+
+# ---- operator stop: SIGINT / SIGTERM ----
+def _signal_when_running(sigs, delay_s):
+    """Send signals to this process once the loop's handler is in place and it has run delay_s."""
+    def wait_and_signal():
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            if isinstance(getattr(signal.getsignal(signal.SIGINT), "__self__", None), d.StopSignals):
+                break
+            time.sleep(0.005)
+        else:
+            return
+        time.sleep(delay_s)
+        for sig in sigs:
+            os.kill(os.getpid(), sig)
+            time.sleep(0.1)
+    t = threading.Thread(target=wait_and_signal, daemon=True)
+    t.start()
+    return t
+
+
+@pytest.mark.parametrize("sigs", [[signal.SIGINT], [signal.SIGINT, signal.SIGINT]], ids=["fade", "second-stops-now"])
+def test_sigint_fades_out_then_switches_both_motors_off(sigs, tmp_path, capsys):
+    args = dry_args(tmp_path, duration_s=None, fade_s=0.5)
+    thread = _signal_when_running(sigs, delay_s=1.4)
+    result, frames, rows = run_dry(args, install_signals=True)
+    thread.join()
+
+    assert result.exit_code == 0 and result.loop.state is d.LoopState.OFF and result.loop.cause == "SIGINT"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    fade = [r for r in rows if r["state"] == "fade"]
+    assert rows[-1]["state"] == "off" and rows[-1]["cause"] == "SIGINT"
+    assert float(rows[-1]["tau_r_nm"]) == 0.0 and float(rows[-1]["tau_l_nm"]) == 0.0
+    assert fade and all(r["cause"] == "SIGINT" for r in fade)
+    assert abs(float(fade[0]["tau_r_nm"])) > 0.1 or abs(float(rows[-len(fade) - 2]["tau_r_nm"])) > 0.1
+    n_fade = round(args.fade_s / d.CONTROL_DT_S)
+    if len(sigs) == 1:
+        assert len(fade) == n_fade - 1  # the tick whose gain reaches 0 is the "off" one
+        for i, r in enumerate(fade):  # torque bounded by the falling gain
+            assert abs(float(r["tau_r_nm"])) <= args.limit_nm * (1 - (i + 1) / n_fade) + 1e-6
+    else:
+        assert len(fade) <= 8  # the second Ctrl-C, 0.1 s later, stops at once
+    # Fade end: 0x80 in the same tick as the last 0xA1; a second Ctrl-C: at the next tick's poll.
+    polls = 0 if len(sigs) == 1 else 2 * len(d.POLL_COMMANDS)
+    assert_switched_off_right_after_last_torque_frame(frames, polls_between_max=polls)
+    assert set(result.sim.off_received[-4:]) == {1, 2}
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.out + captured.err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_to_the_command_line_process(sig, tmp_path):
+    log = tmp_path / "run.csv"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "deploy_exo.py"), "--dry-run", "--limit", "5", "--controller", "dofc",
+         "--zero-s", "0.3", "--ramp-s", "0.3", "--log", str(log), "--stale-ticks", "10"],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        banner = proc.stdout.readline()
+        assert "zeroing" in banner
+        time.sleep(1.5)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    name = signal.Signals(sig).name
+    assert proc.returncode == 0, err
+    assert "Traceback" not in out + err
+    assert f"stopped ({name}), both motors off (0x80)" in out
+    assert "simulated motors received 0x80 (motor off): id 1, id 2" in out
+    rows = read_log(log)
+    assert any(r["state"] == "fade" for r in rows)
+    assert rows[-1]["state"] == "off" and rows[-1]["cause"] == name
+
+
+# ---- dry runs: 50 Hz ticks, torque follows the controller, within the limit ----
+def make_policy(seed=0) -> ExoPolicy:
+    rng = np.random.default_rng(seed)
+    shapes = [(128, EXO_OBS_DIM), (64, 128), (2, 64)]
+    weights = [(rng.normal(0, 1.0 / math.sqrt(i), (o, i)), rng.normal(0, 0.1, o)) for o, i in shapes]
+    return ExoPolicy(weights, np.zeros(EXO_OBS_DIM), np.full(EXO_OBS_DIM, 0.25))
+
+
+def _floats(rows, *cols):
+    return np.array([[float(r[c]) for c in cols] for r in rows])
+
+
+def test_dry_run_policy_ticks_at_50_hz_and_torque_follows_the_policy(tmp_path):
+    policy = make_policy()
+    policy.save(tmp_path / "exo_policy.npz")
+    args = dry_args(tmp_path, controller="policy", policy=tmp_path / "exo_policy.npz", duration_s=2.0,
+                    rate_limit_nm_per_s=1e4, kt_nm_per_a=2.5)
+    result, frames, rows = run_dry(args)
+    assert result.exit_code == 0 and result.loop.faults == []
+
+    ticks = np.array([int(r["tick"]) for r in rows])
+    assert np.array_equal(ticks, np.arange(len(rows)))
+    periods = _floats(rows[1:], "period_ms")[:, 0]
+    assert abs(np.median(periods) - 20.0) < 0.5
+    t = _floats(rows, "t_s")[:, 0]
+    assert abs((t[-1] - t[0]) / (len(t) - 1) - 0.02) < 0.002  # on average 50 Hz, deadlines are absolute
+    tau = _floats(rows, "tau_r_nm", "tau_l_nm")
+    assert np.all(np.abs(tau) <= args.limit_nm)
+
+    # Replay the logged hip states through the training observation and the policy.
+    run = [r for r in rows if r["state"] in TORQUE_STATES]
+    hist = ExoObsHistory()
+    hip = _floats(run, "q_r_rad", "q_l_rad", "dq_r_rad_s", "dq_l_rad_s")
+    hist.reset(*hip[0])
+    u_replay = []
+    for h in hip:
+        hist.push_state(*h)
+        u = policy(hist.observation())
+        hist.push_action(*u)
+        u_replay.append(u)
+    u_log = _floats(run, "u_r", "u_l")
+    assert np.allclose(u_log, u_replay, atol=2e-3)  # the log rounds q to 1e-6 rad, dq to 1e-5 rad/s
+    assist = [i for i, r in enumerate(run) if r["state"] == "assist"]
+    assert len(assist) > 50
+    expected = np.trunc(u_log[assist] * args.limit_nm / 2.5 * 100) / 100 * 2.5
+    assert np.allclose(tau[[int(run[i]["tick"]) for i in assist]], expected, atol=0.026)
+    assert np.ptp(u_log[assist, 0]) > 0.2  # the policy really moved with the gait
+    assert result.summary["overruns"] <= 5
+
+
+def test_dry_run_dofc_torque_follows_the_delayed_feedback_law(tmp_path):
+    args = dry_args(tmp_path, controller="dofc", dofc_kappa_nm=8.0, dofc_delay_s=0.2, duration_s=2.0,
+                    rate_limit_nm_per_s=1e4)
+    result, _, rows = run_dry(args)
+    assert result.exit_code == 0
+    run = [r for r in rows if r["state"] in TORQUE_STATES]
+    q = _floats(run, "q_r_rad", "q_l_rad")
+    y = np.sin(q[:, 0]) - np.sin(q[:, 1])
+    n = round(args.dofc_delay_s / d.CONTROL_DT_S)
+    u = _floats(run, "u_r", "u_l")
+    expected = np.clip(8.0 * y[:-n] / args.limit_nm, -1, 1)
+    assert np.allclose(u[n:, 0], expected, atol=1e-3) and np.allclose(u[n:, 1], -expected, atol=1e-3)
+    assert np.all(u[:n] == 0)  # no output before a full delay has been seen
+    tau = _floats(rows, "tau_r_nm", "tau_l_nm")
+    assert np.all(np.abs(tau) <= args.limit_nm) and np.max(np.abs(tau)) > 2.0
+
+
+def test_zero_controller_is_the_no_assist_condition(tmp_path):
+    result, frames, rows = run_dry(dry_args(tmp_path, controller="zero", duration_s=0.5))
+    assert result.exit_code == 0
+    assert all(float(r["tau_r_nm"]) == 0 and float(r["tau_l_nm"]) == 0 for r in rows)
+    a1 = [m for m in frames if m.arbitration_id in (0x141, 0x142) and m.data[0] == 0xA1]
+    assert a1 and all(bytes(m.data) == d.encode_torque(0.0) for m in a1)
+
+
+def test_calibrate_prints_the_standing_zero(capsys):
+    code = d.main(["--calibrate", "--dry-run", "--zero-s", "0.3", "--duration", "0.4", "--stale-ticks", "10"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    offsets = [float(x) for x in captured.out.split("--zero-offsets-deg ")[1].split(")")[0].split()]
+    assert np.allclose(offsets, [123.45, -67.89], atol=0.5)  # the simulated motors' angles at hip zero
+    assert "q_r" in captured.out and "motors off" in captured.out
