@@ -105,7 +105,7 @@ def _bus_pair():
 def test_frames_use_standard_ids_and_dlc_8():
     loop_bus, sniffer, ch = _bus_pair()
     with d.SimulatedX8Motors(ch, (1, 2)) as sim:
-        motors = d.MotorPair(loop_bus, (1, 2), reply_timeout_s=0.05)
+        motors = d.MotorPair(loop_bus, (1, 2), reply_timeout_s=0.2)  # returns as soon as all replies are in
         motors.start(watchdog_ms=100)
         samples = motors.poll()
         motors.command_current([100, -100])
@@ -144,8 +144,9 @@ def test_replies_matched_on_id_and_command_byte():
 
 
 def test_silent_motor_gives_a_clear_setup_error():
-    loop_bus, _, _ = _bus_pair()
+    loop_bus, other, _ = _bus_pair()
     motors = d.MotorPair(loop_bus, (1, 2), reply_timeout_s=0.01)
     with pytest.raises(d.SetupError, match=r"right motor \(id 1\) did not answer 0xB3"):
         motors.start(watchdog_ms=100)
     loop_bus.shutdown()
+    other.shutdown()

@@ -1,0 +1,1694 @@
+"""Run the trained SMAT exo policy on the hip exoskeleton: a 50 Hz CAN loop for two MyActuator X8-25.
+
+A person wears this device, so the loop is built around its safety (SPEC §8, paper Sec. II-C):
+
+    python deploy_exo.py --export stage4.pt            # once, on a machine with torch -> exo_policy.npz
+    python deploy_exo.py --limit 10                     # on the Raspberry Pi: policy, can0, motors 1 and 2
+    python deploy_exo.py --limit 10 --dry-run --log run.csv --duration 20   # rehearsal on simulated motors
+    python deploy_exo.py --calibrate                    # zero while standing, then check the signs
+
+Every tick (CONTROL_DT_S = 0.02 s, on absolute deadlines): read both motors' multi-turn angle (0x92),
+speed and current (0x9C) and status (0x9A); turn them into hip angle and velocity (flexion positive, the
+standing zero and a sign per side); build the exo actor's 18-number observation exactly as in training
+(``smat_env.ExoObsHistory``, order ``EXO_OBS_LAYOUT``); run the controller (the policy in NumPy with the
+checkpoint's normaliser, the DOFC baseline of Lim et al. 2019, or zero torque); shape the command through
+the safety pipeline and send the current as a torque command (0xA1).
+
+Safety pipeline, in this order on every tick (``TorqueShaper``): reject NaN/inf -> clip to [-1, 1] -> x the
+per-hip limit -> soft-start ramp (and fade-out) -> torque-rate limit -> current = tau / K_T -> clamp, so
+that the commanded torque never exceeds ``--limit`` whatever the controller outputs.
+
+Faults latch (``DeployLoop``): stale or missing replies, a frozen encoder, hip angle or velocity outside a
+window, over-temperature, a motor error flag, a failed send, a non-finite controller output. Torque goes
+to zero, both motors get 0x80 (motor off: freewheel, back-drivable; never 0x81, which holds), the cause is
+logged and printed, and only an operator re-arms (``DeployLoop.operator_reset``; on the command line:
+start the program again). The motors' own CAN watchdog (0xB3) is set at start so a crashed computer also
+cuts torque. SIGINT/SIGTERM fade the torque out and switch the motors off; a second one stops at once.
+The motors get 0x80 on every exit path (``MotorPair`` is a context manager).
+
+Exit status: 0 finished (``--duration`` or an operator stop), 2 bad arguments or set-up error, 3 a fault
+latched, 1 an internal error (a bug; the motors are off and the traceback is printed).
+
+``--dry-run`` runs the same loop against simulated X8-25 motors (``SimulatedX8Motors``) answering on
+python-can's in-process ``virtual`` bus and moved by a walking hip trajectory; ``--inject FAULT`` makes
+one of the faults above happen ``--inject-at`` seconds after arming, for tests and operator rehearsal.
+The NumPy policy needs no torch on the Pi; only ``--export`` imports it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import enum
+import gc
+import itertools
+import math
+import os
+import queue
+import signal
+import struct
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Callable, Literal, Optional, Sequence
+
+import can
+import numpy as np
+import tyro
+
+from smat_env import CONTROL_DT_S, EXO_OBS_LAYOUT, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy
+
+SIDES = ("right", "left")  # index 0 = right, 1 = left, as in the observation (q_r before q_l)
+
+# --------------------------------------------------------------------------------------------------
+# MyActuator X8-25 CAN protocol (V3 / V4.2): CAN 2.0, 1 Mbit/s, standard 11-bit IDs, DLC 8, little-endian
+# --------------------------------------------------------------------------------------------------
+REQUEST_BASE_ID = 0x140  # request to motor n: 0x140 + n
+REPLY_BASE_ID = 0x240  # its reply: 0x240 + n
+CMD_MOTOR_OFF = 0x80  # freewheel, back-drivable: the e-stop
+CMD_READ_ANGLE = 0x92  # multi-turn output angle, int32 0.01 deg at bytes 4-7
+CMD_READ_STATUS1 = 0x9A  # temperature, voltage (uint16 0.1 V), error flags (uint16)
+CMD_READ_STATUS2 = 0x9C  # temperature, iq, speed, angle (same layout as the 0xA1 reply)
+CMD_TORQUE = 0xA1  # torque closed loop: int16 iq in 0.01 A at bytes 4-5
+CMD_SET_WATCHDOG = 0xB3  # the motor's CAN communication watchdog, uint32 ms at bytes 4-7 (0 = off)
+IQ_COUNTS_PER_A = 100  # iq unit 0.01 A
+ANGLE_COUNTS_PER_DEG = 100  # 0x92 unit 0.01 deg
+INT16_MAX = 32767
+MOTOR_ID_RANGE = (1, 32)  # MyActuator motor IDs
+X8_25_KT_RANGE_NM_PER_A = (1.9, 3.1)  # what public sources give at the output (gear ratio 9:1)
+ERROR_FLAGS = {
+    0x0002: "stall", 0x0004: "low voltage", 0x0008: "over-voltage", 0x0010: "over-current",
+    0x0040: "power overrun", 0x0100: "overspeed", 0x1000: "over-temperature",
+}
+POLL_COMMANDS = (CMD_READ_ANGLE, CMD_READ_STATUS2, CMD_READ_STATUS1)  # what one tick reads from each motor
+
+_FRAME_TORQUE = struct.Struct("<B3xh2x")  # 0xA1 request
+_FRAME_STATE = struct.Struct("<Bbhhh")  # 0xA1 / 0x9C reply: temp int8, iq int16, speed int16, angle int16
+_FRAME_ANGLE = struct.Struct("<B3xi")  # 0x92 reply
+_FRAME_STATUS1 = struct.Struct("<Bb2xHH")  # 0x9A reply
+_FRAME_U32 = struct.Struct("<B3xI")  # 0xB3 request and its echo
+
+
+def request_id(motor_id: int) -> int:
+    return REQUEST_BASE_ID + motor_id
+
+
+def reply_id(motor_id: int) -> int:
+    return REPLY_BASE_ID + motor_id
+
+
+def encode_torque_counts(iq_counts: int) -> bytes:
+    """0xA1 frame commanding ``iq_counts`` x 0.01 A."""
+    if not -INT16_MAX <= iq_counts <= INT16_MAX:
+        raise ValueError(f"torque current {iq_counts} x 0.01 A does not fit the frame's int16")
+    return _FRAME_TORQUE.pack(CMD_TORQUE, int(iq_counts))
+
+
+def encode_torque(iq_a: float) -> bytes:
+    """0xA1 frame commanding ``iq_a`` amperes (rounded to 0.01 A)."""
+    if not math.isfinite(iq_a):
+        raise ValueError(f"torque current {iq_a} A is not a finite number")
+    return encode_torque_counts(round(iq_a * IQ_COUNTS_PER_A))
+
+
+def encode_read(cmd: int) -> bytes:
+    """A read request (0x92, 0x9A, 0x9C): the command byte and seven zeros."""
+    if cmd not in (CMD_READ_ANGLE, CMD_READ_STATUS1, CMD_READ_STATUS2):
+        raise ValueError(f"0x{cmd:02X} is not a read command")
+    return bytes([cmd]) + bytes(7)
+
+
+def encode_motor_off() -> bytes:
+    return bytes([CMD_MOTOR_OFF]) + bytes(7)
+
+
+def encode_set_watchdog(timeout_ms: int) -> bytes:
+    """0xB3: the motor stops its output when no CAN command arrives for ``timeout_ms`` (0 disables)."""
+    if not 0 <= timeout_ms <= 0xFFFFFFFF:
+        raise ValueError(f"watchdog {timeout_ms} ms does not fit uint32")
+    return _FRAME_U32.pack(CMD_SET_WATCHDOG, int(timeout_ms))
+
+
+@dataclass(frozen=True)
+class MotorState:
+    """The 0xA1 / 0x9C reply: temperature (deg C), torque current (A), output speed (deg/s), angle (deg)."""
+
+    temp_c: int
+    iq_a: float
+    speed_dps: int
+    angle_deg: int  # 1 deg: too coarse for the policy, hence 0x92
+
+
+@dataclass(frozen=True)
+class MotorStatus:
+    """The 0x9A reply: temperature (deg C), bus voltage (V), error flags."""
+
+    temp_c: int
+    voltage_v: float
+    error_flags: int
+
+
+def _check_frame(data: bytes, cmd: int) -> None:
+    if len(data) != 8 or data[0] != cmd:
+        raise ValueError(f"not a 0x{cmd:02X} reply: {bytes(data).hex(' ')}")
+
+
+def decode_motor_state(data: bytes) -> MotorState:
+    """Decode a 0xA1 or 0x9C reply."""
+    if len(data) != 8 or data[0] not in (CMD_TORQUE, CMD_READ_STATUS2):
+        raise ValueError(f"not a 0xA1/0x9C reply: {bytes(data).hex(' ')}")
+    _, temp, iq, speed, angle = _FRAME_STATE.unpack(bytes(data))
+    return MotorState(temp, iq / IQ_COUNTS_PER_A, speed, angle)
+
+
+def decode_angle_counts(data: bytes) -> int:
+    """Decode a 0x92 reply to the multi-turn output angle in 0.01 deg counts (exact, for the frozen check)."""
+    _check_frame(data, CMD_READ_ANGLE)
+    return _FRAME_ANGLE.unpack(bytes(data))[1]
+
+
+def decode_multi_turn_angle(data: bytes) -> float:
+    """Decode a 0x92 reply to degrees."""
+    return decode_angle_counts(data) / ANGLE_COUNTS_PER_DEG
+
+
+def decode_status1(data: bytes) -> MotorStatus:
+    """Decode a 0x9A reply."""
+    _check_frame(data, CMD_READ_STATUS1)
+    _, temp, voltage, flags = _FRAME_STATUS1.unpack(bytes(data))
+    return MotorStatus(temp, voltage / 10.0, flags)
+
+
+def decode_watchdog_echo(data: bytes) -> int:
+    """Decode the 0xB3 echo to the timeout (ms) the motor accepted."""
+    _check_frame(data, CMD_SET_WATCHDOG)
+    return _FRAME_U32.unpack(bytes(data))[1]
+
+
+def describe_error_flags(flags: int) -> str:
+    names = [name for bit, name in ERROR_FLAGS.items() if flags & bit]
+    unknown = flags & ~sum(ERROR_FLAGS)
+    if unknown:
+        names.append(f"unknown bits 0x{unknown:04X}")
+    return ", ".join(names) if names else "none"
+
+
+# --------------------------------------------------------------------------------------------------
+# The two motors on one bus
+# --------------------------------------------------------------------------------------------------
+SEND_TIMEOUT_S = 0.005  # a send that cannot leave within 5 ms (full TX queue, bus-off) is a failed send
+
+
+class SendFailed(Exception):
+    """A frame could not be put on the bus."""
+
+
+class SetupError(Exception):
+    """The device is not ready to run (bus, motors, policy file); the message says what to do."""
+
+
+@dataclass
+class MotorSample:
+    """One tick's readings from one motor (all three poll replies arrived)."""
+
+    angle_counts: int  # multi-turn output angle, 0.01 deg
+    speed_dps: int  # output speed, deg/s
+    iq_a: float  # measured torque current, A
+    temp_c: int
+    voltage_v: float
+    error_flags: int
+
+
+class MotorPair:
+    """The right and left X8-25 on one CAN bus. Leaving the ``with`` block always sends 0x80 to both."""
+
+    def __init__(self, bus: can.BusABC, motor_ids: tuple[int, int], reply_timeout_s: float) -> None:
+        self.bus = bus
+        self.ids = tuple(motor_ids)
+        self.reply_timeout_s = reply_timeout_s
+        self._side_of_reply = {reply_id(mid): i for i, mid in enumerate(self.ids)}
+        self.last_torque_reply: list[Optional[MotorState]] = [None, None]
+        self.off_acknowledged = [False, False]
+        self.read_errors = 0
+        self._fail_next_torque_send = False  # dry-run fault injection only (see FaultInjector)
+
+    def __enter__(self) -> "MotorPair":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.motors_off()
+
+    def _send(self, side: int, data: bytes) -> None:
+        msg = can.Message(arbitration_id=request_id(self.ids[side]), data=data, is_extended_id=False)
+        try:
+            self.bus.send(msg, timeout=SEND_TIMEOUT_S)
+        except can.CanError as exc:
+            raise SendFailed(f"{describe_motor(side, self.ids)}: 0x{data[0]:02X} frame not sent "
+                             f"({type(exc).__name__}: {exc})") from None
+
+    def _replies(self, wanted: set[tuple[int, int]], timeout_s: float) -> dict[tuple[int, int], bytes]:
+        """Collect replies keyed (side, command byte) until all ``wanted`` arrived or the timeout passed."""
+        got: dict[tuple[int, int], bytes] = {}
+        deadline = time.perf_counter() + timeout_s
+        while True:
+            remaining = deadline - time.perf_counter()
+            try:
+                msg = self.bus.recv(timeout=max(0.0, remaining))
+            except can.CanError:  # a read error counts as missing replies (stale after a few ticks)
+                self.read_errors += 1
+                return got
+            if msg is None:
+                if remaining <= 0:
+                    return got
+                continue
+            key = self._key(msg)
+            if key is None:
+                continue
+            if key[1] == CMD_TORQUE:  # the previous tick's 0xA1 echo: keep its current for the log
+                self.last_torque_reply[key[0]] = decode_motor_state(msg.data)
+            if key in wanted:
+                got[key] = bytes(msg.data)
+                if wanted.issubset(got):
+                    return got
+
+    def _key(self, msg: can.Message) -> Optional[tuple[int, int]]:
+        if msg.is_extended_id or msg.is_error_frame or msg.dlc != 8:
+            return None
+        side = self._side_of_reply.get(msg.arbitration_id)
+        return None if side is None else (side, msg.data[0])
+
+    def _drain(self) -> None:
+        """Drop late replies to an earlier poll so they cannot pass for this tick's."""
+        while True:
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanError:
+                self.read_errors += 1
+                return
+            if msg is None:
+                return
+            key = self._key(msg)
+            if key is not None and key[1] == CMD_TORQUE:
+                self.last_torque_reply[key[0]] = decode_motor_state(msg.data)
+
+    def start(self, watchdog_ms: int) -> list[MotorStatus]:
+        """Switch both off (known state), set the comm watchdog, read their status. Raises SetupError."""
+        for side in (0, 1):
+            self._send(side, encode_motor_off())
+        self._replies({(s, CMD_MOTOR_OFF) for s in (0, 1)}, 0.05)
+        for side in (0, 1):
+            self._send(side, encode_set_watchdog(watchdog_ms))
+        echoes = self._replies({(s, CMD_SET_WATCHDOG) for s in (0, 1)}, 0.1)
+        for side in (0, 1):
+            if (side, CMD_SET_WATCHDOG) not in echoes:
+                raise SetupError(f"{describe_motor(side, self.ids)} did not answer 0xB3: check its power, the CAN "
+                                 "wiring and 120 Ohm termination, the motor ID and the bus bitrate (1 Mbit/s)")
+            accepted = decode_watchdog_echo(echoes[(side, CMD_SET_WATCHDOG)])
+            if accepted != watchdog_ms:
+                raise SetupError(f"{describe_motor(side, self.ids)} set its watchdog to {accepted} ms, not "
+                                 f"{watchdog_ms} ms")
+        for side in (0, 1):
+            self._send(side, encode_read(CMD_READ_STATUS1))
+        status = self._replies({(s, CMD_READ_STATUS1) for s in (0, 1)}, 0.1)
+        if len(status) != 2:
+            raise SetupError("a motor did not answer its status request (0x9A)")
+        return [decode_status1(status[(s, CMD_READ_STATUS1)]) for s in (0, 1)]
+
+    def poll(self) -> list[Optional[MotorSample]]:
+        """Request angle, state and status from both motors; None for a motor whose replies did not all come."""
+        self._drain()
+        for side in (0, 1):
+            for cmd in POLL_COMMANDS:
+                self._send(side, encode_read(cmd))
+        got = self._replies({(s, c) for s in (0, 1) for c in POLL_COMMANDS}, self.reply_timeout_s)
+        samples: list[Optional[MotorSample]] = []
+        for side in (0, 1):
+            if not all((side, c) in got for c in POLL_COMMANDS):
+                samples.append(None)
+                continue
+            state = decode_motor_state(got[(side, CMD_READ_STATUS2)])
+            status = decode_status1(got[(side, CMD_READ_STATUS1)])
+            samples.append(MotorSample(decode_angle_counts(got[(side, CMD_READ_ANGLE)]), state.speed_dps,
+                                       state.iq_a, status.temp_c, status.voltage_v, status.error_flags))
+        return samples
+
+    def command_current(self, iq_counts: Sequence[int]) -> None:
+        """Send 0xA1 to both motors (counts of 0.01 A, motor frame). Raises SendFailed."""
+        for side in (0, 1):
+            if self._fail_next_torque_send:
+                self._fail_next_torque_send = False
+                raise SendFailed(f"{describe_motor(side, self.ids)}: 0xA1 frame not sent "
+                                 "(CanOperationError: injected send failure)")
+            self._send(side, encode_torque_counts(int(iq_counts[side])))
+
+    def motors_off(self, wait_for_ack_s: float = 0.005) -> list[bool]:
+        """0x80 to both motors; never raises. Returns which ones acknowledged. Safe to call repeatedly."""
+        for side in (0, 1):
+            try:
+                self._send(side, encode_motor_off())
+            except SendFailed:
+                pass  # the other motor still gets its 0x80; the motor's own watchdog cuts this one
+        try:
+            acks = self._replies({(s, CMD_MOTOR_OFF) for s in (0, 1)}, wait_for_ack_s)
+        except Exception:  # a broken bus must not stop the shutdown path
+            acks = {}
+        self.off_acknowledged = [(s, CMD_MOTOR_OFF) in acks for s in (0, 1)]
+        return list(self.off_acknowledged)
+
+
+def describe_motor(side: int, motor_ids: Sequence[int]) -> str:
+    return f"{SIDES[side]} motor (id {motor_ids[side]})"
+
+
+# --------------------------------------------------------------------------------------------------
+# Calibration: the standing zero, a direction sign per side, the torque constant
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class Calibration:
+    """Motor frame -> hip frame (flexion positive): q = sign * (angle - zero)."""
+
+    zero_deg: list[float]  # motor output angle (deg) that means hip angle 0, [right, left]
+    sign: tuple[int, int]  # +1 where a positive motor angle is hip flexion
+    kt_nm_per_a: float  # output torque per ampere of iq
+
+    def hip_state(self, samples: Sequence[MotorSample]) -> np.ndarray:
+        """[q_r, q_l, dq_r, dq_l] in rad and rad/s."""
+        q = [self.sign[s] * math.radians(samples[s].angle_counts / ANGLE_COUNTS_PER_DEG - self.zero_deg[s])
+             for s in (0, 1)]
+        dq = [self.sign[s] * math.radians(samples[s].speed_dps) for s in (0, 1)]
+        return np.array(q + dq)
+
+
+class StandingZero:
+    """Averages both motor angles while the wearer stands still; refuses if they moved."""
+
+    def __init__(self, ticks: int, max_range_deg: float = 3.0, max_speed_dps: float = 20.0) -> None:
+        self.ticks, self.max_range_deg, self.max_speed_dps = ticks, max_range_deg, max_speed_dps
+        self._angles: list[list[float]] = [[], []]
+        self._peak_speed = [0.0, 0.0]
+
+    def add(self, samples: Sequence[MotorSample]) -> None:
+        for s in (0, 1):
+            self._angles[s].append(samples[s].angle_counts / ANGLE_COUNTS_PER_DEG)
+            self._peak_speed[s] = max(self._peak_speed[s], abs(samples[s].speed_dps))
+
+    @property
+    def done(self) -> bool:
+        return len(self._angles[0]) >= self.ticks
+
+    def result(self) -> list[float]:
+        """The zero angles (deg); raises ValueError naming the side that moved."""
+        for s in (0, 1):
+            spread = max(self._angles[s]) - min(self._angles[s])
+            if spread > self.max_range_deg or self._peak_speed[s] > self.max_speed_dps:
+                raise ValueError(f"{SIDES[s]} hip moved while zeroing ({spread:.1f} deg, "
+                                 f"{self._peak_speed[s]:.0f} deg/s): the wearer must stand still")
+        return [float(np.mean(a)) for a in self._angles]
+
+
+# --------------------------------------------------------------------------------------------------
+# Controllers: the trained policy, the DOFC baseline, zero torque. Input [q_r, q_l, dq_r, dq_l]; output u.
+# --------------------------------------------------------------------------------------------------
+class PolicyController:
+    """The trained exo actor pi_e on the exact 18-number observation it was trained on."""
+
+    name = "policy"
+
+    def __init__(self, policy: ExoPolicy) -> None:
+        self.policy = policy
+        self.history = ExoObsHistory()
+
+    def reset(self, hip: np.ndarray) -> None:
+        self.history.reset(*hip)
+
+    def __call__(self, hip: np.ndarray) -> np.ndarray:
+        self.history.push_state(*hip)
+        u = self.policy(self.history.observation())
+        # The history holds the policy's own clipped command (as in training), not the shaped torque.
+        self.history.push_action(*np.clip(np.nan_to_num(u, nan=0.0), -1.0, 1.0))
+        return u
+
+
+class DofcController:
+    """Delayed output feedback (Lim et al. 2019): y = sin q_r - sin q_l; tau_r = k y(t - dt), tau_l = -tau_r."""
+
+    name = "dofc"
+
+    def __init__(self, kappa_nm: float, delay_s: float, limit_nm: float, dt_s: float = CONTROL_DT_S) -> None:
+        self.kappa_nm, self.limit_nm = kappa_nm, limit_nm
+        self.delay_ticks = round(delay_s / dt_s)
+        self._y: deque[float] = deque(maxlen=self.delay_ticks + 1)
+
+    def reset(self, hip: np.ndarray) -> None:
+        # No history yet means no delayed output: assist starts once a full delay has been observed.
+        self._y.clear()
+        self._y.extend([0.0] * self.delay_ticks)
+
+    def __call__(self, hip: np.ndarray) -> np.ndarray:
+        self._y.append(math.sin(hip[0]) - math.sin(hip[1]))
+        tau_r = self.kappa_nm * self._y[0]
+        if self.limit_nm == 0.0:
+            return np.zeros(2)
+        return np.array([tau_r, -tau_r]) / self.limit_nm  # u, so the pipeline applies the same limit
+
+
+class ZeroController:
+    """Zero torque: the paper's no-assist condition (device worn, back-drivable)."""
+
+    name = "zero"
+
+    def reset(self, hip: np.ndarray) -> None:
+        pass
+
+    def __call__(self, hip: np.ndarray) -> np.ndarray:
+        return np.zeros(2)
+
+
+# --------------------------------------------------------------------------------------------------
+# The safety pipeline on the command
+# --------------------------------------------------------------------------------------------------
+def torque_of_counts(counts, kt_nm_per_a: float):
+    """Output torque (N m) of a current in 0.01 A counts: the one formula used for commands and their limit."""
+    return counts / IQ_COUNTS_PER_A * kt_nm_per_a
+
+
+def max_current_counts(limit_nm: float, kt_nm_per_a: float) -> int:
+    """The largest current (0.01 A counts) whose torque does not exceed the limit."""
+    n = min(INT16_MAX, math.floor(limit_nm / kt_nm_per_a * IQ_COUNTS_PER_A))
+    while n > 0 and torque_of_counts(n, kt_nm_per_a) > limit_nm:
+        n -= 1  # float rounding must not let the last count exceed the limit
+    return max(n, 0)
+
+
+@dataclass
+class ShapedCommand:
+    u: np.ndarray  # controller output after reject + clip, [u_r, u_l]
+    tau_nm: np.ndarray  # commanded hip torque (flexion positive) after ramp, rate limit and clamp
+    iq_counts: np.ndarray  # the hip-frame current in 0.01 A (int)
+    finite: bool  # False: the controller output had NaN/inf (a fault)
+
+
+class TorqueShaper:
+    """reject NaN/inf -> clip [-1, 1] -> x limit -> soft-start gain -> rate limit -> tau / K_T -> clamp."""
+
+    def __init__(self, limit_nm: float, kt_nm_per_a: float, rate_limit_nm_per_s: float,
+                 dt_s: float = CONTROL_DT_S) -> None:
+        self.limit_nm, self.kt_nm_per_a = float(limit_nm), float(kt_nm_per_a)
+        self.max_step_nm = rate_limit_nm_per_s * dt_s
+        self.max_counts = max_current_counts(self.limit_nm, self.kt_nm_per_a)
+        self.tau_prev_nm = np.zeros(2)
+
+    def reset(self) -> None:
+        self.tau_prev_nm = np.zeros(2)
+
+    def shape(self, u_raw, gain: float) -> ShapedCommand:
+        u = np.array(u_raw, dtype=np.float64).reshape(2)
+        finite = bool(np.all(np.isfinite(u)))
+        if not finite:
+            u = np.zeros(2)
+        u = np.clip(u, -1.0, 1.0)
+        tau = u * self.limit_nm
+        tau = tau * min(max(float(gain), 0.0), 1.0) if math.isfinite(gain) else np.zeros(2)
+        tau = self.tau_prev_nm + np.clip(tau - self.tau_prev_nm, -self.max_step_nm, self.max_step_nm)
+        # Truncate toward zero so quantising to 0.01 A can only lower the torque, then clamp to the limit.
+        counts = np.clip(np.trunc(tau / self.kt_nm_per_a * IQ_COUNTS_PER_A), -self.max_counts, self.max_counts)
+        counts = counts.astype(np.int64)
+        tau_cmd = torque_of_counts(counts, self.kt_nm_per_a)
+        self.tau_prev_nm = tau_cmd  # rate-limit what was really commanded
+        return ShapedCommand(u, tau_cmd, counts, finite)
+
+
+# --------------------------------------------------------------------------------------------------
+# Safety checks on the readings: one small piece per thing checked
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Fault:
+    code: str  # one of FAULT_CODES (or zeroing_failed, log_failed, internal_error)
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.code}: {self.message}"
+
+
+FAULT_CODES = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window", "over_temperature",
+               "motor_error", "send_failed", "non_finite_output")
+
+
+class StaleReplies:
+    """A motor whose replies are missing for ``max_missed`` consecutive ticks has stopped answering."""
+
+    def __init__(self, max_missed: int) -> None:
+        self.max_missed, self.missed = max_missed, [0, 0]
+
+    def check(self, samples: Sequence[Optional[MotorSample]], ids: Sequence[int]) -> Optional[Fault]:
+        for s in (0, 1):
+            self.missed[s] = 0 if samples[s] is not None else self.missed[s] + 1
+            if self.missed[s] >= self.max_missed:
+                return Fault("stale_reply", f"{describe_motor(s, ids)} sent no complete reply for "
+                                            f"{self.missed[s]} ticks")
+        return None
+
+
+class FrozenEncoder:
+    """An angle identical to 0.01 deg for ``max_ticks`` ticks while worn and running is a stuck encoder."""
+
+    def __init__(self, max_ticks: int) -> None:
+        self.max_ticks, self.same, self.last = max_ticks, [0, 0], [None, None]
+
+    def reset(self) -> None:
+        self.same, self.last = [0, 0], [None, None]
+
+    def check(self, samples: Sequence[Optional[MotorSample]], ids: Sequence[int]) -> Optional[Fault]:
+        for s in (0, 1):
+            if samples[s] is None:
+                continue
+            angle = samples[s].angle_counts
+            self.same[s] = self.same[s] + 1 if angle == self.last[s] else 0
+            self.last[s] = angle
+            if self.same[s] >= self.max_ticks:
+                return Fault("frozen_encoder", f"{describe_motor(s, ids)} angle stuck at {angle / 100:.2f} deg "
+                                               f"for {self.same[s]} ticks")
+        return None
+
+
+def check_motor_error(sample: MotorSample, side: int, ids: Sequence[int]) -> Optional[Fault]:
+    if sample.error_flags:
+        return Fault("motor_error", f"{describe_motor(side, ids)} reports error flags 0x{sample.error_flags:04X} "
+                                    f"({describe_error_flags(sample.error_flags)})")
+    return None
+
+
+def check_temperature(sample: MotorSample, side: int, ids: Sequence[int], max_c: float) -> Optional[Fault]:
+    if sample.temp_c > max_c:
+        return Fault("over_temperature", f"{describe_motor(side, ids)} at {sample.temp_c} deg C exceeds {max_c:g}")
+    return None
+
+
+def check_velocity_window(dq_rad_s: float, side: int, max_dps: float) -> Optional[Fault]:
+    if abs(math.degrees(dq_rad_s)) > max_dps:
+        return Fault("velocity_window", f"{SIDES[side]} hip velocity {math.degrees(dq_rad_s):.0f} deg/s outside "
+                                        f"+-{max_dps:g} deg/s")
+    return None
+
+
+def check_angle_window(q_rad: float, side: int, window_deg: tuple[float, float]) -> Optional[Fault]:
+    lo, hi = window_deg
+    if not lo <= math.degrees(q_rad) <= hi:
+        return Fault("angle_window", f"{SIDES[side]} hip angle {math.degrees(q_rad):.1f} deg outside "
+                                     f"[{lo:g}, {hi:g}] deg")
+    return None
+
+
+# --------------------------------------------------------------------------------------------------
+# The tick log: a CSV row per tick, written and fsynced by a thread so a slow SD card cannot stall the loop
+# --------------------------------------------------------------------------------------------------
+LOG_COLUMNS = (  # name, format, meaning (the README table is this list)
+    ("t_s", "{:.4f}", "time since the loop started (s)"),
+    ("tick", "{:d}", "tick index"),
+    ("state", "{}", "zeroing, ramp, assist, fade, fault or off"),
+    ("fresh", "{}", "which motors answered all polls this tick: RL both, R- right only, -L left only, -- none"),
+    ("q_r_rad", "{:.6f}", "right hip flexion angle (rad, flexion positive; nan while zeroing)"),
+    ("q_l_rad", "{:.6f}", "left hip flexion angle (rad)"),
+    ("dq_r_rad_s", "{:.5f}", "right hip velocity (rad/s)"),
+    ("dq_l_rad_s", "{:.5f}", "left hip velocity (rad/s)"),
+    ("u_r", "{:.4f}", "controller output u_r after NaN reject and clip to [-1, 1]"),
+    ("u_l", "{:.4f}", "controller output u_l"),
+    ("tau_r_nm", "{:.3f}", "commanded right hip torque (N m, flexion positive) after the whole pipeline"),
+    ("tau_l_nm", "{:.3f}", "commanded left hip torque (N m)"),
+    ("iq_cmd_r_a", "{:.2f}", "current sent to the right motor (A, motor frame)"),
+    ("iq_cmd_l_a", "{:.2f}", "current sent to the left motor (A, motor frame)"),
+    ("iq_r_a", "{:.2f}", "current measured by the right motor (A, motor frame, 0x9C)"),
+    ("iq_l_a", "{:.2f}", "current measured by the left motor (A)"),
+    ("temp_r_c", "{:.0f}", "right motor temperature (deg C)"),
+    ("temp_l_c", "{:.0f}", "left motor temperature (deg C)"),
+    ("period_ms", "{:.3f}", "time since the previous tick started (ms; 20 nominal)"),
+    ("compute_ms", "{:.3f}", "controller + safety pipeline time this tick (ms)"),
+    ("cause", "{}", "fault cause (state fault) or stop cause (SIGINT, SIGTERM, duration)"),
+)
+LOG_FSYNC_EVERY_S = 1.0
+
+
+def _format_cell(fmt: str, value) -> str:
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return "nan" if math.isnan(value) else str(value)
+        value += 0.0  # -0.0 -> 0.0
+    return fmt.format(value)
+
+
+class TickLog:
+    """CSV of every tick. Rows are queued by the loop; a writer thread flushes and fsyncs every second."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.error: Optional[BaseException] = None
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: Optional[threading.Thread] = None
+
+    def __enter__(self) -> "TickLog":
+        try:
+            self._file = open(self.path, "w", newline="", encoding="utf-8")
+        except OSError as exc:
+            raise SetupError(f"cannot write the log {self.path}: {exc.strerror}") from None
+        self._writer = csv.writer(self._file)
+        self._writer.writerow([name for name, _, _ in LOG_COLUMNS])
+        self._thread = threading.Thread(target=self._run, name="tick-log", daemon=True)
+        self._thread.start()
+        return self
+
+    def write(self, row: tuple) -> None:
+        self._queue.put(row)
+
+    def _run(self) -> None:
+        last_sync = time.monotonic()
+        formats = [fmt for _, fmt, _ in LOG_COLUMNS]
+        while True:
+            try:
+                row = self._queue.get(timeout=0.2)
+            except queue.Empty:
+                row = ()
+            if row is None:
+                break
+            try:
+                if row:
+                    self._writer.writerow([_format_cell(f, v) for f, v in zip(formats, row)])
+                if time.monotonic() - last_sync >= LOG_FSYNC_EVERY_S:
+                    self._sync()
+                    last_sync = time.monotonic()
+            except Exception as exc:  # the loop sees this and latches a fault
+                self.error = exc
+                break
+        with contextlib.suppress(Exception):
+            self._sync()
+
+    def _sync(self) -> None:
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def __exit__(self, *exc) -> None:
+        self._queue.put(None)
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self._file.close()
+
+
+# --------------------------------------------------------------------------------------------------
+# The loop
+# --------------------------------------------------------------------------------------------------
+class LoopState(str, enum.Enum):
+    ZEROING = "zeroing"  # motors off, wearer standing, angles averaged
+    RAMP = "ramp"  # armed, soft-start gain rising 0 -> 1
+    ASSIST = "assist"  # full gain
+    FADE = "fade"  # stop requested, gain falling to 0
+    FAULT = "fault"  # latched: torque zero, motors off, until operator_reset()
+    OFF = "off"  # finished, motors off
+
+
+@dataclass
+class LoopSettings:
+    """What the loop needs besides its parts; ``Args.loop_settings()`` fills it from the CLI."""
+
+    dt_s: float = CONTROL_DT_S
+    zero_ticks: int = 50  # 0 = no standing zero (the calibration's zero is used)
+    ramp_s: float = 2.0
+    fade_s: float = 0.5
+    duration_s: Optional[float] = None
+    stale_ticks: int = 3
+    frozen_ticks: int = 50
+    angle_window_deg: tuple[float, float] = (-35.0, 70.0)
+    velocity_max_dps: float = 400.0
+    temp_max_c: float = 70.0
+    exit_on_fault: bool = True  # the command line ends on a fault; an embedding program may call operator_reset
+
+
+class DeployLoop:
+    """One call to ``tick()`` = one control step: read, check, control, shape, command, log."""
+
+    def __init__(self, motors: MotorPair, controller, shaper: TorqueShaper, calibration: Calibration,
+                 settings: LoopSettings, log: Optional[TickLog] = None,
+                 injector: Optional["FaultInjector"] = None) -> None:
+        self.motors, self.controller, self.shaper = motors, controller, shaper
+        self.calibration, self.settings, self.log, self.injector = calibration, settings, log, injector
+        self.stale = StaleReplies(settings.stale_ticks)
+        self.frozen = FrozenEncoder(settings.frozen_ticks)
+        self.zeroing = StandingZero(settings.zero_ticks) if settings.zero_ticks > 0 else None
+        self.state = LoopState.ZEROING if self.zeroing else LoopState.RAMP
+        self.cause = ""
+        self.fault: Optional[Fault] = None
+        self.faults: list[Fault] = []
+        self.internal_error_traceback: Optional[str] = None
+        self.tick_index = -1
+        self.armed_ticks = 0  # ticks since arming (ramp + assist)
+        self.gain = 0.0
+        self._fade_from, self._fade_ticks = 0.0, 0
+        self._needs_reset = True
+        self._stop_cause: Optional[str] = None
+        self._stop_now = False
+        self.last_samples: list[Optional[MotorSample]] = [None, None]
+        self.fresh = [False, False]
+        self.hip = np.full(4, np.nan)
+        self.u = np.zeros(2)
+        self.tau_nm = np.zeros(2)
+        self.iq_cmd_counts = np.zeros(2, dtype=np.int64)
+        self.compute_s: list[float] = []
+        self.compute_this_tick_s = math.nan
+        self.busy_s: list[float] = []  # whole tick: CAN I/O + checks + control + log
+        self._t0: Optional[float] = None
+
+    # ---- operator interface ----
+    def request_stop(self, cause: str, immediate: bool = False) -> None:
+        """Fade out and switch off (SIGINT, SIGTERM, duration); ``immediate`` skips the fade."""
+        if self._stop_cause is None:
+            self._stop_cause = cause
+        self._stop_now = self._stop_now or immediate
+
+    def operator_reset(self) -> None:
+        """The only way out of a latched fault: re-arm with a fresh soft start."""
+        if self.state is not LoopState.FAULT:
+            raise RuntimeError(f"operator_reset in state {self.state.value}: only a latched fault needs a reset")
+        self.state, self.cause, self.fault = LoopState.RAMP, "", None
+        self.armed_ticks, self._needs_reset = 0, True
+        self.stale = StaleReplies(self.settings.stale_ticks)
+        self.frozen.reset()
+        self.shaper.reset()
+
+    @property
+    def commanded_torque_nm(self) -> np.ndarray:
+        return self.tau_nm.copy()
+
+    # ---- the tick ----
+    def tick(self, period_s: float = math.nan) -> bool:
+        """Run one control step; False when the loop is over (off, or a fault with exit_on_fault)."""
+        if self.state is LoopState.OFF:
+            return False
+        now = time.perf_counter()
+        self._t0 = now if self._t0 is None else self._t0
+        self.tick_index += 1
+        self.u, self.compute_this_tick_s = np.full(2, np.nan), math.nan  # nan in the log: no controller ran
+        self.fresh = [False, False]
+        try:
+            keep_going = self._step()
+        except Exception as exc:  # a bug: still zero torque, 0x80, and a cause in the log
+            self.internal_error_traceback = traceback.format_exc()
+            keep_going = self._latch(Fault("internal_error", f"{type(exc).__name__}: {exc}"))
+        self._log_row(now, period_s)
+        self.busy_s.append(time.perf_counter() - now)
+        return keep_going
+
+    def _step(self) -> bool:
+        if self.injector is not None:
+            self.injector.before_tick(self)
+        try:
+            samples = self.motors.poll()
+        except SendFailed as exc:
+            return self._latch(Fault("send_failed", str(exc)))
+        self.fresh = [s is not None for s in samples]
+        for s in (0, 1):
+            if samples[s] is not None:
+                self.last_samples[s] = samples[s]
+        if self.log is not None and self.log.error is not None:
+            return self._latch(Fault("log_failed", f"writing {self.log.path} failed: {self.log.error}"))
+
+        if self.state is LoopState.FAULT:  # latched: keep reading for the log, never command torque
+            return not self.settings.exit_on_fault and self._stop_cause is None
+        if self._stop_cause is not None and (self._stop_now or self.state is LoopState.ZEROING):
+            return self._switch_off()
+
+        fault = self._check_motors(samples)
+        if fault is not None:
+            return self._latch(fault)
+        if any(s is None for s in self.last_samples):
+            return True  # nothing read yet: no torque until both motors have answered (or went stale)
+        if self.state is LoopState.ZEROING:
+            fault = self._zeroing_step(samples)
+            if fault is not None:
+                return self._latch(fault)
+            if self.state is LoopState.ZEROING:
+                return True  # still standing; the tick that completes the zero is the first armed one
+        self.hip = self.calibration.hip_state(self.last_samples)
+        fault = self._check_hip(samples)
+        if fault is not None:
+            return self._latch(fault)
+
+        if self._stop_cause is not None and self.state in (LoopState.RAMP, LoopState.ASSIST):
+            self.state, self._fade_from, self._fade_ticks = LoopState.FADE, self.gain, 0
+        self.gain = self._next_gain()
+
+        t_compute = time.perf_counter()
+        if self._needs_reset:
+            self.controller.reset(self.hip)
+            self._needs_reset = False
+        u_raw = self.controller(self.hip)
+        shaped = self.shaper.shape(u_raw, self.gain)
+        if not shaped.finite:
+            self.u = np.array(u_raw, dtype=np.float64).reshape(2)  # log what the controller really said
+            return self._latch(Fault("non_finite_output", f"{self.controller.name} controller output "
+                                                          f"{self.u.tolist()} is not finite"))
+        self.u = shaped.u
+        iq_motor = np.array([self.calibration.sign[s] * shaped.iq_counts[s] for s in (0, 1)], dtype=np.int64)
+        self.compute_this_tick_s = time.perf_counter() - t_compute
+        self.compute_s.append(self.compute_this_tick_s)
+        try:
+            self.motors.command_current(iq_motor)
+        except SendFailed as exc:
+            return self._latch(Fault("send_failed", str(exc)))
+        self.tau_nm, self.iq_cmd_counts = shaped.tau_nm, iq_motor
+
+        if self.state is LoopState.FADE and self.gain <= 0.0:
+            return self._switch_off()
+        if self.state in (LoopState.RAMP, LoopState.ASSIST):
+            self.armed_ticks += 1
+            duration_s = self.settings.duration_s
+            if duration_s is not None and self.armed_ticks * self.settings.dt_s >= duration_s - 1e-9:
+                self.request_stop("duration")
+        return True
+
+    def _check_motors(self, samples: Sequence[Optional[MotorSample]]) -> Optional[Fault]:
+        """What the motors report: replies, error flags, temperature, speed (|hip speed| = |motor speed|)."""
+        ids = self.motors.ids
+        fault = self.stale.check(samples, ids)
+        if fault is not None:
+            return fault
+        for s, sample in enumerate(self.last_samples):  # a missed tick or two: the last readings hold
+            if sample is None:
+                continue
+            fault = (check_motor_error(sample, s, ids)
+                     or check_temperature(sample, s, ids, self.settings.temp_max_c)
+                     or check_velocity_window(math.radians(self.calibration.sign[s] * sample.speed_dps), s,
+                                              self.settings.velocity_max_dps))
+            if fault is not None:
+                return fault
+        return None
+
+    def _check_hip(self, samples: Sequence[Optional[MotorSample]]) -> Optional[Fault]:
+        """What needs the zero: the angle window, and a frozen encoder (standing still is expected before)."""
+        for s in (0, 1):
+            fault = check_angle_window(self.hip[s], s, self.settings.angle_window_deg)
+            if fault is not None:
+                return fault
+        return self.frozen.check(samples, self.motors.ids)
+
+    def _zeroing_step(self, samples: Sequence[Optional[MotorSample]]) -> Optional[Fault]:
+        if all(s is not None for s in samples):
+            self.zeroing.add(samples)
+        if not self.zeroing.done:
+            return None
+        try:
+            self.calibration.zero_deg = self.zeroing.result()
+        except ValueError as exc:
+            return Fault("zeroing_failed", str(exc))
+        self.state, self.armed_ticks, self._needs_reset = LoopState.RAMP, 0, True
+        return None
+
+    def _next_gain(self) -> float:
+        dt = self.settings.dt_s
+        if self.state is LoopState.FADE:
+            self._fade_ticks += 1
+            return self._fade_from * max(0.0, 1.0 - self._fade_ticks * dt / self.settings.fade_s)
+        gain = min(1.0, (self.armed_ticks + 1) * dt / self.settings.ramp_s)
+        if gain >= 1.0:
+            self.state = LoopState.ASSIST
+        return gain
+
+    def _latch(self, fault: Fault) -> bool:
+        """Zero torque, 0x80 to both motors, remember why. Only operator_reset() leaves this state."""
+        self.motors.motors_off()
+        self.state, self.fault, self.cause = LoopState.FAULT, fault, str(fault)
+        self.faults.append(fault)
+        self.tau_nm, self.iq_cmd_counts, self.gain = np.zeros(2), np.zeros(2, dtype=np.int64), 0.0
+        self.shaper.reset()
+        return not self.settings.exit_on_fault
+
+    def _switch_off(self) -> bool:
+        self.motors.motors_off()
+        self.state, self.cause = LoopState.OFF, self._stop_cause or ""
+        self.tau_nm, self.iq_cmd_counts, self.gain = np.zeros(2), np.zeros(2, dtype=np.int64), 0.0
+        return False
+
+    def _log_row(self, t_start: float, period_s: float) -> None:
+        if self.log is None:
+            return
+        if self.state is LoopState.FADE and not self.cause:
+            self.cause = self._stop_cause or ""
+        meas = [s.iq_a if s else math.nan for s in self.last_samples]
+        temp = [float(s.temp_c) if s else math.nan for s in self.last_samples]
+        q = self.hip if self.state is not LoopState.ZEROING else [math.nan, math.nan, *self._zeroing_speeds()]
+        compute_ms = self.compute_this_tick_s * 1e3
+        fresh = "".join(c if ok else "-" for c, ok in zip("RL", self.fresh))
+        self.log.write((
+            t_start - self._t0, self.tick_index, self.state.value, fresh,
+            float(q[0]), float(q[1]), float(q[2]), float(q[3]),
+            float(self.u[0]), float(self.u[1]), float(self.tau_nm[0]), float(self.tau_nm[1]),
+            self.iq_cmd_counts[0] / IQ_COUNTS_PER_A, self.iq_cmd_counts[1] / IQ_COUNTS_PER_A,
+            meas[0], meas[1], temp[0], temp[1], period_s * 1e3, compute_ms, self.cause,
+        ))
+
+    def _zeroing_speeds(self) -> list[float]:
+        return [self.calibration.sign[s] * math.radians(self.last_samples[s].speed_dps) if self.last_samples[s]
+                else math.nan for s in (0, 1)]
+
+
+# --------------------------------------------------------------------------------------------------
+# Soft real-time scheduling on absolute deadlines
+# --------------------------------------------------------------------------------------------------
+class RealTimeLoop:
+    """Calls ``tick(period_s)`` at t0 + k*dt; a late tick counts an overrun and skips missed slots (no burst)."""
+
+    def __init__(self, dt_s: float = CONTROL_DT_S, clock: Callable[[], float] = time.perf_counter,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        self.dt_s, self.clock, self.sleep = dt_s, clock, sleep
+        self.periods_s: list[float] = []
+        self.overruns = 0
+        self.ticks = 0
+
+    def run(self, tick: Callable[[float], bool]) -> None:
+        t0 = self.clock()
+        k, last_start = 0, None
+        while True:
+            deadline = t0 + k * self.dt_s
+            now = self.clock()
+            if now < deadline:
+                self.sleep(deadline - now)
+                now = self.clock()
+            period = math.nan if last_start is None else now - last_start
+            if last_start is not None:
+                self.periods_s.append(period)
+            last_start = now
+            self.ticks += 1
+            if not tick(period):
+                return
+            k += 1
+            end = self.clock()
+            if end > t0 + k * self.dt_s:
+                self.overruns += 1
+                k = math.floor((end - t0) / self.dt_s) + 1
+
+    def period_error_ms(self) -> np.ndarray:
+        return np.abs(np.array(self.periods_s) - self.dt_s) * 1e3
+
+
+# --------------------------------------------------------------------------------------------------
+# Simulated X8-25 motors (dry run): a thread answering on python-can's virtual bus
+# --------------------------------------------------------------------------------------------------
+SIM_FAULTS = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window", "over_temperature", "motor_error")
+
+
+class SimulatedX8Motors:
+    """Two X8-25 worn by a simulated walker: standing still for ``stand_s``, then hip flexion
+    ``mean + amplitude * sin(2 pi f t)`` (left half a cycle later), faded in over one second.
+
+    Answers 0xA1, 0x92, 0x9A, 0x9C, 0x80 and 0xB3 like the motor, echoes the commanded current, honours its
+    comm watchdog (output off when no command arrives in time) and can be made to misbehave (``inject``).
+    """
+
+    def __init__(self, channel: str, motor_ids: tuple[int, int] = (1, 2), signs: tuple[int, int] = (1, 1),
+                 zero_deg: tuple[float, float] = (123.45, -67.89), stand_s: float = 1.5,
+                 stride_hz: float = 0.9, amplitude_deg: float = 25.0, mean_deg: float = 5.0,
+                 temp_c: int = 35, voltage_v: float = 48.0, clock: Callable[[], float] = time.perf_counter) -> None:
+        self.channel, self.ids, self.signs, self.zero_deg = channel, tuple(motor_ids), signs, zero_deg
+        self.stand_s, self.stride_hz, self.amplitude_deg, self.mean_deg = stand_s, stride_hz, amplitude_deg, mean_deg
+        self.temp_c, self.voltage_v, self.clock = temp_c, voltage_v, clock
+        self.faults: list[set[str]] = [set(), set()]
+        self.frozen_counts: list[Optional[int]] = [None, None]
+        self.enabled = [False, False]
+        self.iq_counts = [0, 0]
+        self.watchdog_ms = [0, 0]
+        self.watchdog_trips = [0, 0]
+        self.off_received: list[int] = []  # motor ids, in order, of every 0x80 seen
+        self.torque_commands = [0, 0]
+        self._last_rx = [0.0, 0.0]
+        self._stop = threading.Event()
+        self._thread: Optional[threading.Thread] = None
+
+    def __enter__(self) -> "SimulatedX8Motors":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        self._bus = can.Bus(interface="virtual", channel=self.channel,
+                            can_filters=[{"can_id": request_id(m), "can_mask": 0x7FF, "extended": False}
+                                         for m in self.ids])
+        self._t0 = self.clock()
+        self._thread = threading.Thread(target=self._run, name="sim-x8", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._bus.shutdown()
+
+    def inject(self, fault: str, side: int) -> None:
+        if fault not in SIM_FAULTS:
+            raise ValueError(f"{fault!r} is not a motor-side fault; choose from {SIM_FAULTS}")
+        if fault == "frozen_encoder":
+            self.frozen_counts[side] = self._angle_counts(side, self.clock() - self._t0)
+        self.faults[side].add(fault)
+
+    def clear_faults(self) -> None:
+        self.faults = [set(), set()]
+        self.frozen_counts = [None, None]
+
+    # ---- the walker ----
+    def hip_deg(self, side: int, t: float) -> tuple[float, float]:
+        """Hip flexion angle (deg) and velocity (deg/s) at time t (s)."""
+        # Standing is never perfectly still: slow sway plus a small physiological tremor (~7 Hz).
+        sway = 0.2 * math.sin(2 * math.pi * 0.3 * t) + 0.03 * math.sin(2 * math.pi * 7.3 * t)
+        dsway = 0.2 * 2 * math.pi * 0.3 * math.cos(2 * math.pi * 0.3 * t) + 0.03 * 2 * math.pi * 7.3 * math.cos(
+            2 * math.pi * 7.3 * t)
+        tw = t - self.stand_s
+        if tw <= 0:
+            return sway, dsway
+        x = min(tw, 1.0)
+        env, denv = 3 * x * x - 2 * x ** 3, (6 * x - 6 * x * x if tw < 1.0 else 0.0)  # smoothstep fade-in
+        w = 2 * math.pi * self.stride_hz
+        phase = w * tw + (math.pi if side == 1 else 0.0)
+        gait = self.mean_deg + self.amplitude_deg * math.sin(phase)
+        return sway + env * gait, dsway + denv * gait + env * self.amplitude_deg * w * math.cos(phase)
+
+    def _kinematics(self, side: int, t: float) -> tuple[float, float]:
+        q, dq = self.hip_deg(side, t)
+        if "angle_window" in self.faults[side]:
+            q = 100.0  # e.g. the cuff slipped or the wearer fell
+        if "velocity_window" in self.faults[side]:
+            dq = 900.0
+        return q, dq
+
+    def _angle_counts(self, side: int, t: float) -> int:
+        q, _ = self._kinematics(side, t)
+        return round((self.zero_deg[side] + self.signs[side] * q) * ANGLE_COUNTS_PER_DEG)
+
+    def _speed_dps(self, side: int, t: float) -> int:
+        if "frozen_encoder" in self.faults[side]:
+            return 0  # the speed comes from the same encoder
+        return max(-INT16_MAX, min(INT16_MAX, round(self.signs[side] * self._kinematics(side, t)[1])))
+
+    # ---- the protocol ----
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self._bus.recv(timeout=0.005)
+            now = self.clock()
+            if msg is not None and not msg.is_extended_id and msg.dlc == 8:
+                side = self.ids.index(msg.arbitration_id - REQUEST_BASE_ID)
+                self._last_rx[side] = now
+                reply = self._answer(side, bytes(msg.data), now - self._t0)
+                if reply is not None and "stale_reply" not in self.faults[side]:
+                    self._bus.send(can.Message(arbitration_id=reply_id(self.ids[side]), data=reply,
+                                               is_extended_id=False))
+            for side in (0, 1):  # the motor's own comm watchdog
+                wd = self.watchdog_ms[side]
+                if wd and self.enabled[side] and now - self._last_rx[side] > wd / 1000.0:
+                    self.enabled[side], self.iq_counts[side] = False, 0
+                    self.watchdog_trips[side] += 1
+
+    def _answer(self, side: int, data: bytes, t: float) -> Optional[bytes]:
+        cmd = data[0]
+        temp = 90 if "over_temperature" in self.faults[side] else self.temp_c
+        if cmd == CMD_TORQUE:
+            self.iq_counts[side] = _FRAME_TORQUE.unpack(data)[1]
+            self.enabled[side] = True
+            self.torque_commands[side] += 1
+        if cmd in (CMD_TORQUE, CMD_READ_STATUS2):
+            angle_deg = self._reported_angle_counts(side, t) / ANGLE_COUNTS_PER_DEG
+            return _FRAME_STATE.pack(cmd, temp, self.iq_counts[side] if self.enabled[side] else 0,
+                                     self._speed_dps(side, t), max(-INT16_MAX, min(INT16_MAX, round(angle_deg))))
+        if cmd == CMD_READ_ANGLE:
+            return _FRAME_ANGLE.pack(cmd, self._reported_angle_counts(side, t))
+        if cmd == CMD_READ_STATUS1:
+            flags = 0x0010 if "motor_error" in self.faults[side] else 0
+            return _FRAME_STATUS1.pack(cmd, temp, round(self.voltage_v * 10), flags)
+        if cmd == CMD_MOTOR_OFF:
+            self.enabled[side], self.iq_counts[side] = False, 0
+            self.off_received.append(self.ids[side])
+            return data
+        if cmd == CMD_SET_WATCHDOG:
+            self.watchdog_ms[side] = _FRAME_U32.unpack(data)[1]
+            return data
+        return None  # commands the X8-25 has but this loop never sends
+
+    def _reported_angle_counts(self, side: int, t: float) -> int:
+        frozen = self.frozen_counts[side]
+        return frozen if frozen is not None and "frozen_encoder" in self.faults[side] else self._angle_counts(side, t)
+
+
+class NonFiniteOutput:
+    """Wraps a controller; once ``active``, its output is [nan, inf] (dry-run fault injection)."""
+
+    def __init__(self, controller) -> None:
+        self.inner, self.active, self.name = controller, False, controller.name
+
+    def reset(self, hip: np.ndarray) -> None:
+        self.inner.reset(hip)
+
+    def __call__(self, hip: np.ndarray) -> np.ndarray:
+        u = self.inner(hip)
+        return np.array([math.nan, math.inf]) if self.active else u
+
+
+class FaultInjector:
+    """Makes one fault happen at a given tick after arming (dry run only)."""
+
+    def __init__(self, fault: str, at_armed_tick: int, side: int, sim: SimulatedX8Motors,
+                 controller: Optional[NonFiniteOutput] = None) -> None:
+        if fault not in FAULT_CODES:
+            raise ValueError(f"unknown fault {fault!r}; choose from {FAULT_CODES}")
+        self.fault, self.at_armed_tick, self.side, self.sim, self.controller = fault, at_armed_tick, side, sim, controller
+        self.injected_at_tick: Optional[int] = None
+
+    def before_tick(self, loop: DeployLoop) -> None:
+        if self.injected_at_tick is not None or loop.state not in (LoopState.RAMP, LoopState.ASSIST):
+            return
+        if loop.armed_ticks < self.at_armed_tick:
+            return
+        self.injected_at_tick = loop.tick_index
+        if self.fault in SIM_FAULTS:
+            self.sim.inject(self.fault, self.side)
+        elif self.fault == "send_failed":
+            loop.motors._fail_next_torque_send = True
+        elif self.fault == "non_finite_output":
+            self.controller.active = True
+
+
+# --------------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class Args:
+    """Run the trained SMAT exo policy (or a baseline) on the hip exoskeleton at 50 Hz over CAN."""
+
+    limit_nm: Annotated[Optional[float], tyro.conf.arg(name="limit")] = None
+    """Per-hip torque limit in N·m, 0 to 25 (the X8-25 peak). Required to run; the paper used 10 and 15."""
+    controller: Literal["policy", "dofc", "zero"] = "policy"
+    """policy: the trained exo actor; dofc: delayed output feedback (Lim et al. 2019); zero: no assist."""
+    policy: Path = Path("exo_policy.npz")
+    """Exported exo policy (.npz, see --export) or a stage checkpoint (.pt, needs torch)."""
+    export: Optional[Path] = None
+    """Export this stage checkpoint (.pt, needs torch) to --policy, check it against torch, and exit."""
+    dry_run: bool = False
+    """Run against simulated X8-25 motors on python-can's virtual bus instead of the device."""
+    log: Optional[Path] = None
+    """Write a CSV row per tick to this file (fsynced every second)."""
+    duration_s: Annotated[Optional[float], tyro.conf.arg(name="duration")] = None
+    """Stop (fade out, motors off) this many seconds after arming; none = until Ctrl-C. With --calibrate: how
+    long to print the angles after zeroing (default 10 s)."""
+    calibrate: bool = False
+    """Zero while the wearer stands, then print both hip angles so the signs can be checked; no torque."""
+    yes: bool = False
+    """Skip the operator's 'arm' confirmation at the terminal (on the device)."""
+
+    interface: str = "socketcan"
+    """python-can interface of the device's bus."""
+    channel: str = "can0"
+    """CAN channel (SocketCAN: bring it up with 'ip link set can0 up type can bitrate 1000000')."""
+    bitrate: int = 1_000_000
+    """CAN bitrate in bit/s (the X8-25 default; SocketCAN takes it from 'ip link')."""
+    right_id: int = 1
+    """Motor ID of the right hip (1-32)."""
+    left_id: int = 2
+    """Motor ID of the left hip (1-32)."""
+    sign_right: Literal[1, -1] = 1
+    """+1 if the right motor's positive angle is hip flexion, else -1 (check with --calibrate)."""
+    sign_left: Literal[1, -1] = 1
+    """+1 if the left motor's positive angle is hip flexion, else -1 (check with --calibrate)."""
+    kt_nm_per_a: Annotated[float, tyro.conf.arg(name="kt")] = 3.1
+    """Output torque constant in N·m/A. Default: the top of the published 1.9-3.1, so an unmeasured motor
+    gives at most the commanded torque; measure yours (README) and set it."""
+    zero_on_start: bool = True
+    """Zero both hip angles at start while the wearer stands still (motors off)."""
+    zero_s: float = 1.0
+    """How long the standing zero averages, in s."""
+    zero_offsets_deg: tuple[float, float] = (0.0, 0.0)
+    """Motor angles (deg, right left) meaning hip angle 0, used with --no-zero-on-start (--calibrate prints them)."""
+
+    ramp_s: float = 2.0
+    """Soft start: seconds for the torque gain to rise from 0 to 1 after arming."""
+    fade_s: float = 0.5
+    """Seconds for the torque to fade out on Ctrl-C, SIGTERM or the end of --duration."""
+    rate_limit_nm_per_s: float = 150.0
+    """Largest change of the commanded torque, in N·m/s (3 N·m per tick at 50 Hz)."""
+    stale_ticks: int = 3
+    """A motor with no complete reply for this many consecutive ticks faults."""
+    frozen_s: float = 1.0
+    """An encoder angle unchanged (to 0.01 deg) for this long while running faults, in s."""
+    angle_window_deg: tuple[float, float] = (-35.0, 70.0)
+    """Allowed hip flexion angle, in deg (extension negative)."""
+    velocity_max_deg_s: float = 400.0
+    """Largest allowed hip speed, in deg/s."""
+    temp_max_c: float = 70.0
+    """Largest allowed motor temperature, in deg C."""
+    motor_watchdog_ms: int = 100
+    """The motors' own comm watchdog (0xB3), in ms: they switch off when the computer stops talking."""
+    reply_timeout_ms: float = 4.0
+    """How long a tick waits for the motors' replies, in ms."""
+    realtime_priority: int = 0
+    """Run the loop under SCHED_FIFO at this priority (1-99; root or CAP_SYS_NICE), e.g. 50 on the Pi; 0 = normal."""
+
+    dofc_kappa_nm: float = 5.0
+    """DOFC gain kappa, in N·m."""
+    dofc_delay_s: float = 0.25
+    """DOFC delay Delta t, in s."""
+
+    inject: Optional[Literal[FAULT_CODES]] = None  # type: ignore[valid-type]
+    """Dry run only: make this fault happen (to test or rehearse the response)."""
+    inject_at_s: Annotated[float, tyro.conf.arg(name="inject-at")] = 1.0
+    """Seconds after arming when --inject strikes."""
+    inject_side: Literal["right", "left"] = "right"
+    """Which motor the injected fault hits (motor-side faults)."""
+
+    def loop_settings(self) -> LoopSettings:
+        dt = CONTROL_DT_S
+        return LoopSettings(
+            dt_s=dt, zero_ticks=max(1, round(self.zero_s / dt)) if self.zero_on_start else 0,
+            ramp_s=self.ramp_s, fade_s=self.fade_s, duration_s=self.duration_s, stale_ticks=self.stale_ticks,
+            frozen_ticks=max(1, round(self.frozen_s / dt)), angle_window_deg=self.angle_window_deg,
+            velocity_max_dps=self.velocity_max_deg_s, temp_max_c=self.temp_max_c)
+
+
+class ConfigError(ValueError):
+    """Bad command-line input; the message names the problem."""
+
+
+def validate(args: Args) -> None:
+    """Refuse unsafe or inconsistent settings with a message naming the problem."""
+    running = args.export is None and not args.calibrate
+    if running:
+        if args.limit_nm is None:
+            raise ConfigError(f"--limit is required: the per-hip torque limit in N·m (0 to {TAU_MAX_PEAK_NM:g})")
+        _check_limit(args.limit_nm)
+    elif args.limit_nm is not None:
+        _check_limit(args.limit_nm)
+    lo_kt, hi_kt = 1.5, 4.0  # a little beyond the published 1.9-3.1: a wrong K_T scales the real torque
+    if not (math.isfinite(args.kt_nm_per_a) and lo_kt <= args.kt_nm_per_a <= hi_kt):
+        raise ConfigError(f"torque constant {args.kt_nm_per_a:g} N·m/A is outside the plausible {lo_kt:g}-{hi_kt:g} "
+                          f"for the X8-25 (sources give {X8_25_KT_RANGE_NM_PER_A[0]:g}-{X8_25_KT_RANGE_NM_PER_A[1]:g})")
+    for name, mid in (("--right-id", args.right_id), ("--left-id", args.left_id)):
+        if not MOTOR_ID_RANGE[0] <= mid <= MOTOR_ID_RANGE[1]:
+            raise ConfigError(f"{name} {mid} is not a MyActuator motor ID (1-32)")
+    if args.right_id == args.left_id:
+        raise ConfigError(f"--right-id and --left-id are both {args.right_id}: the two motors need distinct IDs")
+    positive = {"--zero-s": args.zero_s, "--ramp-s": args.ramp_s, "--fade-s": args.fade_s,
+                "--rate-limit-nm-per-s": args.rate_limit_nm_per_s, "--frozen-s": args.frozen_s,
+                "--velocity-max-deg-s": args.velocity_max_deg_s, "--reply-timeout-ms": args.reply_timeout_ms}
+    for name, value in positive.items():
+        if not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"{name} must be a positive number, got {value}")
+    if args.ramp_s < 0.1:
+        raise ConfigError(f"--ramp-s {args.ramp_s:g} s is too short for a soft start (at least 0.1 s)")
+    if args.reply_timeout_ms >= CONTROL_DT_S * 1e3 / 2:
+        raise ConfigError(f"--reply-timeout-ms {args.reply_timeout_ms:g} leaves no time in a "
+                          f"{CONTROL_DT_S * 1e3:g} ms tick (use less than {CONTROL_DT_S * 1e3 / 2:g})")
+    if not 0 <= args.realtime_priority <= 99:
+        raise ConfigError(f"--realtime-priority {args.realtime_priority} is not 0 (off) or a SCHED_FIFO priority 1-99")
+    if args.stale_ticks < 1:
+        raise ConfigError(f"--stale-ticks must be at least 1, got {args.stale_ticks}")
+    lo, hi = args.angle_window_deg
+    if not lo < hi:
+        raise ConfigError(f"--angle-window-deg {lo:g} {hi:g} is empty: give the lower bound first")
+    if not 2 * CONTROL_DT_S * 1e3 <= args.motor_watchdog_ms <= 1000:
+        raise ConfigError(f"--motor-watchdog-ms {args.motor_watchdog_ms} must be 40-1000 ms: longer than two ticks "
+                          "so it never trips in normal running, short enough to cut torque quickly")
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
+        raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration_s}")
+    if not (math.isfinite(args.dofc_kappa_nm) and args.dofc_kappa_nm >= 0):
+        raise ConfigError(f"--dofc-kappa-nm must be a non-negative number, got {args.dofc_kappa_nm}")
+    if not (math.isfinite(args.dofc_delay_s) and args.dofc_delay_s >= 0):
+        raise ConfigError(f"--dofc-delay-s must be a non-negative number, got {args.dofc_delay_s}")
+    if args.inject is not None:
+        if not args.dry_run:
+            raise ConfigError("--inject works only with --dry-run: faults are never injected on the device")
+        if not (math.isfinite(args.inject_at_s) and args.inject_at_s >= 0):
+            raise ConfigError(f"--inject-at must be a non-negative number of seconds, got {args.inject_at_s}")
+    if args.controller == "policy" and running and not args.policy.exists():
+        raise ConfigError(f"exo policy file not found: {args.policy} (export one with "
+                          f"'python deploy_exo.py --export stage4.pt --policy {args.policy}')")
+
+
+def _check_limit(limit_nm: float) -> None:
+    if not math.isfinite(limit_nm):
+        raise ConfigError(f"limit {limit_nm} N·m is not a finite number")
+    if limit_nm > TAU_MAX_PEAK_NM:
+        raise ConfigError(f"limit {limit_nm:g} N·m exceeds the X8-25 peak of {TAU_MAX_PEAK_NM:g} N·m")
+    if limit_nm < 0:
+        raise ConfigError(f"limit {limit_nm:g} N·m is negative: use 0 to {TAU_MAX_PEAK_NM:g} N·m "
+                          "(0 = no assist, or --controller zero)")
+
+
+# --------------------------------------------------------------------------------------------------
+# Putting it together
+# --------------------------------------------------------------------------------------------------
+_dry_run_channels = itertools.count()
+
+
+@dataclass
+class RunResult:
+    exit_code: int
+    loop: Optional[DeployLoop] = None
+    timing: Optional[RealTimeLoop] = None
+    sim: Optional[SimulatedX8Motors] = None
+    injector: Optional[FaultInjector] = None
+    message: str = ""
+    summary: dict = dataclasses.field(default_factory=dict)
+
+
+class StopSignals:
+    """SIGINT/SIGTERM ask the loop to fade out; a second signal stops at once. Restores the old handlers."""
+
+    def __init__(self, loop: DeployLoop) -> None:
+        self.loop, self.received = loop, 0
+
+    def _handle(self, signum, frame) -> None:
+        self.received += 1
+        self.loop.request_stop(signal.Signals(signum).name, immediate=self.received > 1)
+
+    def __enter__(self) -> "StopSignals":
+        self._old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._old.items():
+            signal.signal(s, handler)
+
+
+def build_controller(args: Args):
+    if args.controller == "policy":
+        try:
+            return PolicyController(ExoPolicy.load(args.policy))
+        except (OSError, ValueError) as exc:
+            raise SetupError(str(exc)) from None
+        except ImportError:  # a .pt on the Pi
+            raise SetupError(f"reading the checkpoint {args.policy} needs torch, which is not installed here: export "
+                             f"it where it was trained ('python deploy_exo.py --export {args.policy}') and copy the "
+                             ".npz") from None
+    if args.controller == "dofc":
+        return DofcController(args.dofc_kappa_nm, args.dofc_delay_s, float(args.limit_nm))
+    return ZeroController()
+
+
+def open_bus(args: Args, channel: Optional[str] = None) -> tuple[can.BusABC, Optional[SimulatedX8Motors]]:
+    """The device's bus, or (dry run) a virtual bus with simulated motors on a fresh channel."""
+    ids = (args.right_id, args.left_id)
+    filters = [{"can_id": reply_id(m), "can_mask": 0x7FF, "extended": False} for m in ids]
+    if args.dry_run:
+        channel = channel or f"smat-dry-run-{os.getpid()}-{next(_dry_run_channels)}"
+        zero = args.zero_offsets_deg if not args.zero_on_start else (123.45, -67.89)
+        stand_s = args.zero_s + 0.5 if args.zero_on_start else 0.5
+        sim = SimulatedX8Motors(channel, ids, (args.sign_right, args.sign_left), zero, stand_s=stand_s)
+        return can.Bus(interface="virtual", channel=channel, can_filters=filters), sim
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel, bitrate=args.bitrate, can_filters=filters)
+    except (OSError, can.CanError, ValueError, ImportError) as exc:
+        raise SetupError(f"cannot open {args.interface} channel {args.channel}: {exc} (for SocketCAN: "
+                         f"'sudo ip link set {args.channel} up type can bitrate {args.bitrate}')") from None
+    return bus, None
+
+
+def confirm_operator(args: Args) -> bool:
+    """On the device, an operator at the terminal arms the loop."""
+    if args.dry_run or args.yes:
+        return True
+    if not sys.stdin.isatty():
+        raise SetupError("no operator terminal to confirm arming: run from a terminal, or pass --yes")
+    print("Before arming: e-stop in reach, device fitted, wearer standing still and upright.\n"
+          f"Limit {args.limit_nm:g} N·m per hip, controller {args.controller}.")
+    try:
+        answer = input("Type 'arm' and Enter to zero the angles and start (anything else aborts): ")
+    except EOFError:
+        return False
+    return answer.strip() == "arm"
+
+
+def run_session(args: Args, *, channel: Optional[str] = None, install_signals: bool = True,
+                out=None) -> RunResult:
+    """Set up, run the loop until done or a fault, and switch the motors off on every path."""
+    out = out or sys.stdout
+    dt = CONTROL_DT_S
+    result = RunResult(exit_code=0)
+    try:
+        controller = build_controller(args)
+    except SetupError as exc:
+        return RunResult(2, message=str(exc))
+    if args.inject == "non_finite_output":
+        controller = NonFiniteOutput(controller)
+    shaper = TorqueShaper(float(args.limit_nm), args.kt_nm_per_a, args.rate_limit_nm_per_s, dt)
+    calibration = Calibration(list(args.zero_offsets_deg), (args.sign_right, args.sign_left), args.kt_nm_per_a)
+    try:
+        bus, sim = open_bus(args, channel)
+    except SetupError as exc:
+        return RunResult(2, message=str(exc))
+    result.sim = sim
+    with contextlib.ExitStack() as stack:
+        stack.callback(bus.shutdown)
+        if sim is not None:
+            stack.enter_context(sim)  # entered before the motors, so it still hears their final 0x80
+        motors = stack.enter_context(MotorPair(bus, (args.right_id, args.left_id), args.reply_timeout_ms / 1e3))
+        try:
+            status = motors.start(args.motor_watchdog_ms)
+            for s, st in enumerate(status):
+                if st.error_flags:
+                    raise SetupError(f"{describe_motor(s, motors.ids)} reports error flags 0x{st.error_flags:04X} "
+                                     f"({describe_error_flags(st.error_flags)}) before start")
+                if st.temp_c > args.temp_max_c:
+                    raise SetupError(f"{describe_motor(s, motors.ids)} is already at {st.temp_c} deg C")
+            log = stack.enter_context(TickLog(args.log)) if args.log else None
+            stack.enter_context(realtime_priority(args.realtime_priority))  # this thread only: after the others
+            if not confirm_operator(args):
+                return RunResult(2, message="not armed: the operator did not confirm", sim=sim)
+        except SendFailed as exc:
+            return RunResult(2, message=f"set-up failed: {exc}", sim=sim)
+        except SetupError as exc:
+            return RunResult(2, message=str(exc), sim=sim)
+        injector = None
+        if args.inject is not None:
+            side = SIDES.index(args.inject_side)
+            injector = FaultInjector(args.inject, round(args.inject_at_s / dt), side, sim,
+                                     controller if isinstance(controller, NonFiniteOutput) else None)
+        loop = DeployLoop(motors, controller, shaper, calibration, args.loop_settings(), log, injector)
+        timing = RealTimeLoop(dt)
+        result.loop, result.timing, result.injector = loop, timing, injector
+        print(f"deploy_exo: {'dry run, simulated motors' if sim else args.interface + ' ' + args.channel}, "
+              f"controller {args.controller}, limit {args.limit_nm:g} N·m, motors {motors.ids}; "
+              f"{'zeroing - stand still' if args.zero_on_start else 'armed'}", file=out, flush=True)
+        with StopSignals(loop) if install_signals else contextlib.nullcontext(), _quiet_garbage_collector():
+            timing.run(loop.tick)
+    # Out of the with block: motors got 0x80 again, the log is closed, the simulated motors stopped.
+    result.summary = summarize(loop, timing, motors)
+    if loop.state is LoopState.FAULT:
+        result.exit_code = 1 if loop.fault.code == "internal_error" else 3
+        result.message = f"FAULT: {loop.fault} - torque zero, both motors off (0x80); fix the cause, then restart"
+    else:
+        result.message = f"stopped ({loop.cause or 'done'}), both motors off (0x80)"
+    return result
+
+
+@contextlib.contextmanager
+def realtime_priority(priority: int):
+    """SCHED_FIFO for the calling thread (the loop) while inside; 0 leaves the scheduling alone."""
+    if priority == 0:
+        yield
+        return
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        raise SetupError(f"cannot run the loop at SCHED_FIFO priority {priority}: {exc} "
+                         "(run as root or grant CAP_SYS_NICE, or leave --realtime-priority at 0)") from None
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, *old)
+
+
+@contextlib.contextmanager
+def _quiet_garbage_collector():
+    """Move what set-up allocated out of the collector's view, so its passes stay short during the loop."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
+def summarize(loop: DeployLoop, timing: RealTimeLoop, motors: MotorPair) -> dict:
+    err = timing.period_error_ms()
+    periods = np.array(timing.periods_s) * 1e3
+    compute = np.array(loop.compute_s) * 1e3
+    return dict(
+        ticks=timing.ticks,
+        period_mean_ms=float(periods.mean()) if periods.size else math.nan,
+        period_error_mean_ms=float(err.mean()) if err.size else math.nan,
+        period_error_p50_ms=float(np.percentile(err, 50)) if err.size else math.nan,
+        period_error_p99_ms=float(np.percentile(err, 99)) if err.size else math.nan,
+        overruns=timing.overruns,
+        compute_mean_ms=float(compute.mean()) if compute.size else math.nan,
+        compute_p99_ms=float(np.percentile(compute, 99)) if compute.size else math.nan,
+        tick_busy_mean_ms=float(np.mean(loop.busy_s) * 1e3) if loop.busy_s else math.nan,
+        tick_busy_p99_ms=float(np.percentile(loop.busy_s, 99) * 1e3) if loop.busy_s else math.nan,
+        faults=[str(f) for f in loop.faults],
+        state=loop.state.value,
+        off_acknowledged=dict(zip(SIDES, motors.off_acknowledged)),
+    )
+
+
+def format_summary(summary: dict) -> str:
+    acks = ", ".join(f"{side} {'acknowledged' if ok else 'NOT acknowledged (its watchdog cuts it)'}"
+                     for side, ok in summary["off_acknowledged"].items())
+    return (f"summary: {summary['ticks']} ticks, period mean {summary['period_mean_ms']:.3f} ms, "
+            f"period error mean {summary['period_error_mean_ms']:.3f} ms / p99 {summary['period_error_p99_ms']:.3f} ms, "
+            f"overruns {summary['overruns']}, compute mean {summary['compute_mean_ms']:.3f} ms / "
+            f"p99 {summary['compute_p99_ms']:.3f} ms, faults: {'; '.join(summary['faults']) or 'none'}; "
+            f"motor off: {acks}")
+
+
+def run_calibration(args: Args, *, channel: Optional[str] = None, out=None) -> int:
+    """Standing zero, then print hip angles at 5 Hz so the operator can check flexion reads positive."""
+    out = out or sys.stdout
+    bus, sim = open_bus(args, channel)
+    ids = (args.right_id, args.left_id)
+    with contextlib.ExitStack() as stack:
+        stack.callback(bus.shutdown)
+        if sim is not None:
+            stack.enter_context(sim)
+        motors = stack.enter_context(MotorPair(bus, ids, args.reply_timeout_ms / 1e3))
+        try:
+            motors.start(args.motor_watchdog_ms)  # motors stay off: only reads follow
+        except SendFailed as exc:
+            raise SetupError(f"set-up failed: {exc}") from None
+        zero = StandingZero(max(1, round(args.zero_s / CONTROL_DT_S)))
+        stale = StaleReplies(args.stale_ticks)
+        calibration = Calibration([0.0, 0.0], (args.sign_right, args.sign_left), args.kt_nm_per_a)
+        print("calibrate: wearer standing still and upright ...", file=out, flush=True)
+        stop = {"cause": None}
+        end_ticks = round((args.duration_s or 10.0) / CONTROL_DT_S)
+        count = itertools.count()
+
+        def tick(period_s: float) -> bool:
+            try:
+                samples = motors.poll()
+            except SendFailed as exc:
+                stop["cause"] = f"send_failed: {exc}"
+                return False
+            fault = stale.check(samples, ids)
+            if fault is not None or stop["cause"]:
+                stop["cause"] = stop["cause"] or str(fault)
+                return False
+            if any(s is None for s in samples):
+                return True
+            if not zero.done:
+                zero.add(samples)
+                if zero.done:
+                    calibration.zero_deg = zero.result()
+                    print(f"zero: right {calibration.zero_deg[0]:.2f} deg, left {calibration.zero_deg[1]:.2f} deg "
+                          f"(reuse with --no-zero-on-start --zero-offsets-deg {calibration.zero_deg[0]:.2f} "
+                          f"{calibration.zero_deg[1]:.2f})\nnow flex each hip forward: its angle must go positive "
+                          f"(else flip --sign-right / --sign-left)", file=out, flush=True)
+                return True
+            k = next(count)
+            if k % 10 == 0:
+                q = np.degrees(calibration.hip_state(samples))
+                print(f"q_r {q[0]:+7.2f} deg   q_l {q[1]:+7.2f} deg   dq_r {q[2]:+6.0f}   dq_l {q[3]:+6.0f} deg/s",
+                      file=out, flush=True)
+            return k < end_ticks
+
+        old = {s: signal.signal(s, lambda n, f: stop.update(cause=signal.Signals(n).name))
+               for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            RealTimeLoop().run(tick)
+        except ValueError as exc:  # the wearer moved while zeroing
+            stop["cause"] = f"zeroing_failed: {exc}"
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+    cause = stop["cause"]
+    if cause and cause not in ("SIGINT", "SIGTERM"):
+        print(f"calibrate: {cause}; motors off", file=sys.stderr)
+        return 3
+    print("calibrate: done, motors off", file=out)
+    return 0
+
+
+def export_policy(checkpoint: Path, out_path: Path, out=None) -> int:
+    """Checkpoint (.pt) -> .npz the Pi can run without torch, verified against a torch forward pass."""
+    out = out or sys.stdout
+    try:
+        policy = ExoPolicy.from_checkpoint(checkpoint)
+    except (OSError, ValueError, ImportError) as exc:
+        print(f"deploy_exo: cannot export {checkpoint}: {exc}", file=sys.stderr)
+        return 2
+    policy.save(out_path)
+    exported = ExoPolicy.load(out_path)
+    err = _compare_with_torch(checkpoint, exported)
+    if not err < 1e-4:
+        print(f"deploy_exo: exported policy differs from the checkpoint's actor by {err:g}; not using it",
+              file=sys.stderr)
+        out_path.unlink(missing_ok=True)
+        return 2
+    print(f"exported {checkpoint} (stage {exported.stage}) -> {out_path}; NumPy vs torch max |du| = {err:.2g} "
+          f"on 256 observations", file=out)
+    return 0
+
+
+def _compare_with_torch(checkpoint: Path, policy: ExoPolicy) -> float:
+    """Max |u_numpy - u_torch| on random observations, torch running the checkpoint's own tensors."""
+    import torch  # export only: the Pi never gets here
+
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    sd, norm = ckpt["exo"], ckpt["normalizer"]["exo"]
+    net = torch.nn.Sequential(torch.nn.Linear(18, 128), torch.nn.Tanh(), torch.nn.Linear(128, 64),
+                              torch.nn.Tanh(), torch.nn.Linear(64, 2)).double()
+    net.load_state_dict({f"{i}.{k}": sd[f"mean_net.{i}.{k}"].double() for i in (0, 2, 4) for k in ("weight", "bias")})
+    rng = np.random.default_rng(0)
+    mean, var = norm["mean"].double().numpy(), norm["var"].double().numpy()
+    obs = mean + np.sqrt(var) * rng.normal(size=(256, len(EXO_OBS_LAYOUT))) * 2.0
+    with torch.no_grad():
+        x = torch.from_numpy(obs)
+        x = ((x - norm["mean"].double()) / torch.sqrt(norm["var"].double() + float(norm.get("epsilon", 1e-8))))
+        clip = float(norm.get("clip", 10.0))
+        u_torch = net(x.clamp(-clip, clip)).clamp(-1.0, 1.0).numpy()
+    return float(np.max(np.abs(policy(obs) - u_torch)))
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = tyro.cli(Args, args=argv)
+    try:
+        validate(args)
+    except ConfigError as exc:
+        print(f"deploy_exo: {exc}", file=sys.stderr)
+        return 2
+    if args.export is not None:
+        return export_policy(args.export, args.policy)
+    try:
+        if args.calibrate:
+            return run_calibration(args)
+        result = run_session(args)
+    except SetupError as exc:
+        print(f"deploy_exo: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:  # Ctrl-C before the loop's own handler is installed (e.g. at the prompt)
+        print("deploy_exo: aborted; motors off", file=sys.stderr)
+        return 130
+    if result.summary:
+        print(format_summary(result.summary))
+    if result.sim is not None:
+        got = sorted(set(result.sim.off_received))
+        print(f"simulated motors received 0x80 (motor off): {', '.join(f'id {i}' for i in got) or 'none'}")
+    if result.exit_code == 0:
+        print(f"deploy_exo: {result.message}")
+    else:
+        print(f"deploy_exo: {result.message}", file=sys.stderr)
+        if result.loop is not None and result.loop.internal_error_traceback:
+            print("this is a bug in deploy_exo.py; its traceback:\n" + result.loop.internal_error_traceback,
+                  file=sys.stderr)
+    return result.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
