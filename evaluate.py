@@ -12,7 +12,7 @@ Subcommands
 ``trial``   deployment logs (the CSV ``deploy_exo.py`` writes, 50 Hz) -> per subject and assistance
             condition tau_RMS, tau_MAX, MPP, MNP of the right leg (paper Table IV) and the group-mean hip
             angle / exo torque / power over the gait cycle (paper Fig. 7). Velocity is One Euro filtered,
-            cycles are segmented at peak hip flexion, only ticks in the ``running`` state count.
+            cycles are segmented at peak hip flexion, only ticks in the ``assist`` state count.
             Layout, either or both of:
               ``--logs-dir LOGS`` with ``LOGS/<subject>/<limit>Nm.csv`` (e.g. ``LOGS/S1/10Nm.csv``,
               ``LOGS/S1/0Nm.csv``; ``10Nm_part2.csv`` adds cycles to the same condition);
@@ -58,7 +58,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from scipy import signal as sps
 
-from smat_env import CONTROL_DT_S, EXO_OBS_LAYOUT, ExoObsHistory, ExoPolicy
+from smat_env import CONTROL_DT_S, EXO_OBS_LAYOUT, ExoObsHistory, ExoPolicy, atomic_write
 
 
 class EvaluationError(ValueError):
@@ -109,12 +109,14 @@ LOG_COLUMNS: dict[str, str] = {
     "q_l": "q_l_rad",
     "dq_r": "dq_r_rad_s",  # right hip flexion velocity (rad/s), unfiltered
     "dq_l": "dq_l_rad_s",
-    "tau_r": "tau_cmd_r_nm",  # commanded right hip torque (N m, flexion positive)
-    "tau_l": "tau_cmd_l_nm",
+    "tau_r": "tau_r_nm",  # commanded right hip torque after the safety pipeline (N m, flexion positive)
+    "tau_l": "tau_l_nm",
     "state": "state",  # controller state; text
 }
-LOG_ACTIVE_STATES: frozenset[str] = frozenset({"running"})
+# deploy_exo.LoopState: only full-gain ticks count (not the soft-start ramp, the fade-out, faults).
+LOG_ACTIVE_STATES: frozenset[str] = frozenset({"assist"})
 LOG_RATE_HZ = 1.0 / CONTROL_DT_S  # 50 Hz
+LOG_GAP_PERIODS = 3.0  # a tick more than 3 periods after the previous one breaks the log (>= 2 ticks lost)
 # `--logs-dir` file names: <limit>Nm[_anything].csv, e.g. 10Nm.csv, 7.5Nm.csv, 15Nm_part2.csv
 LOG_NAME_RE = re.compile(r"^(?P<limit>\d+(?:\.\d+)?)\s*nm(?:[_\-. ].*)?$", re.IGNORECASE)
 
@@ -416,21 +418,6 @@ SPEED_COLORS = {0.6: "tab:blue", 1.2: "tab:green", 1.8: "tab:red"}  # the paper'
 CYCLE_XLABEL = "Gait cycle (%, 0 = peak hip flexion)"
 
 
-def _atomic_write(path: Path, write: Callable[[Any], None], mode: str = "wb") -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def _jsonable(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
@@ -452,12 +439,12 @@ def write_json(path: Path, data: Any) -> None:
     """Write ``data`` as indented JSON atomically (NumPy types converted, floats to 7 significant digits,
     NaN/inf written as null)."""
     text = json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n"
-    _atomic_write(path, lambda f: f.write(text), mode="w")
+    atomic_write(path, lambda f: f.write(text), mode="w")
 
 
 def write_text(path: Path, text: str) -> None:
     """Write a text file atomically (UTF-8)."""
-    _atomic_write(path, lambda f: f.write(text), mode="w")
+    atomic_write(path, lambda f: f.write(text), mode="w")
 
 
 def fmt_num(x: Optional[float], nd: int = 2) -> str:
@@ -521,7 +508,7 @@ def style_cycle_axis(ax: Any, ylabel: str, title: str = "", xlabel: bool = False
 
 def save_figure(fig: Figure, path: Path) -> None:
     """Save a Figure as PNG at ``FIG_DPI`` atomically (pixel size = figure inches × FIG_DPI)."""
-    _atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=FIG_DPI))
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=FIG_DPI))
 
 
 def write_outputs(out_dir: Path, job: str, numbers: dict, markdown: str,
@@ -698,7 +685,8 @@ def analyse_log(path: Path, limit_nm: float, args: TrialArgs) -> dict[str, Any]:
     """One deployment log -> per leg: per-cycle metrics and gait-cycle curves, plus file facts.
 
     Only ticks whose ``state`` is active and whose numbers are finite count; the log is split at any
-    other tick and at missed ticks (gaps > 1.5 nominal periods), the velocity is One Euro filtered within
+    other tick and at missed ticks (gaps > ``LOG_GAP_PERIODS`` nominal periods: a late tick of a soft
+    real-time loop is not a gap, a lost stretch is), the velocity is One Euro filtered within
     each contiguous run (the filter restarts after a gap) and cycles never span a break.
     """
     path = Path(path)
@@ -722,7 +710,7 @@ def analyse_log(path: Path, limit_nm: float, args: TrialArgs) -> dict[str, Any]:
     dt_nom = float(np.median(dt[pair_ok]))
     fs = 1.0 / dt_nom
     brk = np.zeros(n, bool)  # True where tick i does not follow tick i-1 closely
-    brk[1:] = ~(dt <= 1.5 * dt_nom)
+    brk[1:] = ~(dt <= LOG_GAP_PERIODS * dt_nom)
     warnings: list[str] = []
     if abs(fs - LOG_RATE_HZ) > 0.05 * LOG_RATE_HZ:
         warnings.append(f"{path}: tick rate {fs:.1f} Hz, expected {LOG_RATE_HZ:.0f} Hz")

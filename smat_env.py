@@ -218,7 +218,7 @@ class ExoPolicy:
     def save(self, path: str | os.PathLike) -> None:
         """Write the ``.npz`` form atomically (tmp file + rename)."""
         arrays = {f"{n}{i}": a for i, (w, b) in enumerate(self.weights) for n, a in (("W", w), ("b", b))}
-        _atomic_write(Path(path), lambda f: np.savez(
+        atomic_write(path, lambda f: np.savez(
             f, format=np.array(EXO_POLICY_FORMAT), obs_mean=self.obs_mean, obs_var=self.obs_var,
             obs_clip=np.array(self.obs_clip), obs_eps=np.array(self.obs_eps), stage=np.array(self.stage),
             source=np.array(self.source), **arrays))
@@ -1403,12 +1403,14 @@ def exit_on_checkpoint_error():
         raise SystemExit(2) from None
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Write via ``write(fileobj)`` to a temporary file beside ``path``, fsync, then rename over it."""
+def atomic_write(path: str | os.PathLike, write, mode: str = "wb") -> None:
+    """Write via ``write(fileobj)`` to a temporary file beside ``path``, fsync, then rename over it, so a
+    reader never sees a half-written file and a crash leaves the previous version. ``mode`` "w" for text."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
-        with open(tmp, "wb") as f:
+        with open(tmp, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
@@ -1425,7 +1427,7 @@ def save_checkpoint(path: str | os.PathLike, ckpt: dict) -> None:
     missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
     if missing:
         raise ValueError(f"checkpoint lacks keys {missing}")
-    _atomic_write(Path(path), lambda f: torch.save(ckpt, f))
+    atomic_write(path, lambda f: torch.save(ckpt, f))
 
 
 def load_checkpoint(path: str | os.PathLike, expected_stage: int | tuple[int, ...]) -> dict:

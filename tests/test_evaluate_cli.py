@@ -47,12 +47,12 @@ TORQUE_AMP_FRAC = 0.8
 
 
 def write_log(path, limit_nm, seconds=24.0, stride_s=1.1, seed=0, drop=None, state_fn=None):
-    """A deploy_exo.py-style 50 Hz log: 1 s 'ready', then 'running', the last 0.5 s 'stopping'."""
+    """A deploy_exo.py-style 50 Hz log: 1 s 'ramp', then 'assist', the last 0.5 s 'fade'."""
     rng = np.random.default_rng(seed)
     t = np.arange(0, seconds, ev.CONTROL_DT_S)
     phi_r = gait_phase(t, stride_s)
     phi_l = phi_r + np.pi
-    state = np.where(t < 1.0, "ready", np.where(t > seconds - 0.5, "stopping", "running"))
+    state = np.where(t < 1.0, "ramp", np.where(t > seconds - 0.5, "fade", "assist"))
     if state_fn is not None:
         state = state_fn(t, state)
     cols = {
@@ -168,7 +168,7 @@ def test_trial_end_to_end(tmp_path, capsys):
     for lim in (10, 15):
         for s in ("S1", "S2"):
             rec = numbers["subjects"][s][str(lim)]["right"]
-            # ~21 s running at ~1.1 s strides -> about 18 cycles
+            # ~21 s assisting at ~1.1 s strides -> about 18 cycles
             assert rec["n_cycles"] >= 15
             # torque metrics do not depend on the velocity filter: closed forms of 0.8 L sin(phi)
             assert rec["tau_rms"] == pytest.approx(TORQUE_AMP_FRAC * lim / math.sqrt(2), rel=0.01)
@@ -231,7 +231,7 @@ def test_trial_explicit_log_arguments_and_parts(tmp_path):
     assert rec["right"]["n_cycles"] == 2 * len(single["r"]["per_cycle"]["mpp"])
 
 
-def test_trial_only_running_ticks_count(tmp_path):
+def test_trial_only_assist_ticks_count(tmp_path):
     # 'paused' for 6 s in the middle: no cycle may span it, and fewer cycles remain
     def pause(t, state):
         return np.where((t > 8) & (t < 14), "paused", state)
@@ -263,9 +263,9 @@ def test_trial_too_few_cycles(tmp_path):
     assert str(short) in str(exc.value)
 
 
-def test_trial_no_running_ticks(tmp_path):
+def test_trial_no_assist_ticks(tmp_path):
     path = write_log(tmp_path / "x.csv", 10, state_fn=lambda t, s: np.full(t.size, "fault"))
-    with pytest.raises(ev.EvaluationError, match=r"x\.csv: no ticks in state \['running'\]"):
+    with pytest.raises(ev.EvaluationError, match=r"x\.csv: no ticks in state \['assist'\]"):
         ev.analyse_log(path, 10.0, ev.TrialArgs())
 
 
