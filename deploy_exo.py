@@ -257,14 +257,14 @@ class MotorPair:
         deadline = time.perf_counter() + timeout_s
         while True:
             remaining = deadline - time.perf_counter()
+            if remaining <= 0:  # checked on every pass: a babbling bus must not stretch the tick
+                return got
             try:
-                msg = self.bus.recv(timeout=max(0.0, remaining))
+                msg = self.bus.recv(timeout=remaining)
             except can.CanError:  # a read error counts as missing replies (stale after a few ticks)
                 self.read_errors += 1
                 return got
             if msg is None:
-                if remaining <= 0:
-                    return got
                 continue
             key = self._key(msg)
             if key is None:
@@ -604,6 +604,18 @@ def check_angle_window(q_rad: float, side: int, window_deg: tuple[float, float])
     return None
 
 
+def check_standing_pose(hip: np.ndarray, max_angle_deg: float) -> Optional[Fault]:
+    """At arming the wearer stands upright, so both hips read about 0: a zero taken elsewhere (wrong offsets,
+    a slipped cuff) would shift the angle window and the policy's inputs by the same error."""
+    for side in (0, 1):
+        a = math.degrees(hip[side])
+        if not abs(a) <= max_angle_deg:
+            return Fault("not_standing", f"{SIDES[side]} hip reads {a:.1f} deg at arming, not within +-"
+                                         f"{max_angle_deg:g} deg of the standing zero: check --zero-offsets-deg "
+                                         "and that the wearer stands still and upright")
+    return None
+
+
 # --------------------------------------------------------------------------------------------------
 # The tick log: a CSV row per tick, written and fsynced by a thread so a slow SD card cannot stall the loop
 # --------------------------------------------------------------------------------------------------
@@ -723,6 +735,10 @@ class LoopSettings:
     angle_window_deg: tuple[float, float] = (-35.0, 70.0)
     velocity_max_dps: float = 400.0
     temp_max_c: float = 70.0
+    motor_watchdog_s: float = 0.1  # a tick later than this: the motors may have cut out -> soft start again
+    reference_zero_deg: Optional[tuple[float, float]] = None  # calibrated offsets the standing zero must match
+    zero_tolerance_deg: float = 10.0
+    arm_angle_max_deg: float = 10.0  # at arming both hips within +- this of the zero (standing upright)
     exit_on_fault: bool = True  # the command line ends on a fault; an embedding program may call operator_reset
 
 
@@ -759,6 +775,9 @@ class DeployLoop:
         self.compute_this_tick_s = math.nan
         self.busy_s: list[float] = []  # whole tick: CAN I/O + checks + control + log
         self._t0: Optional[float] = None
+        self._period_s = math.nan
+        self._arming_check_due = True  # the standing-pose check before the first torque of each arming
+        self._event = ""  # a note for this tick's log row (a stall)
 
     # ---- operator interface ----
     def request_stop(self, cause: str, immediate: bool = False) -> None:
@@ -772,10 +791,13 @@ class DeployLoop:
         if self.state is not LoopState.FAULT:
             raise RuntimeError(f"operator_reset in state {self.state.value}: only a latched fault needs a reset")
         self.state, self.cause, self.fault = LoopState.RAMP, "", None
-        self.armed_ticks, self._needs_reset = 0, True
+        self.armed_ticks, self._needs_reset, self._arming_check_due = 0, True, True
         self.stale = StaleReplies(self.settings.stale_ticks)
         self.frozen.reset()
         self.shaper.reset()
+        # readings from before the fault must not drive the first torque after re-arming
+        self.last_samples = [None, None]
+        self.hip[:] = np.nan
 
     @property
     def commanded_torque_nm(self) -> np.ndarray:
@@ -789,6 +811,7 @@ class DeployLoop:
         now = time.perf_counter()
         self._t0 = now if self._t0 is None else self._t0
         self.tick_index += 1
+        self._period_s, self._event = period_s, ""
         self.u, self.compute_this_tick_s = np.full(2, np.nan), math.nan  # nan in the log: no controller ran
         self.fresh = [False, False]
         try:
@@ -834,6 +857,20 @@ class DeployLoop:
         fault = self._check_hip(samples)
         if fault is not None:
             return self._latch(fault)
+
+        if self._arming_check_due and self.state is LoopState.RAMP:
+            fault = check_standing_pose(self.hip, self.settings.arm_angle_max_deg)
+            if fault is not None:
+                return self._latch(fault)
+            self._arming_check_due = False
+        if self._period_s > self.settings.motor_watchdog_s:
+            # The loop stalled longer than the motors' watchdog: they may have cut out. Resuming at the old
+            # torque would be a step from zero, so fade-outs end and assistance soft-starts again.
+            if self.state is LoopState.FADE:
+                return self._switch_off()
+            self.state, self.armed_ticks = LoopState.RAMP, 0
+            self.shaper.reset()
+            self._event = f"stall {self._period_s * 1e3:.0f} ms > motor watchdog: soft start again"
 
         if self._stop_cause is not None and self.state in (LoopState.RAMP, LoopState.ASSIST):
             self.state, self._fade_from, self._fade_ticks = LoopState.FADE, self.gain, 0
@@ -899,9 +936,18 @@ class DeployLoop:
         if not self.zeroing.done:
             return None
         try:
-            self.calibration.zero_deg = self.zeroing.result()
+            zero = self.zeroing.result()
         except ValueError as exc:
             return Fault("zeroing_failed", str(exc))
+        ref = self.settings.reference_zero_deg
+        if ref is not None:
+            for side in (0, 1):
+                off = zero[side] - ref[side]
+                if not abs(off) <= self.settings.zero_tolerance_deg:
+                    return Fault("zeroing_failed", f"{SIDES[side]} standing zero {zero[side]:.1f} deg is "
+                                 f"{off:+.1f} deg from the calibrated {ref[side]:.1f} deg (tolerance "
+                                 f"{self.settings.zero_tolerance_deg:g} deg): is the wearer upright, the cuff in place?")
+        self.calibration.zero_deg = zero
         self.state, self.armed_ticks, self._needs_reset = LoopState.RAMP, 0, True
         return None
 
@@ -940,12 +986,13 @@ class DeployLoop:
         q = self.hip if self.state is not LoopState.ZEROING else [math.nan, math.nan, *self._zeroing_speeds()]
         compute_ms = self.compute_this_tick_s * 1e3
         fresh = "".join(c if ok else "-" for c, ok in zip("RL", self.fresh))
+        cause = self.cause or self._event
         self.log.write((
             t_start - self._t0, self.tick_index, self.state.value, fresh,
             float(q[0]), float(q[1]), float(q[2]), float(q[3]),
             float(self.u[0]), float(self.u[1]), float(self.tau_nm[0]), float(self.tau_nm[1]),
             self.iq_cmd_counts[0] / IQ_COUNTS_PER_A, self.iq_cmd_counts[1] / IQ_COUNTS_PER_A,
-            meas[0], meas[1], temp[0], temp[1], period_s * 1e3, compute_ms, self.cause,
+            meas[0], meas[1], temp[0], temp[1], period_s * 1e3, compute_ms, cause,
         ))
 
     def _zeroing_speeds(self) -> list[float]:
@@ -1225,8 +1272,14 @@ class Args:
     """Zero both hip angles at start while the wearer stands still (motors off)."""
     zero_s: float = 1.0
     """How long the standing zero averages, in s."""
-    zero_offsets_deg: tuple[float, float] = (0.0, 0.0)
-    """Motor angles (deg, right left) meaning hip angle 0, used with --no-zero-on-start (--calibrate prints them)."""
+    zero_offsets_deg: Optional[tuple[float, float]] = None
+    """Calibrated motor angles (deg, right left) meaning hip angle 0 (--calibrate prints them). Required with
+    --no-zero-on-start; with the standing zero, that zero must agree with them within --zero-tolerance-deg."""
+    zero_tolerance_deg: float = 10.0
+    """With --zero-offsets-deg and the standing zero: the largest allowed difference between the two, in deg
+    (a wearer not upright, a slipped cuff)."""
+    arm_angle_max_deg: float = 10.0
+    """At arming, both hip angles must be within +- this of the zero, in deg (the wearer stands upright)."""
 
     ramp_s: float = 2.0
     """Soft start: seconds for the torque gain to rise from 0 to 1 after arming."""
@@ -1269,7 +1322,10 @@ class Args:
             dt_s=dt, zero_ticks=max(1, round(self.zero_s / dt)) if self.zero_on_start else 0,
             ramp_s=self.ramp_s, fade_s=self.fade_s, duration_s=self.duration_s, stale_ticks=self.stale_ticks,
             frozen_ticks=max(1, round(self.frozen_s / dt)), angle_window_deg=self.angle_window_deg,
-            velocity_max_dps=self.velocity_max_deg_s, temp_max_c=self.temp_max_c)
+            velocity_max_dps=self.velocity_max_deg_s, temp_max_c=self.temp_max_c,
+            motor_watchdog_s=self.motor_watchdog_ms / 1e3,
+            reference_zero_deg=self.zero_offsets_deg if self.zero_on_start else None,
+            zero_tolerance_deg=self.zero_tolerance_deg, arm_angle_max_deg=self.arm_angle_max_deg)
 
 
 class ConfigError(ValueError):
@@ -1285,7 +1341,9 @@ def validate(args: Args) -> None:
         _check_limit(args.limit_nm)
     elif args.limit_nm is not None:
         _check_limit(args.limit_nm)
-    lo_kt, hi_kt = 1.5, 4.0  # a little beyond the published 1.9-3.1: a wrong K_T scales the real torque
+    # A K_T set below the real one scales the real torque above --limit (real = limit x K_T,true / K_T,set):
+    # never below the published minimum; above it only gives less torque.
+    lo_kt, hi_kt = X8_25_KT_RANGE_NM_PER_A[0], 4.0
     if not (math.isfinite(args.kt_nm_per_a) and lo_kt <= args.kt_nm_per_a <= hi_kt):
         raise ConfigError(f"torque constant {args.kt_nm_per_a:g} N·m/A is outside the plausible {lo_kt:g}-{hi_kt:g} "
                           f"for the X8-25 (sources give {X8_25_KT_RANGE_NM_PER_A[0]:g}-{X8_25_KT_RANGE_NM_PER_A[1]:g})")
@@ -1307,11 +1365,30 @@ def validate(args: Args) -> None:
                           f"{CONTROL_DT_S * 1e3:g} ms tick (use less than {CONTROL_DT_S * 1e3 / 2:g})")
     if not 0 <= args.realtime_priority <= 99:
         raise ConfigError(f"--realtime-priority {args.realtime_priority} is not 0 (off) or a SCHED_FIFO priority 1-99")
-    if args.stale_ticks < 1:
-        raise ConfigError(f"--stale-ticks must be at least 1, got {args.stale_ticks}")
+    if not 1 <= args.stale_ticks <= MAX_STALE_TICKS:
+        raise ConfigError(f"--stale-ticks must be 1-{MAX_STALE_TICKS} (torque from a frozen reading for at most "
+                          f"{MAX_STALE_TICKS * CONTROL_DT_S:g} s), got {args.stale_ticks}")
     lo, hi = args.angle_window_deg
-    if not lo < hi:
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
         raise ConfigError(f"--angle-window-deg {lo:g} {hi:g} is empty: give the lower bound first")
+    if lo < ANGLE_WINDOW_BOUNDS_DEG[0] or hi > ANGLE_WINDOW_BOUNDS_DEG[1]:
+        raise ConfigError(f"--angle-window-deg {lo:g} {hi:g} reaches beyond a hip's range of motion "
+                          f"({ANGLE_WINDOW_BOUNDS_DEG[0]:g} to {ANGLE_WINDOW_BOUNDS_DEG[1]:g} deg)")
+    caps = {"--temp-max-c": (args.temp_max_c, TEMP_MAX_BOUND_C, "deg C"),
+            "--velocity-max-deg-s": (args.velocity_max_deg_s, VELOCITY_MAX_BOUND_DPS, "deg/s"),
+            "--rate-limit-nm-per-s": (args.rate_limit_nm_per_s, RATE_LIMIT_BOUND_NM_PER_S, "N·m/s"),
+            "--frozen-s": (args.frozen_s, FROZEN_S_BOUND, "s"),
+            "--zero-tolerance-deg": (args.zero_tolerance_deg, 30.0, "deg"),
+            "--arm-angle-max-deg": (args.arm_angle_max_deg, 30.0, "deg")}
+    for name, (value, cap, unit) in caps.items():
+        if not (math.isfinite(value) and 0 < value <= cap):
+            raise ConfigError(f"{name} {value:g} must be a positive number of at most {cap:g} {unit}: a larger "
+                              "value would switch the check off")
+    if not args.zero_on_start and args.zero_offsets_deg is None:
+        raise ConfigError("--no-zero-on-start needs --zero-offsets-deg R L, the motor angles meaning hip angle 0 "
+                          "(print them with --calibrate); without them the raw motor angle would be the hip angle")
+    if args.zero_offsets_deg is not None and not all(math.isfinite(v) for v in args.zero_offsets_deg):
+        raise ConfigError(f"--zero-offsets-deg {args.zero_offsets_deg} must be finite numbers of degrees")
     if not 2 * CONTROL_DT_S * 1e3 <= args.motor_watchdog_ms <= 1000:
         raise ConfigError(f"--motor-watchdog-ms {args.motor_watchdog_ms} must be 40-1000 ms: longer than two ticks "
                           "so it never trips in normal running, short enough to cut torque quickly")
@@ -1329,6 +1406,14 @@ def validate(args: Args) -> None:
     if args.controller == "policy" and running and not args.policy.exists():
         raise ConfigError(f"exo policy file not found: {args.policy} (export one with "
                           f"'python deploy_exo.py --export stage4.pt --policy {args.policy}')")
+
+
+MAX_STALE_TICKS = 10  # 0.2 s of torque from the last reading at most
+ANGLE_WINDOW_BOUNDS_DEG = (-60.0, 120.0)  # beyond a hip's range of motion the window checks nothing
+TEMP_MAX_BOUND_C = 80.0
+VELOCITY_MAX_BOUND_DPS = 1000.0
+RATE_LIMIT_BOUND_NM_PER_S = 500.0  # 10 N·m per tick
+FROZEN_S_BOUND = 5.0
 
 
 def _check_limit(limit_nm: float) -> None:
@@ -1398,7 +1483,7 @@ def open_bus(args: Args, channel: Optional[str] = None) -> tuple[can.BusABC, Opt
     filters = [{"can_id": reply_id(m), "can_mask": 0x7FF, "extended": False} for m in ids]
     if args.dry_run:
         channel = channel or f"smat-dry-run-{os.getpid()}-{next(_dry_run_channels)}"
-        zero = args.zero_offsets_deg if not args.zero_on_start else (123.45, -67.89)
+        zero = args.zero_offsets_deg if args.zero_offsets_deg is not None else (123.45, -67.89)
         stand_s = args.zero_s + 0.5 if args.zero_on_start else 0.5
         sim = SimulatedX8Motors(channel, ids, (args.sign_right, args.sign_left), zero, stand_s=stand_s)
         return can.Bus(interface="virtual", channel=channel, can_filters=filters), sim
@@ -1438,7 +1523,8 @@ def run_session(args: Args, *, channel: Optional[str] = None, install_signals: b
     if args.inject == "non_finite_output":
         controller = NonFiniteOutput(controller)
     shaper = TorqueShaper(float(args.limit_nm), args.kt_nm_per_a, args.rate_limit_nm_per_s, dt)
-    calibration = Calibration(list(args.zero_offsets_deg), (args.sign_right, args.sign_left), args.kt_nm_per_a)
+    calibration = Calibration(list(args.zero_offsets_deg or (0.0, 0.0)), (args.sign_right, args.sign_left),
+                              args.kt_nm_per_a)
     try:
         bus, sim = open_bus(args, channel)
     except SetupError as exc:
@@ -1459,6 +1545,8 @@ def run_session(args: Args, *, channel: Optional[str] = None, install_signals: b
                     raise SetupError(f"{describe_motor(s, motors.ids)} is already at {st.temp_c} deg C")
             log = stack.enter_context(TickLog(args.log)) if args.log else None
             stack.enter_context(realtime_priority(args.realtime_priority))  # this thread only: after the others
+            # unwinding runs last-in first: motors off before the log thread's join or a hung SD card
+            stack.callback(motors.motors_off)
             if not confirm_operator(args):
                 return RunResult(2, message="not armed: the operator did not confirm", sim=sim)
         except SendFailed as exc:

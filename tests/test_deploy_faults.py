@@ -305,8 +305,10 @@ def _floats(rows, *cols):
 def test_dry_run_policy_ticks_at_50_hz_and_torque_follows_the_policy(tmp_path):
     policy = make_policy()
     policy.save(tmp_path / "exo_policy.npz")
+    # a 4 N·m limit: even a jump of u from -1 to 1 (8 N·m) stays inside the 10 N·m-per-tick rate limit,
+    # so the torque must be exactly the policy's output times the limit, quantised
     args = dry_args(tmp_path, controller="policy", policy=tmp_path / "exo_policy.npz", duration_s=2.0,
-                    rate_limit_nm_per_s=1e4, kt_nm_per_a=2.5)
+                    rate_limit_nm_per_s=500.0, kt_nm_per_a=2.5, limit_nm=4.0)
     result, frames, rows = run_dry(args)
     assert result.exit_code == 0 and result.loop.faults == []
 
@@ -342,7 +344,7 @@ def test_dry_run_policy_ticks_at_50_hz_and_torque_follows_the_policy(tmp_path):
 
 def test_dry_run_dofc_torque_follows_the_delayed_feedback_law(tmp_path):
     args = dry_args(tmp_path, controller="dofc", dofc_kappa_nm=8.0, dofc_delay_s=0.2, duration_s=2.0,
-                    rate_limit_nm_per_s=1e4)
+                    rate_limit_nm_per_s=500.0)
     result, _, rows = run_dry(args)
     assert result.exit_code == 0
     run = [r for r in rows if r["state"] in TORQUE_STATES]
