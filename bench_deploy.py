@@ -46,6 +46,9 @@ class BenchArgs:
     """SCHED_FIFO priority for the loop (needs root or CAP_SYS_NICE); 0 = normal scheduling."""
     limit_nm: float = 10.0
     """Per-hip torque limit of the run, in N·m."""
+    stale_ticks: int = 3
+    """deploy_exo's --stale-ticks for the run; on a VM whose host stalls the guest for 60+ ms use 10, or the
+    stale-reply check ends the benchmark (as it should on the device)"""
 
 
 def random_policy(seed: int = 0) -> ExoPolicy:
@@ -89,7 +92,7 @@ def main(bench: BenchArgs) -> int:
             random_policy().save(policy_path)
         args = d.Args(limit_nm=bench.limit_nm, controller=bench.controller, policy=policy_path or Path("unused.npz"),
                       dry_run=True, duration_s=bench.duration_s, zero_s=0.5, log=Path(tmp) / "bench.csv",
-                      realtime_priority=bench.realtime_priority)
+                      realtime_priority=bench.realtime_priority, stale_ticks=bench.stale_ticks)
         try:
             d.validate(args)
         except d.ConfigError as exc:
