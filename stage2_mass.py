@@ -1,4 +1,4 @@
-"""SMAT Stage 2 -- the human adapts to the added exoskeleton mass (paper Sec. II-B, Algorithm 1 lines 8-9).
+"""SMAT Stage 2 -- the human adapts to the added exoskeleton mass (paper Sec. II-B, Algorithm 1 lines 8-13).
 
 The exoskeleton structure (5.94 kg: pelvis frame + two thigh links, assets/hip_exo.xml) is attached to the
 musculoskeletal model with its torque limit set to zero, so no assistance acts whatever the command. The
@@ -6,9 +6,9 @@ Stage 1 human pi_h and the shared critic V_psi continue learning with the Stage 
 and action sizes of pi_h are unchanged (the env's two exo commands are sent as zeros: pi_e does not exist
 yet). PPO as Table II: lr 3e-5, entropy 0.001.
 
-Algorithm 1:  line 8  attach the exoskeleton (mass/inertia added); load pi_h^(1); exo torque limit 0
-              line 9  roll out with pi_h; update (pi_h, V_psi) with PPO, T_2 steps (paper: ~160 M)
-                     save pi_h^(2)  -> stage2.pt
+Algorithm 1:  line 9  attach the exoskeleton (mass/inertia added); load pi_h^(1); exo torque limit 0
+              lines 10-12  roll out with pi_h; update (pi_h, V_psi) with PPO, T_2 steps (paper: ~160 M)
+              line 13  save pi_h^(2)  -> stage2.pt
 Reward terms switched on (Table I, Stage 2, as Stage 1): r_fwd 0.8, r_muscle 0.01, r_delta_a 0.005,
 r_qpos 1.0, r_qvel 1.0. All other terms have weight 0.
 

@@ -1,4 +1,4 @@
-"""SMAT Stage 3 -- assistance timing with the human frozen (paper Sec. II-B, Algorithm 1 lines 10-14).
+"""SMAT Stage 3 -- assistance timing with the human frozen (paper Sec. II-B, Algorithm 1 lines 14-20).
 
 The exo actor pi_e is created from scratch and learns a positive-power assistance pattern while the Stage 2
 human pi_h walks unchanged: pi_h acts in every rollout (sampling its Stage 2 Gaussian, the distribution its
@@ -6,11 +6,11 @@ gait was learned with) but is frozen -- left out of the optimizer, its normalise
 bitwise unchanged. tau_max = 6 N m keeps the exploring exo from disturbing the human. PPO as Table II:
 lr 3e-5, entropy 0.003; pi_e + V_psi learn.
 
-Algorithm 1:  line 10  tau_max <- 6 N m; freeze pi_h^(2); re-initialise pi_e
-              line 11  disable the hip-flexion imitation terms; add r_hip_act (Eq. 3) and r_exo^(3) (Eq. 4)
-              lines 12-13  roll out with frozen pi_h and acting pi_e; update (pi_e, V_psi) with PPO
+Algorithm 1:  line 15  tau_max <- 6 N m; freeze pi_h^(2); re-initialise pi_e
+              line 16  disable the hip-flexion imitation terms; add r_hip_act (Eq. 3) and r_exo^(3) (Eq. 4)
+              lines 17-19  roll out with frozen pi_h and acting pi_e; update (pi_e, V_psi) with PPO
                      (paper: ~1.1 M steps)
-              line 14  save pi_e^(3)  -> stage3.pt (which also carries pi_h^(2) unchanged)
+              line 20  save pi_e^(3)  -> stage3.pt (which also carries pi_h^(2) unchanged)
 Reward terms switched on (Table I, Stage 3): r_fwd 1.5, r_muscle 0.15, r_delta_a 0.05, r_hip_act 2.0,
 r_exo = r_exo^(3) 4.0, r_qpos/r_qvel 1.0 with the hip-flexion imitation weights zero, r_constraint 0.5,
 r_foot 0.3.
@@ -344,7 +344,7 @@ if __name__ == "__main__":
         smat_env.load_weights(critic, ckpt["critic"], "critic", source)
         critic_rms = RunningMeanStd((smat_env.CRITIC_OBS_DIM,), clip=args.obs_clip)
         critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
-        exo = ExoActor(args.exo_log_std_init)  # re-initialised (Algorithm 1 line 10)
+        exo = ExoActor(args.exo_log_std_init)  # re-initialised (Algorithm 1 line 15)
         exo_rms = RunningMeanStd((smat_env.EXO_OBS_DIM,), clip=args.obs_clip)
     return_rms = RunningMeanStd(())  # reward scaling restarts: the reward scale changed with the stage
     if resuming:

@@ -1,14 +1,14 @@
-"""SMAT Stage 4 -- human-exoskeleton co-adaptation (paper Sec. II-B, Algorithm 1 lines 15-21).
+"""SMAT Stage 4 -- human-exoskeleton co-adaptation (paper Sec. II-B, Algorithm 1 lines 21-28).
 
 Both actors learn together against the shared critic: the human pi_h (loaded from Stage 2, unchanged by
 Stage 3), now unfrozen and seeing the exo torques, and the exo pi_e (loaded from Stage 3) at the full
 X8-25 torque, tau_max = 25 N m. PPO as Table II: lr 3e-5, entropy 0.003.
 
-Algorithm 1:  line 15  tau_max <- 25 N m; load pi_e^(3); unfreeze pi_h^(2)
-              lines 16-17  widen pi_h's input by the two current exo torques [u_r, u_l]: the Stage 2
+Algorithm 1:  line 22  tau_max <- 25 N m; load pi_e^(3); unfreeze pi_h^(2)
+              lines 23-24  widen pi_h's input by the two current exo torques [u_r, u_l]: the Stage 2
                      weights are kept, the weights of the 2 new inputs are random (--widen-init zero: zero)
-              line 18  reward: r_exo^(4) (Eq. 5) replaces r_exo^(3), r_delta_tau (Eq. 6) is added
-              lines 19-21  roll out with (pi_h, pi_e); update (pi_h, pi_e, V_psi) with PPO (paper: ~66 M)
+              line 25  reward: r_exo^(4) (Eq. 5) replaces r_exo^(3), r_delta_tau (Eq. 6) is added
+              lines 26-28  roll out with (pi_h, pi_e); update (pi_h, pi_e, V_psi) with PPO (paper: ~66 M)
 Reward terms switched on (Table I, Stage 4): r_fwd 1.5, r_muscle 0.15, r_delta_a 0.05, r_hip_act 5.0,
 r_exo = r_exo^(4) 4.0, r_delta_tau 1.0, r_qpos/r_qvel 1.0 with the hip-flexion imitation weights zero,
 r_constraint 0.5, r_foot 0.3.
@@ -307,7 +307,7 @@ def revive_constant_critic_inputs(critic: Critic, critic_rms: RunningMeanStd, th
 
 
 def widen_human_actor(old: HumanActor, extra_inputs: int, init: str) -> HumanActor:
-    """Algorithm 1 lines 16-17: a pi_h with ``extra_inputs`` more inputs (appended last). Every old weight is
+    """Algorithm 1 lines 23-24: a pi_h with ``extra_inputs`` more inputs (appended last). Every old weight is
     copied; the new first-layer columns are drawn like a fresh layer's (``random``) or set to ``zero``."""
     old_dim = old.mean_net[0].in_features
     new = HumanActor(old_dim + extra_inputs)
