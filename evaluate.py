@@ -1569,7 +1569,13 @@ def sim_markdown(result: dict[str, Any]) -> str:
     return "".join(lines)
 
 
+def _check_seconds(seconds: float, job: str) -> None:
+    if not (math.isfinite(seconds) and seconds >= 1.0):
+        raise EvaluationError(f"{job}: --seconds {seconds} must be at least 1 s of simulated time")
+
+
 def run_sim(args: SimArgs) -> dict[str, Any]:
+    _check_seconds(args.seconds, "sim")
     given = {label: p for label, p in (("Stage 1", args.stage1), ("Stage 2", args.stage2), ("Stage 4", args.stage4))
              if p is not None}
     if not given:
@@ -1629,6 +1635,7 @@ class AblationArgs:
 
 
 def run_ablation(args: AblationArgs) -> dict[str, Any]:
+    _check_seconds(args.seconds, "ablation")
     if not args.checkpoint:
         raise EvaluationError("ablation: give checkpoints as --checkpoint LABEL=PATH (repeat)")
     groups: dict[str, list[Path]] = {}

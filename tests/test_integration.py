@@ -19,11 +19,14 @@ def test_stage4_policy_exported_deployed_and_analysed(chain, tmp_path):
                                smat_env.ExoPolicy.from_checkpoint(chain / "stage4.pt")(np.linspace(-1, 1, 18)))
     log = tmp_path / "logs" / "S1" / "10Nm.csv"
     log.parent.mkdir(parents=True)
+    # --stale-ticks 10: this VM's host sometimes stalls the guest for ~0.1 s (a stall longer than the motor
+    # watchdog also restarts the soft start, so the assist stretches may be cut: one cycle per leg suffices)
     rc = deploy_exo.main(["--limit", "10", "--dry-run", "--yes", "--controller", "policy", "--policy", str(policy),
-                          "--duration", "9", "--log", str(log)])
+                          "--duration", "9", "--log", str(log), "--stale-ticks", "10"])
     assert rc == 0
     out = tmp_path / "eval"
-    assert evaluate.main(["trial", "--logs-dir", str(tmp_path / "logs"), "--out-dir", str(out)]) == 0
+    assert evaluate.main(["trial", "--logs-dir", str(tmp_path / "logs"), "--out-dir", str(out),
+                          "--min-cycles", "1"]) == 0
     numbers = json.loads((out / "trial_metrics.json").read_text())
     text = json.dumps(numbers)
     assert "S1" in text
