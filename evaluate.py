@@ -1377,7 +1377,7 @@ def sim_summary(run: dict[str, Any], min_cycles: int) -> dict[str, Any]:
             out["hip_activation"][f"{mus}_{side}"] = float(run["act"][:, smat_env.MUSCLES.index(f"{mus}_{side}")].mean())
     for side in "rl":
         ok = enough[side]
-        out[f"toe_off_pct_{side}"] = stats([100.0 * (t - a) / (b - a) for a, b, t in cycles[side]]) if ok else None
+        out[f"toe_off_pct_{side}"] = stats(_toe_off_pcts(cycles[side])) if ok else None
     profiles = cycle_profiles(run, cycles, min_cycles)
     if profiles is not None:
         bil = profiles["bilateral"]
@@ -1404,20 +1404,14 @@ def cycle_profiles(run: dict[str, Any], cycles: dict[str, list], min_cycles: int
     hip-muscle activations, plus their bilateral average; None if a side has fewer than ``min_cycles``."""
     if any(len(c) < min_cycles for c in cycles.values()):
         return None
-    import smat_env
-
     out: dict[str, Any] = {}
     power = run["tau"] * run["dq_hip"]
     for k, side in enumerate("rl"):
         cyc = [(a, b) for a, b, _ in cycles[side]]
         prof: dict[str, Any] = {"pct": np.linspace(0, 100, N_CYCLE_POINTS), "n": len(cyc)}
-        series = {j: np.degrees(run["q"][:, k * len(SIM_JOINTS) + i]) for i, j in enumerate(SIM_JOINTS)}
-        series.update(dq_hip=run["dq_hip"][:, k], u=run["u"][:, k], power=power[:, k])
-        for mus in SIM_HIP_MUSCLES:
-            series[mus] = run["act"][:, smat_env.MUSCLES.index(f"{mus}_{side}")]
-        for name, x in series.items():
+        for name, x in _series(run, side).items():
             prof[f"{name}_mean"], prof[f"{name}_sd"] = cycle_mean_sd(normalize_cycles(x, cyc))
-        prof["toe_off_pct"] = float(np.mean([100.0 * (t - a) / (b - a) for a, b, t in cycles[side]]))
+        prof["toe_off_pct"] = float(np.mean(_toe_off_pcts(cycles[side])))
         prof["negative_work_fraction"] = float(np.mean(np.concatenate([power[a:b, k] for a, b in cyc]) < 0))
         out[side] = prof
     bil: dict[str, Any] = {"pct": out["r"]["pct"]}
@@ -1481,14 +1475,20 @@ def _gait_axes_plot(ax: Any, runs: dict[str, dict], key: str, ylabel: str, title
     ax.grid(True, alpha=0.3)
 
 
-def _series(run: dict[str, Any]) -> dict[str, np.ndarray]:
-    """Right-leg time series for the fallback plots (no gait cycles)."""
+def _series(run: dict[str, Any], side: str = "r") -> dict[str, np.ndarray]:
+    """One leg's time series of a rollout: joint angles (deg), hip velocity, u, exo power, hip activations."""
     import smat_env
 
-    s = {j: np.degrees(run["q"][:, i]) for i, j in enumerate(SIM_JOINTS)}
-    s.update(dq_hip=run["dq_hip"][:, 0], u=run["u"][:, 0], power=(run["tau"] * run["dq_hip"])[:, 0])
-    s.update({mus: run["act"][:, smat_env.MUSCLES.index(f"{mus}_r")] for mus in SIM_HIP_MUSCLES})
+    k = "rl".index(side)
+    s = {j: np.degrees(run["q"][:, k * len(SIM_JOINTS) + i]) for i, j in enumerate(SIM_JOINTS)}
+    s.update(dq_hip=run["dq_hip"][:, k], u=run["u"][:, k], power=(run["tau"] * run["dq_hip"])[:, k])
+    s.update({mus: run["act"][:, smat_env.MUSCLES.index(f"{mus}_{side}")] for mus in SIM_HIP_MUSCLES})
     return s
+
+
+def _toe_off_pcts(cycles: list[tuple[int, int, int]]) -> list[float]:
+    """Toe-off of each (start, stop, toe_off) cycle in % of the cycle."""
+    return [100.0 * (t - a) / (b - a) for a, b, t in cycles]
 
 
 def _xlabel(ax: Any, runs: dict[str, dict]) -> None:
