@@ -101,6 +101,9 @@ REWARD_TERMS = (
     "r_fwd", "r_muscle", "r_delta_a", "r_qpos", "r_qvel",
     "r_hip_act", "r_exo", "r_delta_tau", "r_constraint", "r_foot",
 )
+# Per-step gait metrics in ``info["metrics"]`` (not rewards): forward pelvis speed (m/s) and the RMS error of
+# the imitated angles (pelvis tilt, hip, knee, ankle; rad). The vector env reports their per-episode means.
+METRICS = ("forward_speed_m_s", "imitation_rmse_rad")
 
 # --------------------------------------------------------------------------------------------------
 # The exo actor's observation (paper Sec. II-A): 18 numbers, shared with deploy_exo.py
@@ -380,6 +383,12 @@ class StageConfig:
     """Eq. 5 velocity normalization omega_s (rad/s)."""
     foot_force_threshold_bw: float = 1.2
     """r_foot threshold in body weights."""
+    min_mean_speed_m_s: float = 0.6
+    """Terminate when the mean forward pelvis speed over the last ``speed_window_s`` is below this (m/s);
+    0 = never. Not in the paper (it is silent on termination beyond falls): standing still earns ~55 % of
+    the best per-step reward, and without this rule PPO buys survival by slowing down (README, fidelity)."""
+    speed_window_s: float = 1.0
+    """Window of the slow-walking termination (s); checked from the first full window after a reset."""
 
     def __post_init__(self) -> None:
         if self.exo_reward not in ("none", "stage3", "stage4"):
@@ -391,6 +400,9 @@ class StageConfig:
             raise ValueError(f"tau_max_nm={self.tau_max_nm} outside [0, {TAU_MAX_PEAK_NM}] N m (X8-25 peak)")
         if not self.exo_attached and (self.tau_max_nm != 0 or self.human_obs_exo_torque):
             raise ValueError("tau_max_nm and human_obs_exo_torque need exo_attached=True")
+        if self.min_mean_speed_m_s < 0 or self.speed_window_s < CONTROL_DT_S:
+            raise ValueError(f"min_mean_speed_m_s must be >= 0 and speed_window_s >= {CONTROL_DT_S} s, got "
+                             f"{self.min_mean_speed_m_s} and {self.speed_window_s}")
 
 
 STAGE_DEFAULTS = {
@@ -813,8 +825,9 @@ class SmatEnv(gym.Env):
     Action: one Box, 26 muscle excitations in [0, 1] then, with the exo attached, [u_r, u_l] in [-1, 1].
     Out-of-range values are clipped; NaN/inf or a wrong shape raise ValueError.
     Reset: reference-state initialisation at a uniformly random phase (``options={"phase": x}`` fixes it).
-    Termination: root height below ``fall_height_m`` or an imitated angle ``max_joint_error_rad`` off the
-    reference. Truncation: ``max_episode_steps``.
+    Termination: root height below ``fall_height_m``, an imitated angle ``max_joint_error_rad`` off the
+    reference, or (once ``speed_window_s`` has passed) a mean forward speed over that window below
+    ``min_mean_speed_m_s``. Truncation: ``max_episode_steps``. ``info["metrics"]``: ``METRICS``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1.0 / CONTROL_DT_S))}
@@ -896,6 +909,9 @@ class SmatEnv(gym.Env):
         self._act_prev = np.zeros(m.na)
         self._phase0 = 0.0
         self._t = 0
+        # forward root position (world -y, m) over the last speed window, for the slow-walking termination
+        self._speed_window = max(1, int(round(config.speed_window_s / CONTROL_DT_S)))
+        self._fwd_pos = np.zeros(self._speed_window + 1)
 
     def _exo_mass(self) -> float:
         if not self.config.exo_attached:
@@ -929,6 +945,7 @@ class SmatEnv(gym.Env):
         self._u_prev[:] = 0.0
         self._act_prev[:] = d.act
         self.exo_history.reset(*d.qpos[self.hip_qadr], *d.qvel[self.hip_dadr])
+        self._fwd_pos[:] = -d.qpos[1]
         return self._observation(), {"phase": phase}
 
     def _check_action(self, action: Any) -> np.ndarray:
@@ -964,11 +981,20 @@ class SmatEnv(gym.Env):
         q, dq = self._imitation_coords()
         terms = self._reward_terms(q, dq, q_ref, dq_ref)
         reward = self._reward(terms)
+        angle_error = q[self._angle_idx] - q_ref[self._angle_idx]
+        w = self._speed_window
+        self._fwd_pos[self._t % (w + 1)] = -qpos[1]
+        # mean forward speed over the last window: (x_t - x_{t-w}) / (w dt), once a full window exists
+        slow = (self._t >= w and self.config.min_mean_speed_m_s > 0
+                and (self._fwd_pos[self._t % (w + 1)] - self._fwd_pos[(self._t - w) % (w + 1)]) / (w * CONTROL_DT_S)
+                < self.config.min_mean_speed_m_s)
         terminated = bool(qpos[2] < self.config.fall_height_m
-                          or np.abs(q[self._angle_idx] - q_ref[self._angle_idx]).max() > self.config.max_joint_error_rad)
+                          or np.abs(angle_error).max() > self.config.max_joint_error_rad or slow)
         truncated = self._t >= self.config.max_episode_steps
+        metrics = {"forward_speed_m_s": float(-qvel[1]),
+                   "imitation_rmse_rad": math.sqrt(float(angle_error @ angle_error) / angle_error.size)}
         info = {"reward_terms": dict(zip(REWARD_TERMS, terms)), "reward_weights": dict(self.weights),
-                "phase": self.phase}
+                "phase": self.phase, "metrics": metrics}
         return self._observation(), reward, terminated, truncated, info
 
     # ---- rewards ------------------------------------------------------------------------------------
@@ -1099,6 +1125,7 @@ class _EnvBatch:
         self._ep_return = np.zeros(hi - lo)
         self._ep_len = np.zeros(hi - lo, dtype=np.int64)
         self._ep_terms = np.zeros((hi - lo, len(REWARD_TERMS)))
+        self._ep_metrics = np.zeros((hi - lo, len(METRICS)))
 
     def _swap_in(self, k: int) -> None:
         mujoco.mj_setState(self.model, self.data, self.states[k], self._STATE)
@@ -1118,6 +1145,7 @@ class _EnvBatch:
         self._ep_return[:] = 0.0
         self._ep_len[:] = 0
         self._ep_terms[:] = 0.0
+        self._ep_metrics[:] = 0.0
 
     def step(self) -> None:
         b = self.b
@@ -1128,16 +1156,21 @@ class _EnvBatch:
             terms = list(info["reward_terms"].values())
             b["reward"][i], b["terminated"][i], b["truncated"][i] = rew, term, trunc
             b["terms"][i] = terms
+            metrics = list(info["metrics"].values())
+            b["metrics"][i] = metrics
             self._ep_return[k] += rew
             self._ep_len[k] += 1
             self._ep_terms[k] += terms
+            self._ep_metrics[k] += metrics
             done = term or trunc
             b["done"][i] = done
             if done:
                 self._write_obs("final", i, obs)
                 b["ep_return"][i], b["ep_length"][i] = self._ep_return[k], self._ep_len[k]
                 b["ep_terms"][i] = self._ep_terms[k]
+                b["ep_metrics"][i] = self._ep_metrics[k] / self._ep_len[k]  # per-episode means
                 self._ep_return[k], self._ep_len[k], self._ep_terms[k] = 0.0, 0, 0.0
+                self._ep_metrics[k] = 0.0
                 obs, _ = env.reset()
             self._swap_out(k)
             self._write_obs("obs", i, obs)
@@ -1155,6 +1188,7 @@ def _buffer_specs(num_envs: int, hdim: int, adim: int) -> dict[str, tuple[tuple[
         "terms": ((num_envs, len(REWARD_TERMS)), np.float64),
         "ep_return": ((num_envs,), np.float64), "ep_length": ((num_envs,), np.int64),
         "ep_terms": ((num_envs, len(REWARD_TERMS)), np.float64),
+        "metrics": ((num_envs, len(METRICS)), np.float64), "ep_metrics": ((num_envs, len(METRICS)), np.float64),
     }
     for kind in ("obs", "final"):
         specs[f"{kind}_human"] = ((num_envs, hdim), np.float32)
@@ -1226,8 +1260,8 @@ class SmatVecEnv(VectorEnv):
     truncated episodes from V(final_obs).
 
     ``infos`` per step: ``reward_terms`` (dict of arrays, the unweighted terms), ``reward_weights``,
-    and at episode ends ``episode`` = {``r`` return, ``l`` length, ``reward_terms`` per-term sums} with mask
-    ``_episode``.
+    ``metrics`` (``METRICS``), and at episode ends ``episode`` = {``r`` return, ``l`` length,
+    ``reward_terms`` per-term sums, ``metrics`` per-episode means} with mask ``_episode``.
     """
 
     def __init__(self, config: StageConfig, num_envs: int, seed: Optional[int] = None,
@@ -1334,6 +1368,8 @@ class SmatVecEnv(VectorEnv):
             "_reward_terms": np.ones(self.num_envs, dtype=bool),
             "reward_weights": {k: np.full(self.num_envs, v) for k, v in self.reward_weights.items()},
             "_reward_weights": np.ones(self.num_envs, dtype=bool),
+            "metrics": {k: b["metrics"][:, j].copy() for j, k in enumerate(METRICS)},
+            "_metrics": np.ones(self.num_envs, dtype=bool),
         }
         if done.any():
             infos["final_obs"] = self._obs("final")
@@ -1341,6 +1377,7 @@ class SmatVecEnv(VectorEnv):
             infos["episode"] = {
                 "r": np.where(done, b["ep_return"], 0.0), "l": np.where(done, b["ep_length"], 0),
                 "reward_terms": {k: np.where(done, b["ep_terms"][:, j], 0.0) for j, k in enumerate(REWARD_TERMS)},
+                "metrics": {k: np.where(done, b["ep_metrics"][:, j], 0.0) for j, k in enumerate(METRICS)},
             }
             infos["_episode"] = done
         return (self._obs("obs"), b["reward"].copy(), b["terminated"].copy(), b["truncated"].copy(), infos)
@@ -1472,17 +1509,19 @@ def load_weights(module, state_dict: dict, what: str, path: str | os.PathLike) -
     module.load_state_dict(state_dict)
 
 
-def episode_statistics(episodes: list[tuple[float, int, dict[str, float]]]) -> dict[str, float]:
-    """Means over the episodes finished in one iteration: return, length, and every reward term's
-    per-episode sum (unweighted). NaN when no episode finished, so the log columns stay the same."""
+def episode_statistics(episodes: list[tuple[float, int, dict[str, float], dict[str, float]]]) -> dict[str, float]:
+    """Means over the episodes finished in one iteration: return, length (control steps and seconds), every
+    reward term's per-episode sum (unweighted) and every ``METRICS`` per-episode mean. Each episode is
+    ``(return, length, reward_terms, metrics)``. NaN when no episode finished, so the columns stay the same."""
     out = {"charts/episodes": float(len(episodes))}
-    if episodes:
-        out["charts/episodic_return"] = float(np.mean([e[0] for e in episodes]))
-        out["charts/episodic_length"] = float(np.mean([e[1] for e in episodes]))
-    else:
-        out["charts/episodic_return"] = out["charts/episodic_length"] = float("nan")
+    mean = lambda xs: float(np.mean(xs)) if episodes else float("nan")  # noqa: E731
+    out["charts/episodic_return"] = mean([e[0] for e in episodes])
+    out["charts/episodic_length"] = mean([e[1] for e in episodes])
+    out["charts/episodic_length_s"] = out["charts/episodic_length"] * CONTROL_DT_S
     for k in REWARD_TERMS:
-        out[f"episode/{k}"] = float(np.mean([e[2][k] for e in episodes])) if episodes else float("nan")
+        out[f"episode/{k}"] = mean([e[2][k] for e in episodes])
+    for k in METRICS:
+        out[f"episode/{k}"] = mean([e[3][k] for e in episodes])
     return out
 
 

@@ -87,6 +87,9 @@ class Args:
     """stop the epochs of an iteration once the approximate KL exceeds this (None: never)"""
     human_log_std_init: float = -1.0
     """initial log std of the muscle-excitation Gaussian (std 0.37 on [0, 1]; the paper does not say)"""
+    human_mean_init: float = 0.25
+    """initial mean excitation of pi_h (output bias; the paper does not say). 0 clips half the sampled
+    excitations to 0 and falls in 0.20 s; 0.25 clips 27 % and stands 0.56 s (README, fidelity choices)"""
     obs_clip: float = 10.0
     """normalised observations are clipped to +-obs_clip"""
     weights: dict[str, float] = field(default_factory=dict)
@@ -280,6 +283,7 @@ if __name__ == "__main__":
     human_dim = smat_env.HUMAN_OBS_DIM
 
     human = HumanActor(human_dim, args.human_log_std_init)
+    nn.init.constant_(human.mean_net[-1].bias, args.human_mean_init)
     critic = Critic()
     human_rms = RunningMeanStd((human_dim,), clip=args.obs_clip)
     critic_rms = RunningMeanStd((smat_env.CRITIC_OBS_DIM,), clip=args.obs_clip)
@@ -373,7 +377,8 @@ if __name__ == "__main__":
             if "episode" in infos:
                 for i in np.flatnonzero(infos["_episode"]):
                     episodes.append((infos["episode"]["r"][i], infos["episode"]["l"][i],
-                                     {k: v[i] for k, v in infos["episode"]["reward_terms"].items()}))
+                                     {k: v[i] for k, v in infos["episode"]["reward_terms"].items()},
+                                     {k: v[i] for k, v in infos["episode"]["metrics"].items()}))
         rollout_time = time.time() - t_rollout
 
         with torch.no_grad():

@@ -445,7 +445,8 @@ if __name__ == "__main__":
             if "episode" in infos:
                 for i in np.flatnonzero(infos["_episode"]):
                     episodes.append((infos["episode"]["r"][i], infos["episode"]["l"][i],
-                                     {k: v[i] for k, v in infos["episode"]["reward_terms"].items()}))
+                                     {k: v[i] for k, v in infos["episode"]["reward_terms"].items()},
+                                     {k: v[i] for k, v in infos["episode"]["metrics"].items()}))
         rollout_time = time.time() - t_rollout
 
         with torch.no_grad():
