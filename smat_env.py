@@ -1216,6 +1216,12 @@ def _buffers_nbytes(specs) -> int:
 
 
 def _worker(config: StageConfig, lo: int, hi: int, shm_name: str, specs, conn) -> None:
+    import signal
+
+    # Ctrl-C reaches the whole process group: the parent decides when to stop and closes the workers
+    # (a worker also ends when its pipe closes, e.g. if the parent is killed).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     shm = shared_memory.SharedMemory(name=shm_name)
     batch = None
     try:
@@ -1413,9 +1419,22 @@ class SmatVecEnv(VectorEnv):
 
 
 def make_vec_env(stage: int, num_envs: int, seed: Optional[int] = None, num_workers: Optional[int] = None,
-                 **overrides: Any) -> SmatVecEnv:
-    """A SmatVecEnv of ``num_envs`` stage-``stage`` envs (``overrides`` as in make_env)."""
-    return SmatVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, num_workers=num_workers)
+                 backend: str = "cpu", device: Any = None, **overrides: Any):
+    """A vector env of ``num_envs`` stage-``stage`` envs (``overrides`` as in make_env).
+
+    ``backend="cpu"``: a SmatVecEnv (NumPy in and out; ``device`` is ignored). ``backend="warp"``: the MuJoCo
+    Warp env of ``smat_warp`` with all worlds on ``device`` (torch tensors in and out).
+    """
+    if backend == "cpu":
+        return SmatVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, num_workers=num_workers)
+    if backend == "warp":
+        try:
+            import smat_warp
+        except ImportError as exc:
+            raise RuntimeError(f"backend 'warp' needs mujoco-warp and warp-lang (pip install -r "
+                               f"requirements-gpu.txt): {exc}") from exc
+        return smat_warp.WarpVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, device=device)
+    raise ValueError(f"backend must be 'cpu' or 'warp', got {backend!r}")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1464,6 +1483,17 @@ def save_checkpoint(path: str | os.PathLike, ckpt: dict) -> None:
     missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
     if missing:
         raise ValueError(f"checkpoint lacks keys {missing}")
+
+    def to_cpu(x):  # a GPU run's checkpoint loads on any CPU-only machine
+        if isinstance(x, torch.Tensor):
+            return x.detach().cpu()
+        if isinstance(x, dict):
+            return {k: to_cpu(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return type(x)(to_cpu(v) for v in x)
+        return x
+
+    ckpt = to_cpu(ckpt)
     atomic_write(path, lambda f: torch.save(ckpt, f))
 
 
@@ -1483,8 +1513,10 @@ def load_checkpoint(path: str | os.PathLike, expected_stage: int | tuple[int, ..
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise CheckpointError(f"{p}: cannot read the checkpoint, the file is corrupted or not a torch checkpoint "
-                         f"({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from exc
+        first = (str(exc).splitlines() or [""])[0]
+        detail = first if len(first) <= 160 else first[:160].rsplit(" ", 1)[0] + " ..."
+        raise CheckpointError(f"{p}: cannot read the checkpoint: the file is truncated, corrupted or not a torch "
+                              f"checkpoint ({type(exc).__name__}: {detail})") from exc
     if not isinstance(ckpt, dict):
         raise CheckpointError(f"{p}: not a SMAT checkpoint (a {type(ckpt).__name__}, expected a dict)")
     missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
@@ -1525,11 +1557,180 @@ def episode_statistics(episodes: list[tuple[float, int, dict[str, float], dict[s
     return out
 
 
-class RunLogger:
-    """TensorBoard event files plus ``progress.csv`` (one row per PPO iteration) in ``run_dir``, flushed
-    and fsynced after every row, and a one-line progress report on stdout."""
+class EpisodeLog:
+    """Collects the episodes that finish during one PPO iteration from the vector env's ``infos``.
 
-    def __init__(self, run_dir: str | os.PathLike, hyperparameters: dict) -> None:
+    ``add(infos)`` is called after every step; it only keeps references (NumPy arrays from the CPU env, torch
+    tensors on the GPU from the Warp env), so nothing is copied to the host per step. ``pop_statistics()``
+    at the end of the iteration moves them to the host once and returns ``episode_statistics``.
+    """
+
+    def __init__(self) -> None:
+        self._steps: list[tuple[Any, Any, Any, dict, dict]] = []
+
+    def add(self, infos: dict) -> None:
+        if "episode" in infos:
+            e = infos["episode"]
+            self._steps.append((infos["_episode"], e["r"], e["l"], e["reward_terms"], e["metrics"]))
+
+    def pop_statistics(self) -> dict[str, float]:
+        host = lambda x: x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)  # noqa: E731
+        episodes = []
+        for mask, r, ln, terms, metrics in self._steps:
+            idx = np.flatnonzero(host(mask))
+            if idx.size == 0:
+                continue
+            r, ln = host(r)[idx], host(ln)[idx]
+            terms = {k: host(v)[idx] for k, v in terms.items()}
+            metrics = {k: host(v)[idx] for k, v in metrics.items()}
+            for j in range(idx.size):
+                episodes.append((float(r[j]), int(ln[j]), {k: float(v[j]) for k, v in terms.items()},
+                                 {k: float(v[j]) for k, v in metrics.items()}))
+        self._steps = []
+        return episode_statistics(episodes)
+
+
+class StopRequest:
+    """Ctrl-C (SIGINT) and SIGTERM as a request to stop at the next safe point, not an exception.
+
+    The stage scripts poll ``requested`` between environment steps and after each PPO update, drop a
+    half-collected rollout, save the checkpoint of the last finished iteration and exit with
+    ``exit_code`` (130 for SIGINT, 143 for SIGTERM). A second signal stops at once (KeyboardInterrupt).
+    """
+
+    def __init__(self) -> None:
+        import signal
+
+        self.signum: Optional[int] = None
+        self._previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def name(self) -> str:
+        import signal
+
+        return signal.Signals(self.signum).name if self.signum else ""
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + (self.signum or 0)
+
+    def restore(self) -> None:
+        import signal
+
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def usage_error(message: str) -> "NoReturn":  # noqa: F821
+    """A bad command-line value: one line ``error: ...`` on stderr, exit status 2 (like tyro's own errors)."""
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    raise SystemExit(2)
+
+
+ENV_OVERRIDE_FIELDS = tuple(f.name for f in dataclasses.fields(StageConfig)
+                            if f.type in ("float", "int", float, int) and f.name not in ("stage", "max_episode_steps"))
+
+
+def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]:
+    """Validate a stage script's arguments in one place, before any slow work, and derive the batch sizes.
+
+    Every problem is reported by ``usage_error`` naming the flag. Returns ``batch_size`` (all processes),
+    ``minibatch_size``, ``local_envs``, ``local_minibatch`` and ``num_iterations``.
+    """
+    positive = ["num_envs", "num_steps", "total_timesteps", "minibatch_size", "update_epochs", "learning_rate",
+                "max_episode_steps", "save_every"]
+    for name in positive:
+        value = getattr(args, name, None)
+        if value is not None and not value > 0:
+            usage_error(f"--{name.replace('_', '-')} must be positive, got {value}")
+    for name in ("gamma", "gae_lambda"):
+        value = getattr(args, name)
+        if not 0.0 <= value <= 1.0:
+            usage_error(f"--{name.replace('_', '-')} must be in [0, 1], got {value}")
+    for name in ("clip_coef", "ent_coef", "vf_coef", "max_grad_norm", "obs_clip"):
+        value = getattr(args, name)
+        if not (value >= 0 and math.isfinite(value)):
+            usage_error(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value}")
+    if args.target_kl is not None and not args.target_kl > 0:
+        usage_error(f"--target-kl must be positive (or None), got {args.target_kl}")
+    unknown = sorted(set(args.weights) - set(REWARD_TERMS))
+    if unknown:
+        usage_error(f"--weights: unknown reward term(s) {', '.join(unknown)}; the terms are {', '.join(REWARD_TERMS)}")
+    bad = {k: v for k, v in args.weights.items() if not math.isfinite(v)}
+    if bad:
+        usage_error(f"--weights: weights must be finite, got {bad}")
+    env = getattr(args, "env", {})
+    unknown = sorted(set(env) - set(ENV_OVERRIDE_FIELDS))
+    if unknown:
+        usage_error(f"--env: unknown setting(s) {', '.join(unknown)}; numeric StageConfig fields are "
+                    f"{', '.join(ENV_OVERRIDE_FIELDS)}")
+    if args.reference is not None and not Path(args.reference).is_file():
+        usage_error(f"--reference: no such file {args.reference}")
+    if getattr(args, "backend", "cpu") not in ("cpu", "warp"):
+        usage_error(f"--backend must be cpu or warp, got {args.backend!r}")
+    settings = dict(env)
+    for name in ("tau_max_nm", "exo_reward"):  # Stage 3/4 flags that go straight into StageConfig
+        if hasattr(args, name):
+            settings[name] = getattr(args, name)
+    try:  # the environment settings themselves (e.g. tau_max above the motor's peak)
+        stage_config(stage, weights=args.weights, **settings)
+    except (ValueError, TypeError) as exc:
+        usage_error(f"{'--tau-max-nm' if 'tau_max' in str(exc) else '--env/--weights'}: {exc}")
+    if args.num_envs % world or args.minibatch_size % world:
+        usage_error(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must divide by the "
+                    f"{world} processes")
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = min(args.minibatch_size, batch_size)
+    if batch_size % minibatch_size:
+        usage_error(f"--minibatch-size {args.minibatch_size} must divide the batch {batch_size} "
+                    f"(= --num-envs {args.num_envs} x --num-steps {args.num_steps})")
+    num_iterations = args.total_timesteps // batch_size
+    if num_iterations < 1:
+        usage_error(f"--total-timesteps {args.total_timesteps} is less than one PPO batch ({batch_size} = "
+                    f"--num-envs {args.num_envs} x --num-steps {args.num_steps})")
+    return dict(batch_size=batch_size, minibatch_size=minibatch_size, local_envs=args.num_envs // world,
+                local_minibatch=minibatch_size // world, num_iterations=num_iterations)
+
+
+def resolve_device(backend: str, device: Optional[str], local_rank: int = 0) -> str:
+    """The torch device of a training run: ``device`` if given, else ``cuda`` for the Warp backend when a GPU
+    exists, else ``cpu``; under torchrun a bare ``cuda`` means this process's GPU, ``cuda:LOCAL_RANK``.
+    An unusable device is a usage error."""
+    import torch
+
+    if device is None:
+        device = "cuda" if backend == "warp" and torch.cuda.is_available() else "cpu"
+    if device == "cuda" and "LOCAL_RANK" in os.environ:
+        device = f"cuda:{local_rank}"
+    try:
+        dev = torch.device(device)
+    except RuntimeError as exc:
+        usage_error(f"--device {device!r}: {exc}")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        usage_error(f"--device {device}: this machine has no CUDA GPU (torch {torch.__version__}); use --device cpu")
+    if backend == "cpu" and dev.type != "cpu":
+        print(f"note: --backend cpu steps the environment on the CPU; the learner runs on {device}", flush=True)
+    return str(dev)
+
+
+class RunLogger:
+    """TensorBoard event files, ``progress.csv`` (one row per PPO iteration, flushed and fsynced) and a
+    learning-curve PNG (``learning_curve.png``, redrawn every ``plot_every_s`` and at close) in ``run_dir``,
+    and a one-line progress report per iteration on stdout (``iter i/N``, elapsed, ETA, episode seconds)."""
+
+    def __init__(self, run_dir: str | os.PathLike, hyperparameters: dict, num_iterations: int = 0,
+                 start_iteration: int = 1, plot_every_s: float = 60.0) -> None:
+        import time
+
         from torch.utils.tensorboard import SummaryWriter
 
         self.dir = Path(run_dir)
@@ -1537,11 +1738,19 @@ class RunLogger:
         self.writer = SummaryWriter(str(self.dir))
         table = "\n".join(f"|{k}|{v}|" for k, v in hyperparameters.items())
         self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
-        self._csv = open(self.dir / "progress.csv", "w", buffering=1)
+        self.csv_path = self.dir / "progress.csv"
+        self.png_path = self.dir / "learning_curve.png"
+        self._csv = open(self.csv_path, "w", buffering=1)
         self._columns: Optional[list[str]] = None
-        self._t0 = None
+        self.num_iterations, self.start_iteration = num_iterations, start_iteration
+        self._t0 = time.time()
+        self._last_plot = self._t0
+        self.plot_every_s = plot_every_s
+        self._title = str(hyperparameters.get("exp_name", ""))
 
     def log(self, global_step: int, iteration: int, stats: dict[str, float]) -> None:
+        import time
+
         for k, v in stats.items():
             self.writer.add_scalar(k, v, global_step)
         self.writer.flush()
@@ -1553,12 +1762,41 @@ class RunLogger:
         self._csv.flush()
         os.fsync(self._csv.fileno())
         g = lambda k: stats.get(k, float("nan"))  # noqa: E731
-        print(f"iter {iteration:4d} | step {global_step:>11,d} | SPS {g('charts/SPS'):6.0f} | "
-              f"episodes {g('charts/episodes'):4.0f} | return {g('charts/episodic_return'):8.3f} | "
-              f"length {g('charts/episodic_length'):7.1f} | approx_kl {g('losses/approx_kl'):.4f} | "
-              f"clipfrac {g('losses/clipfrac'):.3f} | explained_var {g('losses/explained_variance'):6.3f}",
+        elapsed = time.time() - self._t0
+        done = iteration - self.start_iteration + 1
+        eta = elapsed / done * (self.num_iterations - iteration) if done > 0 else float("nan")
+        total = f"/{self.num_iterations}" if self.num_iterations else ""
+        print(f"iter {iteration}{total} | step {global_step:,d} | {_clock(elapsed)} elapsed, ETA {_clock(eta)} | "
+              f"SPS {g('charts/SPS'):.0f} | episodes {g('charts/episodes'):.0f}: "
+              f"{g('charts/episodic_length_s'):.2f} s, return {g('charts/episodic_return'):.3f}, "
+              f"{g('episode/forward_speed_m_s'):.2f} m/s | approx_kl {g('losses/approx_kl'):.4f} | "
+              f"clipfrac {g('losses/clipfrac'):.3f} | explained_var {g('losses/explained_variance'):.3f}",
               flush=True)
+        if time.time() - self._last_plot >= self.plot_every_s:
+            self.plot()
+
+    def plot(self) -> None:
+        """Redraw ``learning_curve.png`` from ``progress.csv`` (a failure to plot never stops training)."""
+        import time
+
+        self._last_plot = time.time()
+        try:
+            import learning_curves
+
+            learning_curves.plot_run(self.csv_path, self.png_path, title=self._title)
+        except Exception as exc:  # matplotlib missing or a broken font cache: say so, keep training
+            print(f"warning: could not draw {self.png_path}: {type(exc).__name__}: {exc}", flush=True)
 
     def close(self) -> None:
         self.writer.close()
         self._csv.close()
+        if self._columns is not None:
+            self.plot()
+
+
+def _clock(seconds: float) -> str:
+    """``h:mm:ss`` (or ``?`` when unknown)."""
+    if not math.isfinite(seconds):
+        return "?"
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"

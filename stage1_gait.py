@@ -12,12 +12,15 @@ r_qvel 1.0 (imitation of pelvis height/tilt, hip, knee, ankle). All other terms 
 Run:
     python stage1_gait.py                                   # the paper's budget (320 M steps)
     python stage1_gait.py --total-timesteps 131072          # two PPO iterations: a smoke run
-    torchrun --nproc-per-node 2 stage1_gait.py ...          # data-parallel over processes (gloo)
+    python stage1_gait.py --backend warp                    # MuJoCo Warp on the GPU, learner on the GPU too
+    torchrun --nproc-per-node 2 stage1_gait.py ...          # data-parallel over processes (gloo; nccl on GPUs)
     python stage1_gait.py --resume                          # continue an interrupted run from --save
+Ctrl-C (or SIGTERM) stops at the next safe point and saves the last finished iteration for --resume.
 Next: python stage2_mass.py --load stage1.pt
 
 Outputs: the checkpoint (--save, default stage1.pt; written atomically every --save-every iterations)
-and runs/<run-name>/ with TensorBoard event files and progress.csv (one row per PPO iteration).
+and runs/<run-name>/ with TensorBoard event files, progress.csv (one row per PPO iteration) and
+learning_curve.png (episode length, return, speed, imitation error and every reward term against steps).
 
 PPO here follows cleanRL's ppo_continuous_action.py: a Gaussian policy with a state-independent log
 std, observation normalisation (running mean/var), reward scaling by the running std of the discounted
@@ -31,7 +34,7 @@ import os
 import random
 import time
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 import torch
@@ -98,6 +101,12 @@ class Args:
     """reference gait file (.csv/.npz); default: assets/reference_gait.csv (Fukuchi et al. 2018)"""
     max_episode_steps: int = 1000
     """episode truncation (control steps, 50 Hz)"""
+    env: dict[str, float] = field(default_factory=dict)
+    """other numeric StageConfig settings, e.g. --env min_mean_speed_m_s 0 (smat_env.StageConfig lists them)"""
+    backend: Literal["cpu", "warp"] = "cpu"
+    """simulator: cpu (MuJoCo, worker processes; the reference) or warp (MuJoCo Warp, all worlds on --device)"""
+    device: Optional[str] = None
+    """torch device of the learner and, with warp, of the simulation (None: cuda for warp if a GPU exists)"""
     save: str = "stage1.pt"
     """checkpoint path written by this stage"""
     save_every: int = 1
@@ -163,16 +172,16 @@ class RunningMeanStd:
     so every process holds the same statistics. ``normalize`` = clip((x - mean) / sqrt(var + eps), +-clip).
     """
 
-    def __init__(self, shape: tuple[int, ...], clip: float = 10.0, epsilon: float = 1e-8):
-        self.mean = torch.zeros(shape, dtype=torch.float64)
-        self.var = torch.ones(shape, dtype=torch.float64)
+    def __init__(self, shape: tuple[int, ...], clip: float = 10.0, epsilon: float = 1e-8, device="cpu"):
+        self.mean = torch.zeros(shape, dtype=torch.float64, device=device)
+        self.var = torch.ones(shape, dtype=torch.float64, device=device)
         self.count = 1e-4
         self.clip, self.epsilon = clip, epsilon
 
     def update(self, x: torch.Tensor) -> None:
         x = x.reshape(-1, *self.mean.shape).double()
-        moments = torch.cat([torch.tensor([float(x.shape[0])], dtype=torch.float64), x.sum(0).flatten(),
-                             (x * x).sum(0).flatten()])
+        n_batch = torch.full((1,), float(x.shape[0]), dtype=torch.float64, device=x.device)
+        moments = torch.cat([n_batch, x.sum(0).flatten(), (x * x).sum(0).flatten()])
         if dist.is_initialized():
             dist.all_reduce(moments)
         n = moments[0].item()
@@ -197,7 +206,8 @@ class RunningMeanStd:
         if tuple(sd["mean"].shape) != tuple(self.mean.shape):
             raise smat_env.CheckpointError(f"normaliser statistics have shape {tuple(sd['mean'].shape)}, expected "
                              f"{tuple(self.mean.shape)}")
-        self.mean, self.var = sd["mean"].double().clone(), sd["var"].double().clone()
+        self.mean = sd["mean"].to(self.mean.device, torch.float64).clone()
+        self.var = sd["var"].to(self.var.device, torch.float64).clone()
         self.count, self.clip, self.epsilon = float(sd["count"]), float(sd["clip"]), float(sd["epsilon"])
 
 
@@ -225,7 +235,7 @@ def compute_gae(rewards, values, next_value, terminated, truncated, final_values
 
 
 # ------------------------------------------------------------------------------------------------------
-# Distributed helpers (torchrun: one process per RANK, gloo on CPU)
+# Distributed helpers (torchrun: one process per RANK, gloo on CPU, nccl on GPUs)
 # ------------------------------------------------------------------------------------------------------
 def average_gradients(params: list[nn.Parameter], world: int) -> None:
     if world > 1:
@@ -254,25 +264,23 @@ if __name__ == "__main__":
     args = tyro.cli(Args)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     local_world = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    # every argument is checked here, before any slow work: a bad value is one line and exit status 2
+    sizes = smat_env.check_training_args(args, STAGE, world)
+    batch_size, local_envs, local_minibatch = sizes["batch_size"], sizes["local_envs"], sizes["local_minibatch"]
+    num_iterations = sizes["num_iterations"]
+    device = torch.device(smat_env.resolve_device(args.backend, args.device, local_rank))
     if world > 1:
-        dist.init_process_group("gloo")
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     update_threads = args.torch_threads or max(1, cores // local_world)
     env_workers = args.env_workers if args.env_workers is not None else max(1, cores // local_world)
-    if args.num_envs % world or args.minibatch_size % world:
-        raise SystemExit(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must divide "
-                         f"by the {world} processes")
-    local_envs = args.num_envs // world
-    batch_size = args.num_envs * args.num_steps
-    minibatch_size = min(args.minibatch_size, batch_size)
-    if batch_size % minibatch_size:
-        raise SystemExit(f"batch {batch_size} (= num_envs x num_steps) is not a multiple of the minibatch "
-                         f"{minibatch_size}")
-    local_minibatch = minibatch_size // world
-    num_iterations = args.total_timesteps // batch_size
-    if num_iterations < 1:
-        raise SystemExit(f"--total-timesteps {args.total_timesteps} is less than one PPO batch ({batch_size})")
+    if rank == 0:
+        print(f"Stage {STAGE} (human baseline gait): pi_h + V_psi learn | {num_iterations * batch_size:,} steps = "
+              f"{num_iterations} iterations of {args.num_envs} envs x {args.num_steps} steps | backend "
+              f"{args.backend}" + (f" ({env_workers} env workers)" if args.backend == "cpu" else "")
+              + f", learner on {device} | {world} process(es)", flush=True)
 
     # seeding: identical networks on every process, different environments
     random.seed(args.seed)
@@ -280,20 +288,26 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
 
+    # Algorithm 1 line 2: initialise pi_h and the shared critic V_psi
     human_dim = smat_env.HUMAN_OBS_DIM
-
     human = HumanActor(human_dim, args.human_log_std_init)
     nn.init.constant_(human.mean_net[-1].bias, args.human_mean_init)
     critic = Critic()
-    human_rms = RunningMeanStd((human_dim,), clip=args.obs_clip)
-    critic_rms = RunningMeanStd((smat_env.CRITIC_OBS_DIM,), clip=args.obs_clip)
-    return_rms = RunningMeanStd(())  # reward scaling: std of the discounted return
+    human.to(device)
+    critic.to(device)
+    human_rms = RunningMeanStd((human_dim,), clip=args.obs_clip, device=device)
+    critic_rms = RunningMeanStd((smat_env.CRITIC_OBS_DIM,), clip=args.obs_clip, device=device)
+    return_rms = RunningMeanStd((), device=device)  # reward scaling: std of the discounted return
     params = list(human.parameters()) + list(critic.parameters())
     optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5)
     global_step, start_iteration = 0, 1
+    stop = smat_env.StopRequest()  # Ctrl-C / SIGTERM: stop at the next safe point instead of dying mid-write
 
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
-        if args.resume and os.path.exists(args.save):
+        if args.resume and not os.path.exists(args.save):
+            if rank == 0:
+                print(f"--resume: no checkpoint at --save {args.save}; starting a fresh run", flush=True)
+        elif args.resume:
             ckpt = smat_env.load_checkpoint(args.save, expected_stage=STAGE)
             smat_env.load_weights(human, ckpt["human"], "human actor", args.save)
             smat_env.load_weights(critic, ckpt["critic"], "critic", args.save)
@@ -306,16 +320,17 @@ if __name__ == "__main__":
             if rank == 0:
                 print(f"resuming {args.save} at global step {global_step} (iteration {start_iteration})")
     env_overrides = dict(weights=args.weights, max_episode_steps=args.max_episode_steps,
-                         reference_path=args.reference)
+                         reference_path=args.reference, **args.env)
     envs = smat_env.make_vec_env(STAGE, local_envs, seed=args.seed + 1000 * rank, num_workers=env_workers,
-                                 **env_overrides)
+                                 backend=args.backend, device=device, **env_overrides)
     if envs.single_observation_space["human"].shape[0] != human_dim:
         raise RuntimeError("the environment's human observation does not match pi_h's input")
     action_dim = envs.single_action_space.shape[0]
     broadcast_parameters([human, critic], world)
 
     run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"
-    logger = smat_env.RunLogger(os.path.join(args.run_dir, run_name), vars(args)) if rank == 0 else None
+    logger = smat_env.RunLogger(os.path.join(args.run_dir, run_name), vars(args), num_iterations,
+                                start_iteration) if rank == 0 else None
 
     def save_checkpoint(path: str) -> None:
         smat_env.save_checkpoint(path, {
@@ -326,70 +341,81 @@ if __name__ == "__main__":
             "args": dataclasses.asdict(args), "global_step": global_step, "optimizer": optimizer.state_dict(),
         })
 
-    # rollout storage (normalised observations, as the networks saw them)
-    obs_human = torch.zeros((args.num_steps, local_envs, human_dim))
-    obs_critic = torch.zeros((args.num_steps, local_envs, smat_env.CRITIC_OBS_DIM))
-    actions = torch.zeros((args.num_steps, local_envs, smat_env.N_MUSCLES))
-    logprobs = torch.zeros((args.num_steps, local_envs))
-    rewards = torch.zeros((args.num_steps, local_envs))
-    terminateds = torch.zeros((args.num_steps, local_envs))
-    truncateds = torch.zeros((args.num_steps, local_envs))
-    values = torch.zeros((args.num_steps, local_envs))
-    final_values = torch.zeros((args.num_steps, local_envs))
-    raw_human = np.zeros((args.num_steps, local_envs, human_dim), np.float32)
-    raw_critic = np.zeros((args.num_steps, local_envs, smat_env.CRITIC_OBS_DIM), np.float32)
-    discounted_return = np.zeros(local_envs)
-    raw_returns = np.zeros((args.num_steps, local_envs))
+    def to_torch(x) -> torch.Tensor:
+        """An env output (NumPy from the CPU backend, already a tensor from Warp) on the learner's device."""
+        return torch.as_tensor(x, device=device)
 
+    # rollout storage on the learner's device (normalised observations, as the networks saw them)
+    T, N = args.num_steps, local_envs
+    obs_human = torch.zeros((T, N, human_dim), device=device)
+    obs_critic = torch.zeros((T, N, smat_env.CRITIC_OBS_DIM), device=device)
+    actions = torch.zeros((T, N, smat_env.N_MUSCLES), device=device)
+    logprobs = torch.zeros((T, N), device=device)
+    rewards = torch.zeros((T, N), device=device)
+    terminateds = torch.zeros((T, N), device=device)
+    truncateds = torch.zeros((T, N), device=device)
+    values = torch.zeros((T, N), device=device)
+    final_values = torch.zeros((T, N), device=device)
+    raw_human = torch.zeros((T, N, human_dim), device=device)
+    raw_critic = torch.zeros((T, N, smat_env.CRITIC_OBS_DIM), device=device)
+    discounted_return = torch.zeros(N, dtype=torch.float64, device=device)
+    raw_returns = torch.zeros((T, N), dtype=torch.float64, device=device)
+
+    saved_step = global_step  # the step count of the checkpoint on disk
     next_obs, _ = envs.reset(seed=args.seed + 1000 * rank)
+    next_obs = {k: to_torch(v) for k, v in next_obs.items()}
     start_time = time.time()
     steps_this_run = 0
+    # Algorithm 1 lines 4-6: for t = 1 .. T_1, roll out with pi_h and update (pi_h, V_psi) with PPO
     for iteration in range(start_iteration, num_iterations + 1):
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
         torch.set_num_threads(1)  # small inference batches; idle OpenMP threads would steal the env workers' CPU
-        episodes = []
-        reward_scale = 1.0 / float(torch.sqrt(return_rms.var + return_rms.epsilon))
+        episode_log = smat_env.EpisodeLog()
+        reward_scale = 1.0 / torch.sqrt(return_rms.var + return_rms.epsilon).float()
+        final_values.zero_()
         t_rollout = time.time()
+        # Algorithm 1 line 5 (first half): roll out with pi_h
         for step in range(args.num_steps):
-            global_step += args.num_envs
+            if stop.requested:
+                break
             raw_human[step], raw_critic[step] = next_obs["human"], next_obs["critic"]
-            obs_human[step] = human_rms.normalize(torch.from_numpy(next_obs["human"]))
-            obs_critic[step] = critic_rms.normalize(torch.from_numpy(next_obs["critic"]))
+            obs_human[step] = human_rms.normalize(next_obs["human"])
+            obs_critic[step] = critic_rms.normalize(next_obs["critic"])
             with torch.no_grad():
                 pi = human.dist(obs_human[step])
                 action = pi.sample()
                 logprobs[step] = pi.log_prob(action).sum(-1)
                 values[step] = critic(obs_critic[step])
             actions[step] = action
-            env_action = np.zeros((local_envs, action_dim))
-            env_action[:, :smat_env.N_MUSCLES] = action.numpy()
+            env_action = torch.zeros((N, action_dim), device=device)
+            env_action[:, :smat_env.N_MUSCLES] = action
             next_obs, reward, terminated, truncated, infos = envs.step(env_action)
+            next_obs = {k: to_torch(v) for k, v in next_obs.items()}
+            reward, terminated, truncated = to_torch(reward), to_torch(terminated), to_torch(truncated)
             raw_returns[step] = discounted_return = discounted_return * args.gamma + reward
-            discounted_return[terminated | truncated] = 0.0
-            rewards[step] = torch.as_tensor(reward * reward_scale, dtype=torch.float32)
-            terminateds[step] = torch.as_tensor(terminated, dtype=torch.float32)
-            truncateds[step] = torch.as_tensor(truncated, dtype=torch.float32)
-            if truncated.any():  # bootstrap from the state the episode was cut at
-                final = critic_rms.normalize(torch.from_numpy(infos["final_obs"]["critic"][truncated]))
+            discounted_return = torch.where(terminated | truncated, 0.0, discounted_return)
+            rewards[step] = reward.float() * reward_scale
+            terminateds[step], truncateds[step] = terminated.float(), truncated.float()
+            if "final_obs" in infos:  # bootstrap truncated episodes from the state they were cut at
                 with torch.no_grad():
-                    final_values[step, torch.from_numpy(truncated)] = critic(final)
-            if "episode" in infos:
-                for i in np.flatnonzero(infos["_episode"]):
-                    episodes.append((infos["episode"]["r"][i], infos["episode"]["l"][i],
-                                     {k: v[i] for k, v in infos["episode"]["reward_terms"].items()},
-                                     {k: v[i] for k, v in infos["episode"]["metrics"].items()}))
+                    v_final = critic(critic_rms.normalize(to_torch(infos["final_obs"]["critic"])))
+                final_values[step] = torch.where(truncated, v_final, 0.0)
+            episode_log.add(infos)
+        if stop.requested:  # a half-collected rollout is dropped; the last finished iteration is kept
+            break
+        global_step += batch_size
         rollout_time = time.time() - t_rollout
 
         with torch.no_grad():
-            next_value = critic(critic_rms.normalize(torch.from_numpy(next_obs["critic"])))
+            next_value = critic(critic_rms.normalize(next_obs["critic"]))
         advantages, returns = compute_gae(rewards, values, next_value, terminateds, truncateds, final_values,
                                           args.gamma, args.gae_lambda)
 
         # update the running statistics with this rollout (used from the next iteration on)
-        human_rms.update(torch.from_numpy(raw_human))
-        critic_rms.update(torch.from_numpy(raw_critic))
-        return_rms.update(torch.from_numpy(raw_returns))
+        human_rms.update(raw_human)
+        critic_rms.update(raw_critic)
+        return_rms.update(raw_returns)
 
         # flatten the batch
         b_obs_human = obs_human.reshape(-1, human_dim)
@@ -398,14 +424,14 @@ if __name__ == "__main__":
         b_logprobs, b_advantages = logprobs.reshape(-1), advantages.reshape(-1)
         b_returns, b_values = returns.reshape(-1), values.reshape(-1)
 
-        # PPO update
+        # Algorithm 1 line 5 (second half): PPO update of (pi_h, V_psi)
         torch.set_num_threads(update_threads)
         t_update = time.time()
         local_batch = b_logprobs.shape[0]
         clipfracs, approx_kl, old_approx_kl = [], torch.zeros(()), torch.zeros(())
         epochs_done = 0
         for epoch in range(args.update_epochs):
-            b_inds = torch.randperm(local_batch)
+            b_inds = torch.randperm(local_batch, device=device)
             for start in range(0, local_batch, local_minibatch):
                 mb = b_inds[start:start + local_minibatch]
                 pi = human.dist(b_obs_human[mb])
@@ -417,8 +443,7 @@ if __name__ == "__main__":
                 with torch.no_grad():
                     old_approx_kl = global_mean((-logratio).mean(), world)
                     approx_kl = global_mean(((ratio - 1) - logratio).mean(), world)
-                    clipfracs.append(global_mean(((ratio - 1.0).abs() > args.clip_coef).float().mean(),
-                                                 world).item())
+                    clipfracs.append(global_mean(((ratio - 1.0).abs() > args.clip_coef).float().mean(), world))
                 mb_adv = b_advantages[mb]
                 if args.norm_adv:  # statistics of the global minibatch
                     adv_mean = global_mean(mb_adv.mean(), world)
@@ -443,9 +468,8 @@ if __name__ == "__main__":
                 break
         update_time = time.time() - t_update
 
-        y_pred, y_true = b_values.numpy(), b_returns.numpy()
-        var_y = np.var(y_true)
-        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+        var_y = torch.var(b_returns)
+        explained_var = (np.nan if var_y.item() == 0 else (1 - torch.var(b_returns - b_values) / var_y).item())
         steps_this_run += batch_size
         sps = int(steps_this_run / (time.time() - start_time))
         if logger is not None:
@@ -454,19 +478,32 @@ if __name__ == "__main__":
                 "charts/rollout_seconds": rollout_time, "charts/update_seconds": update_time,
                 "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
                 "losses/entropy": entropy_loss.item(), "losses/old_approx_kl": old_approx_kl.item(),
-                "losses/approx_kl": approx_kl.item(), "losses/clipfrac": float(np.mean(clipfracs)),
+                "losses/approx_kl": approx_kl.item(), "losses/clipfrac": torch.stack(clipfracs).mean().item(),
                 "losses/explained_variance": explained_var, "losses/epochs": epochs_done,
             }
-            stats.update(smat_env.episode_statistics(episodes))
+            stats.update(episode_log.pop_statistics())
             logger.log(global_step, iteration, stats)
-        if rank == 0 and (iteration % args.save_every == 0 or iteration == num_iterations):
+        # Algorithm 1 line 7: save pi_h^(1) (every --save-every iterations, at the end, and when stopped)
+        if rank == 0 and (iteration % args.save_every == 0 or iteration == num_iterations or stop.requested):
             save_checkpoint(args.save)
+            saved_step = global_step
+        if stop.requested:
+            break
 
+    envs.close()
     if logger is not None:
         logger.close()
+    if stop.requested:
+        if rank == 0 and global_step > saved_step:  # stopped mid-rollout with an unsaved finished iteration
+            save_checkpoint(args.save)
+        if rank == 0:
+            print(f"stopped by {stop.name}: " + (f"{args.save} holds the last finished iteration ({global_step:,} "
+                  f"steps); continue with --resume" if global_step else "no iteration had finished, nothing saved"),
+                  flush=True)
+        raise SystemExit(stop.exit_code)
+    if rank == 0:
         print(f"saved {args.save} (stage {STAGE}, {global_step} steps)")
-    envs.close()
     if world > 1:  # data parallelism must leave every process with the same parameters
-        flat = torch.cat([p.detach().flatten() for p in params]).numpy().tobytes()
+        flat = torch.cat([p.detach().flatten().cpu() for p in params]).numpy().tobytes()
         print(f"rank {rank}: parameter digest {hashlib.sha256(flat).hexdigest()[:16]}", flush=True)
         dist.destroy_process_group()

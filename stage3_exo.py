@@ -25,10 +25,14 @@ pi_e's (the frozen pi_h's log-probability would cancel anyway). Stage 4 forms on
 Run:
     python stage3_exo.py --load stage2.pt                          # the paper's budget (~1.1 M steps)
     python stage3_exo.py --load stage2.pt --total-timesteps 131072
+    python stage3_exo.py --load stage2.pt --backend warp           # MuJoCo Warp on the GPU
+    python stage3_exo.py --resume                                  # continue an interrupted run from --save
+Ctrl-C (or SIGTERM) stops at the next safe point and saves the last finished iteration for --resume.
 Ablation "Stage 3 only" (paper Fig. 5): evaluate stage3.pt itself.
 Next: python stage4_coadapt.py --load stage3.pt
 
-Outputs: the checkpoint (--save, default stage3.pt), runs/<run-name>/ (TensorBoard, progress.csv).
+Outputs: the checkpoint (--save, default stage3.pt), runs/<run-name>/ (TensorBoard, progress.csv,
+learning_curve.png).
 """
 
 import dataclasses
@@ -37,7 +41,7 @@ import os
 import random
 import time
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 import torch
@@ -111,6 +115,16 @@ class Args:
     """reference gait file (.csv/.npz); default: assets/reference_gait.csv (Fukuchi et al. 2018)"""
     max_episode_steps: int = 1000
     """episode truncation (control steps, 50 Hz)"""
+    tau_max_nm: float = 6.0
+    """exo torque limit tau_max (N m): torque = u * tau_max (Algorithm 1 line 15: 6 N m keeps the exploring exo from disturbing the frozen human)"""
+    exo_reward: Literal["stage3", "stage4"] = "stage3"
+    """which exo reward fills the r_exo slot: stage3 (Eq. 4) or stage4 (Eq. 5); this stage: Eq. 4, r_exo^(3)"""
+    env: dict[str, float] = field(default_factory=dict)
+    """other numeric StageConfig settings, e.g. --env min_mean_speed_m_s 0 (smat_env.StageConfig lists them)"""
+    backend: Literal["cpu", "warp"] = "cpu"
+    """simulator: cpu (MuJoCo, worker processes; the reference) or warp (MuJoCo Warp, all worlds on --device)"""
+    device: Optional[str] = None
+    """torch device of the learner and, with warp, of the simulation (None: cuda for warp if a GPU exists)"""
     save: str = "stage3.pt"
     """checkpoint path written by this stage"""
     save_every: int = 1
@@ -193,16 +207,16 @@ class RunningMeanStd:
     so every process holds the same statistics. ``normalize`` = clip((x - mean) / sqrt(var + eps), +-clip).
     """
 
-    def __init__(self, shape: tuple[int, ...], clip: float = 10.0, epsilon: float = 1e-8):
-        self.mean = torch.zeros(shape, dtype=torch.float64)
-        self.var = torch.ones(shape, dtype=torch.float64)
+    def __init__(self, shape: tuple[int, ...], clip: float = 10.0, epsilon: float = 1e-8, device="cpu"):
+        self.mean = torch.zeros(shape, dtype=torch.float64, device=device)
+        self.var = torch.ones(shape, dtype=torch.float64, device=device)
         self.count = 1e-4
         self.clip, self.epsilon = clip, epsilon
 
     def update(self, x: torch.Tensor) -> None:
         x = x.reshape(-1, *self.mean.shape).double()
-        moments = torch.cat([torch.tensor([float(x.shape[0])], dtype=torch.float64), x.sum(0).flatten(),
-                             (x * x).sum(0).flatten()])
+        n_batch = torch.full((1,), float(x.shape[0]), dtype=torch.float64, device=x.device)
+        moments = torch.cat([n_batch, x.sum(0).flatten(), (x * x).sum(0).flatten()])
         if dist.is_initialized():
             dist.all_reduce(moments)
         n = moments[0].item()
@@ -227,7 +241,8 @@ class RunningMeanStd:
         if tuple(sd["mean"].shape) != tuple(self.mean.shape):
             raise smat_env.CheckpointError(f"normaliser statistics have shape {tuple(sd['mean'].shape)}, expected "
                              f"{tuple(self.mean.shape)}")
-        self.mean, self.var = sd["mean"].double().clone(), sd["var"].double().clone()
+        self.mean = sd["mean"].to(self.mean.device, torch.float64).clone()
+        self.var = sd["var"].to(self.var.device, torch.float64).clone()
         self.count, self.clip, self.epsilon = float(sd["count"]), float(sd["clip"]), float(sd["epsilon"])
 
 
@@ -255,7 +270,7 @@ def compute_gae(rewards, values, next_value, terminated, truncated, final_values
 
 
 # ------------------------------------------------------------------------------------------------------
-# Distributed helpers (torchrun: one process per RANK, gloo on CPU)
+# Distributed helpers (torchrun: one process per RANK, gloo on CPU, nccl on GPUs)
 # ------------------------------------------------------------------------------------------------------
 def average_gradients(params: list[nn.Parameter], world: int) -> None:
     if world > 1:
@@ -299,30 +314,31 @@ if __name__ == "__main__":
     args = tyro.cli(Args)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     local_world = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
-    if world > 1:
-        dist.init_process_group("gloo")
+    # every argument is checked here, before any slow work: a bad value is one line and exit status 2
+    sizes = smat_env.check_training_args(args, STAGE, world)
+    batch_size, local_envs, local_minibatch = sizes["batch_size"], sizes["local_envs"], sizes["local_minibatch"]
+    num_iterations = sizes["num_iterations"]
     for name in ("human", "exo"):
         if getattr(args, f"learn_{name}") and getattr(args, f"freeze_{name}"):
-            raise SystemExit(f"--learn-{name} and --freeze-{name} contradict each other: a frozen actor cannot learn")
+            smat_env.usage_error(f"--learn-{name} and --freeze-{name} contradict each other: a frozen actor "
+                                 f"cannot learn")
     if not (args.learn_human or args.learn_exo):
-        raise SystemExit("neither actor learns: set --learn-human and/or --learn-exo")
+        smat_env.usage_error("neither actor learns: set --learn-human and/or --learn-exo")
+    device = torch.device(smat_env.resolve_device(args.backend, args.device, local_rank))
+    if world > 1:
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     update_threads = args.torch_threads or max(1, cores // local_world)
     env_workers = args.env_workers if args.env_workers is not None else max(1, cores // local_world)
-    if args.num_envs % world or args.minibatch_size % world:
-        raise SystemExit(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must divide "
-                         f"by the {world} processes")
-    local_envs = args.num_envs // world
-    batch_size = args.num_envs * args.num_steps
-    minibatch_size = min(args.minibatch_size, batch_size)
-    if batch_size % minibatch_size:
-        raise SystemExit(f"batch {batch_size} (= num_envs x num_steps) is not a multiple of the minibatch "
-                         f"{minibatch_size}")
-    local_minibatch = minibatch_size // world
-    num_iterations = args.total_timesteps // batch_size
-    if num_iterations < 1:
-        raise SystemExit(f"--total-timesteps {args.total_timesteps} is less than one PPO batch ({batch_size})")
+    if rank == 0:
+        learners = " + ".join([n for n, on in (("pi_h", args.learn_human), ("pi_e", args.learn_exo)) if on] + ["V_psi"])
+        print(f"Stage {STAGE} (assistance timing, tau_max {args.tau_max_nm:g} N m): {learners} learn"
+              f"{', pi_h frozen' if args.freeze_human else ''} | {num_iterations * batch_size:,} steps = "
+              f"{num_iterations} iterations of {args.num_envs} envs x {args.num_steps} steps | backend "
+              f"{args.backend}" + (f" ({env_workers} env workers)" if args.backend == "cpu" else "")
+              + f", learner on {device} | {world} process(es)", flush=True)
 
     # seeding: identical networks on every process, different environments
     random.seed(args.seed)
@@ -331,22 +347,29 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
 
     human_dim = smat_env.HUMAN_OBS_DIM
+    stop = smat_env.StopRequest()  # Ctrl-C / SIGTERM: stop at the next safe point instead of dying mid-write
 
+    # Algorithm 1 line 15: load pi_h^(2) and V_psi, freeze pi_h, re-initialise pi_e (tau_max: the env below)
     resuming = args.resume and os.path.exists(args.save)
+    if args.resume and not resuming and rank == 0:
+        print(f"--resume: no checkpoint at --save {args.save}; starting from --load {args.load}", flush=True)
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
         ckpt = smat_env.load_checkpoint(args.save if resuming else args.load, expected_stage=(3,) if resuming else (2,))
         source = args.save if resuming else args.load
         human = HumanActor(human_dim)
         smat_env.load_weights(human, ckpt["human"], "human actor", source)
-        human_rms = RunningMeanStd((human_dim,), clip=args.obs_clip)
+        human_rms = RunningMeanStd((human_dim,), clip=args.obs_clip, device=device)
         human_rms.load_state_dict(ckpt["normalizer"]["human"])
         critic = Critic()
         smat_env.load_weights(critic, ckpt["critic"], "critic", source)
-        critic_rms = RunningMeanStd((smat_env.CRITIC_OBS_DIM,), clip=args.obs_clip)
+        critic_rms = RunningMeanStd((smat_env.CRITIC_OBS_DIM,), clip=args.obs_clip, device=device)
         critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
         exo = ExoActor(args.exo_log_std_init)  # re-initialised (Algorithm 1 line 15)
-        exo_rms = RunningMeanStd((smat_env.EXO_OBS_DIM,), clip=args.obs_clip)
-    return_rms = RunningMeanStd(())  # reward scaling restarts: the reward scale changed with the stage
+        exo_rms = RunningMeanStd((smat_env.EXO_OBS_DIM,), clip=args.obs_clip, device=device)
+    human.to(device)
+    exo.to(device)
+    critic.to(device)
+    return_rms = RunningMeanStd((), device=device)  # reward scaling restarts: the reward scale changed with the stage
     if resuming:
         smat_env.load_weights(exo, ckpt["exo"], "exo actor", source)
         exo_rms.load_state_dict(ckpt["normalizer"]["exo"])
@@ -368,16 +391,19 @@ if __name__ == "__main__":
         start_iteration = global_step // batch_size + 1
         if rank == 0:
             print(f"resuming {args.save} at global step {global_step} (iteration {start_iteration})")
+    # Algorithm 1 lines 15-16: tau_max 6 N m; hip imitation off; r_hip_act (Eq. 3) and r_exo^(3) (Eq. 4) on
     env_overrides = dict(weights=args.weights, max_episode_steps=args.max_episode_steps,
-                         reference_path=args.reference)
+                         reference_path=args.reference, tau_max_nm=args.tau_max_nm, exo_reward=args.exo_reward,
+                         **args.env)
     envs = smat_env.make_vec_env(STAGE, local_envs, seed=args.seed + 1000 * rank, num_workers=env_workers,
-                                 **env_overrides)
+                                 backend=args.backend, device=device, **env_overrides)
     if envs.single_observation_space["human"].shape[0] != human_dim:
         raise RuntimeError("the environment's human observation does not match pi_h's input")
     broadcast_parameters([human, exo, critic], world)
 
     run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"
-    logger = smat_env.RunLogger(os.path.join(args.run_dir, run_name), vars(args)) if rank == 0 else None
+    logger = smat_env.RunLogger(os.path.join(args.run_dir, run_name), vars(args), num_iterations,
+                                start_iteration) if rank == 0 else None
 
     def save_checkpoint(path: str) -> None:
         smat_env.save_checkpoint(path, {
@@ -389,41 +415,52 @@ if __name__ == "__main__":
             "args": dataclasses.asdict(args), "global_step": global_step, "optimizer": optimizer.state_dict(),
         })
 
-    # rollout storage (normalised observations, as the networks saw them)
-    obs_human = torch.zeros((args.num_steps, local_envs, human_dim))
-    obs_exo = torch.zeros((args.num_steps, local_envs, smat_env.EXO_OBS_DIM))
-    obs_critic = torch.zeros((args.num_steps, local_envs, smat_env.CRITIC_OBS_DIM))
-    actions_human = torch.zeros((args.num_steps, local_envs, smat_env.N_MUSCLES))
-    actions_exo = torch.zeros((args.num_steps, local_envs, 2))
-    logprobs_human = torch.zeros((args.num_steps, local_envs))
-    logprobs_exo = torch.zeros((args.num_steps, local_envs))
-    rewards = torch.zeros((args.num_steps, local_envs))
-    terminateds = torch.zeros((args.num_steps, local_envs))
-    truncateds = torch.zeros((args.num_steps, local_envs))
-    values = torch.zeros((args.num_steps, local_envs))
-    final_values = torch.zeros((args.num_steps, local_envs))
-    raw_human = np.zeros((args.num_steps, local_envs, human_dim), np.float32)
-    raw_exo = np.zeros((args.num_steps, local_envs, smat_env.EXO_OBS_DIM), np.float32)
-    raw_critic = np.zeros((args.num_steps, local_envs, smat_env.CRITIC_OBS_DIM), np.float32)
-    discounted_return = np.zeros(local_envs)
-    raw_returns = np.zeros((args.num_steps, local_envs))
+    def to_torch(x) -> torch.Tensor:
+        """An env output (NumPy from the CPU backend, already a tensor from Warp) on the learner's device."""
+        return torch.as_tensor(x, device=device)
 
+    # rollout storage on the learner's device (normalised observations, as the networks saw them)
+    T, N = args.num_steps, local_envs
+    obs_human = torch.zeros((T, N, human_dim), device=device)
+    obs_exo = torch.zeros((T, N, smat_env.EXO_OBS_DIM), device=device)
+    obs_critic = torch.zeros((T, N, smat_env.CRITIC_OBS_DIM), device=device)
+    actions_human = torch.zeros((T, N, smat_env.N_MUSCLES), device=device)
+    actions_exo = torch.zeros((T, N, 2), device=device)
+    logprobs_human = torch.zeros((T, N), device=device)
+    logprobs_exo = torch.zeros((T, N), device=device)
+    rewards = torch.zeros((T, N), device=device)
+    terminateds = torch.zeros((T, N), device=device)
+    truncateds = torch.zeros((T, N), device=device)
+    values = torch.zeros((T, N), device=device)
+    final_values = torch.zeros((T, N), device=device)
+    raw_human = torch.zeros((T, N, human_dim), device=device)
+    raw_exo = torch.zeros((T, N, smat_env.EXO_OBS_DIM), device=device)
+    raw_critic = torch.zeros((T, N, smat_env.CRITIC_OBS_DIM), device=device)
+    discounted_return = torch.zeros(N, dtype=torch.float64, device=device)
+    raw_returns = torch.zeros((T, N), dtype=torch.float64, device=device)
+
+    saved_step = global_step  # the step count of the checkpoint on disk
     next_obs, _ = envs.reset(seed=args.seed + 1000 * rank)
+    next_obs = {k: to_torch(v) for k, v in next_obs.items()}
     start_time = time.time()
     steps_this_run = 0
+    # Algorithm 1 lines 17-19: for t = 1 .. T_3, roll out with frozen pi_h and acting pi_e; update (pi_e, V_psi)
     for iteration in range(start_iteration, num_iterations + 1):
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
         torch.set_num_threads(1)  # small inference batches; idle OpenMP threads would steal the env workers' CPU
-        episodes = []
-        reward_scale = 1.0 / float(torch.sqrt(return_rms.var + return_rms.epsilon))
+        episode_log = smat_env.EpisodeLog()
+        reward_scale = 1.0 / torch.sqrt(return_rms.var + return_rms.epsilon).float()
+        final_values.zero_()
         t_rollout = time.time()
+        # Algorithm 1 line 18 (first half): roll out with the frozen pi_h and the acting pi_e
         for step in range(args.num_steps):
-            global_step += args.num_envs
+            if stop.requested:
+                break
             raw_human[step], raw_exo[step], raw_critic[step] = next_obs["human"], next_obs["exo"], next_obs["critic"]
-            obs_human[step] = human_rms.normalize(torch.from_numpy(next_obs["human"]))
-            obs_exo[step] = exo_rms.normalize(torch.from_numpy(next_obs["exo"]))
-            obs_critic[step] = critic_rms.normalize(torch.from_numpy(next_obs["critic"]))
+            obs_human[step] = human_rms.normalize(next_obs["human"])
+            obs_exo[step] = exo_rms.normalize(next_obs["exo"])
+            obs_critic[step] = critic_rms.normalize(next_obs["critic"])
             with torch.no_grad():
                 pi_h, pi_e = human.dist(obs_human[step]), exo.dist(obs_exo[step])
                 action_h, action_e = pi_h.sample(), pi_e.sample()
@@ -431,36 +468,35 @@ if __name__ == "__main__":
                 logprobs_exo[step] = pi_e.log_prob(action_e).sum(-1)
                 values[step] = critic(obs_critic[step])
             actions_human[step], actions_exo[step] = action_h, action_e
-            env_action = torch.cat([action_h, action_e], -1).numpy()
-            next_obs, reward, terminated, truncated, infos = envs.step(env_action)
+            next_obs, reward, terminated, truncated, infos = envs.step(torch.cat([action_h, action_e], -1))
+            next_obs = {k: to_torch(v) for k, v in next_obs.items()}
+            reward, terminated, truncated = to_torch(reward), to_torch(terminated), to_torch(truncated)
             raw_returns[step] = discounted_return = discounted_return * args.gamma + reward
-            discounted_return[terminated | truncated] = 0.0
-            rewards[step] = torch.as_tensor(reward * reward_scale, dtype=torch.float32)
-            terminateds[step] = torch.as_tensor(terminated, dtype=torch.float32)
-            truncateds[step] = torch.as_tensor(truncated, dtype=torch.float32)
-            if truncated.any():  # bootstrap from the state the episode was cut at
-                final = critic_rms.normalize(torch.from_numpy(infos["final_obs"]["critic"][truncated]))
+            discounted_return = torch.where(terminated | truncated, 0.0, discounted_return)
+            rewards[step] = reward.float() * reward_scale
+            terminateds[step], truncateds[step] = terminated.float(), truncated.float()
+            if "final_obs" in infos:  # bootstrap truncated episodes from the state they were cut at
                 with torch.no_grad():
-                    final_values[step, torch.from_numpy(truncated)] = critic(final)
-            if "episode" in infos:
-                for i in np.flatnonzero(infos["_episode"]):
-                    episodes.append((infos["episode"]["r"][i], infos["episode"]["l"][i],
-                                     {k: v[i] for k, v in infos["episode"]["reward_terms"].items()},
-                                     {k: v[i] for k, v in infos["episode"]["metrics"].items()}))
+                    v_final = critic(critic_rms.normalize(to_torch(infos["final_obs"]["critic"])))
+                final_values[step] = torch.where(truncated, v_final, 0.0)
+            episode_log.add(infos)
+        if stop.requested:  # a half-collected rollout is dropped; the last finished iteration is kept
+            break
+        global_step += batch_size
         rollout_time = time.time() - t_rollout
 
         with torch.no_grad():
-            next_value = critic(critic_rms.normalize(torch.from_numpy(next_obs["critic"])))
+            next_value = critic(critic_rms.normalize(next_obs["critic"]))
         advantages, returns = compute_gae(rewards, values, next_value, terminateds, truncateds, final_values,
                                           args.gamma, args.gae_lambda)
 
         # update the running statistics with this rollout (used from the next iteration on); frozen stay fixed
         if not args.freeze_human:
-            human_rms.update(torch.from_numpy(raw_human))
+            human_rms.update(raw_human)
         if not args.freeze_exo:
-            exo_rms.update(torch.from_numpy(raw_exo))
-        critic_rms.update(torch.from_numpy(raw_critic))
-        return_rms.update(torch.from_numpy(raw_returns))
+            exo_rms.update(raw_exo)
+        critic_rms.update(raw_critic)
+        return_rms.update(raw_returns)
 
         # flatten the batch
         b_obs_human = obs_human.reshape(-1, human_dim)
@@ -471,7 +507,7 @@ if __name__ == "__main__":
         b_logprobs_human, b_logprobs_exo = logprobs_human.reshape(-1), logprobs_exo.reshape(-1)
         b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
 
-        # PPO update: the ratio over the actors that learn (pi_e)
+        # Algorithm 1 line 18 (second half): PPO update of (pi_e, V_psi); the ratio is over the actors that learn
         torch.set_num_threads(update_threads)
         t_update = time.time()
         local_batch = b_values.shape[0]
@@ -479,11 +515,11 @@ if __name__ == "__main__":
         kl_human, kl_exo = torch.zeros(()), torch.zeros(())
         epochs_done = 0
         for epoch in range(args.update_epochs):
-            b_inds = torch.randperm(local_batch)
+            b_inds = torch.randperm(local_batch, device=device)
             for start in range(0, local_batch, local_minibatch):
                 mb = b_inds[start:start + local_minibatch]
-                logratio = torch.zeros(mb.shape[0])
-                entropy = torch.zeros(mb.shape[0])
+                logratio = torch.zeros(mb.shape[0], device=device)
+                entropy = torch.zeros(mb.shape[0], device=device)
                 if args.learn_human:
                     pi_h = human.dist(b_obs_human[mb])
                     logratio_h = pi_h.log_prob(b_actions_human[mb]).sum(-1) - b_logprobs_human[mb]
@@ -503,8 +539,7 @@ if __name__ == "__main__":
                         kl_human = global_mean(((logratio_h.exp() - 1) - logratio_h).mean(), world)
                     if args.learn_exo:
                         kl_exo = global_mean(((logratio_e.exp() - 1) - logratio_e).mean(), world)
-                    clipfracs.append(global_mean(((ratio - 1.0).abs() > args.clip_coef).float().mean(),
-                                                 world).item())
+                    clipfracs.append(global_mean(((ratio - 1.0).abs() > args.clip_coef).float().mean(), world))
                 mb_adv = b_advantages[mb]
                 if args.norm_adv:  # statistics of the global minibatch
                     adv_mean = global_mean(mb_adv.mean(), world)
@@ -529,9 +564,8 @@ if __name__ == "__main__":
                 break
         update_time = time.time() - t_update
 
-        y_pred, y_true = b_values.numpy(), b_returns.numpy()
-        var_y = np.var(y_true)
-        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+        var_y = torch.var(b_returns)
+        explained_var = (np.nan if var_y.item() == 0 else (1 - torch.var(b_returns - b_values) / var_y).item())
         steps_this_run += batch_size
         sps = int(steps_this_run / (time.time() - start_time))
         if logger is not None:
@@ -541,20 +575,33 @@ if __name__ == "__main__":
                 "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
                 "losses/entropy": entropy_loss.item(), "losses/old_approx_kl": old_approx_kl.item(),
                 "losses/approx_kl": approx_kl.item(), "losses/approx_kl_human": kl_human.item(),
-                "losses/approx_kl_exo": kl_exo.item(), "losses/clipfrac": float(np.mean(clipfracs)),
+                "losses/approx_kl_exo": kl_exo.item(), "losses/clipfrac": torch.stack(clipfracs).mean().item(),
                 "losses/explained_variance": explained_var, "losses/epochs": epochs_done,
-                "exo/mean_abs_u": float(actions_exo.clamp(-1, 1).abs().mean()),
+                "exo/mean_abs_u": actions_exo.clamp(-1, 1).abs().mean().item(),
             }
-            stats.update(smat_env.episode_statistics(episodes))
+            stats.update(episode_log.pop_statistics())
             logger.log(global_step, iteration, stats)
-        if rank == 0 and (iteration % args.save_every == 0 or iteration == num_iterations):
+        # Algorithm 1 line 20: save pi_e^(3) (with pi_h^(2) unchanged), also when stopped
+        if rank == 0 and (iteration % args.save_every == 0 or iteration == num_iterations or stop.requested):
             save_checkpoint(args.save)
+            saved_step = global_step
+        if stop.requested:
+            break
 
+    envs.close()
     if logger is not None:
         logger.close()
+    if stop.requested:
+        if rank == 0 and global_step > saved_step:  # stopped mid-rollout with an unsaved finished iteration
+            save_checkpoint(args.save)
+        if rank == 0:
+            print(f"stopped by {stop.name}: " + (f"{args.save} holds the last finished iteration ({global_step:,} "
+                  f"steps); continue with --resume" if global_step else "no iteration had finished, nothing saved"),
+                  flush=True)
+        raise SystemExit(stop.exit_code)
+    if rank == 0:
         print(f"saved {args.save} (stage {STAGE}, {global_step} steps)")
-    envs.close()
     if world > 1:  # data parallelism must leave every process with the same parameters
-        flat = torch.cat([p.detach().flatten() for p in params]).numpy().tobytes()
+        flat = torch.cat([p.detach().flatten().cpu() for p in params]).numpy().tobytes()
         print(f"rank {rank}: parameter digest {hashlib.sha256(flat).hexdigest()[:16]}", flush=True)
         dist.destroy_process_group()

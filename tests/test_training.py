@@ -1,16 +1,21 @@
 """Tests of the four stage scripts on tiny budgets: the 1 -> 2 -> 3 -> 4 hand-off, freezing, input widening,
-GAE, resume, checkpoint errors, the ablations and 2-process data parallelism."""
+GAE, resume, checkpoint errors, argument errors, Ctrl-C / SIGTERM, the ablations and 2-process data
+parallelism."""
 
 import importlib
+import os
 import re
+import signal
+import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 import torch
 
 import smat_env
-from conftest import TINY, load, run_script
+from conftest import ROOT, TINY, load, run_script
 
 SCRIPTS = ["stage1_gait", "stage2_mass", "stage3_exo", "stage4_coadapt"]
 
@@ -122,8 +127,8 @@ def test_resume_continues_from_the_saved_step(tmp_path):
     assert load(tmp_path / "stage1.pt")["global_step"] == 128
     out = run_script("stage1_gait", *args, "--total-timesteps", "192", "--resume", cwd=tmp_path)
     assert "resuming" in out.stdout and "global step 128 (iteration 3)" in out.stdout
-    assert re.search(r"iter\s+3 \| step\s+192", out.stdout)
-    assert "iter    1 " not in out.stdout
+    assert re.search(r"iter 3/3 \| step 192 ", out.stdout)
+    assert "iter 1/" not in out.stdout
     assert load(tmp_path / "stage1.pt")["global_step"] == 192
 
 
@@ -136,7 +141,8 @@ def test_checkpoint_errors_say_what_was_expected(chain, tmp_path):
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(chain.joinpath("stage1.pt").read_bytes()[:500])
     bad = run_script("stage2_mass", *TINY, "--load", corrupt, cwd=tmp_path, check=False)
-    assert bad.returncode == 2 and "corrupted" in bad.stderr
+    assert bad.returncode == 2 and "truncated, corrupted" in bad.stderr
+    assert bad.stderr.strip().endswith(")") and len(bad.stderr.strip().splitlines()) == 1  # not cut mid-sentence
     ckpt = load(chain / "stage1.pt")
     ckpt["human"]["mean_net.0.weight"] = ckpt["human"]["mean_net.0.weight"][:, :100]
     torch.save(ckpt, tmp_path / "shapes.pt")
@@ -172,3 +178,71 @@ def test_torchrun_two_processes_end_with_identical_parameters(tmp_path):
     assert digests["0"] == digests["1"]
     ckpt = load(tmp_path / "stage1.pt")
     assert ckpt["global_step"] == 256  # 2 iterations x 4 envs (2 per process) x 32 steps
+
+
+@pytest.mark.parametrize("script, args, message", [
+    ("stage1_gait", ["--num-envs", "0"], "--num-envs must be positive, got 0"),
+    ("stage1_gait", ["--num-steps", "0"], "--num-steps must be positive, got 0"),
+    ("stage1_gait", ["--num-envs", "-1"], "--num-envs must be positive, got -1"),
+    ("stage1_gait", ["--total-timesteps", "-5"], "--total-timesteps must be positive, got -5"),
+    ("stage1_gait", ["--total-timesteps", "10"], "--total-timesteps 10 is less than one PPO batch"),
+    ("stage2_mass", ["--weights", "r_bogus", "1"], "--weights: unknown reward term(s) r_bogus"),
+    ("stage2_mass", ["--minibatch-size", "3"], "--minibatch-size 3 must divide the batch"),
+    ("stage3_exo", ["--tau-max-nm", "30"], "outside [0, 25.0] N m (X8-25 peak)"),
+    ("stage4_coadapt", ["--env", "bogus", "1"], "--env: unknown setting(s) bogus"),
+    ("stage4_coadapt", ["--learning-rate", "0"], "--learning-rate must be positive"),
+])
+def test_bad_arguments_are_one_line_errors(tmp_path, script, args, message):
+    """Checked before any work (no checkpoint is needed to be refused): status 2, one 'error:' line."""
+    out = run_script(script, "--num-envs", "2", "--num-steps", "32", "--total-timesteps", "64",
+                     "--load", tmp_path / "never_read.pt", *args, cwd=tmp_path, check=False) if script != "stage1_gait" \
+        else run_script(script, "--num-envs", "2", "--num-steps", "32", "--total-timesteps", "64", *args,
+                        cwd=tmp_path, check=False)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], out.stderr
+
+
+def test_resume_without_a_checkpoint_says_it_starts_fresh(tmp_path):
+    out = run_script("stage1_gait", *TINY, "--run-dir", tmp_path / "runs", "--save", tmp_path / "s1.pt",
+                     "--resume", cwd=tmp_path)
+    assert "--resume: no checkpoint at --save" in out.stdout and "starting a fresh run" in out.stdout
+
+
+def _wait_for(predicate, timeout_s: float) -> bool:
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.2)
+    return False
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_interrupt_keeps_the_last_finished_iteration(tmp_path, sig, code):
+    """Ctrl-C / SIGTERM mid-run: workers stopped, checkpoint of the last finished iteration, one line, 130/143,
+    and --resume continues from it."""
+    save = tmp_path / "stage1.pt"
+    args = [str(ROOT / "stage1_gait.py"), "--num-envs", "2", "--num-steps", "32", "--total-timesteps", "6400000",
+            "--env-workers", "1", "--update-epochs", "1", "--run-dir", str(tmp_path / "runs"), "--save", str(save)]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, *args], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert _wait_for(save.exists, 300), "no iteration finished"
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == code, stdout + stderr
+    assert "Traceback" not in stderr and "leaked" not in stderr, stderr
+    assert f"stopped by {signal.Signals(sig).name}" in stdout and "continue with --resume" in stdout
+    step = load(save)["global_step"]
+    assert step > 0 and step % 64 == 0
+    last_logged = int(re.findall(r"iter \d+/\d+ \| step ([\d,]+) ", stdout)[-1].replace(",", ""))
+    assert step == last_logged  # the checkpoint is the last iteration that finished
+    out = run_script("stage1_gait", *args[1:], "--resume", "--total-timesteps", str(step + 64), cwd=tmp_path)
+    assert f"resuming {save} at global step {step}" in out.stdout
+    assert load(save)["global_step"] == step + 64
