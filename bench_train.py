@@ -2,11 +2,17 @@
 
     python bench_train.py throughput      # ~4 min on 2 cores
     python bench_train.py learning        # ~12 min on 2 cores (8 PPO iterations = 524,288 steps)
+    python bench_train.py fidelity        # ~1 min: the numbers behind the README's fidelity choices
 
 throughput: stage1_gait.py at the paper's settings (32 envs x 2048 steps, 4 minibatches of 16384, 20
   epochs) for ``--iterations`` PPO iterations, its SPS (from its progress.csv) against the environment-
   only throughput of the same 32-env vector env stepped with the initial policy's action distribution,
   measured before and after in the same run (their mean is the reference). Target ratio >= 0.75.
+fidelity: the measured numbers that decide the environment and training choices where the paper is silent
+  (README "Fidelity choices"): what standing still earns, the stride of the reference replayed on this model,
+  how long constant mean excitations stand, r_delta_tau's price of the exo's sampling noise against the best
+  r_exo^(4), and (with --checkpoint) how much pi_e's output moves when its history holds sampled commands
+  instead of the mean ones the device feeds it.
 learning: stage1_gait.py for a fixed budget, then the trained deterministic policy against a random policy
   (uniform excitations in [0, 1]) in the Stage 1 env, same seeds: mean episode length (s) and the mean
   per-episode imitation return (sum of r_qpos + r_qvel, unweighted, as defined in Table I).
@@ -20,7 +26,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Union
+from typing import Optional, Union
 
 import numpy as np
 import tyro
@@ -50,6 +56,14 @@ class Learning:
     """seed of the training run"""
     save: str = "bench_stage1.pt"
     """where the trained checkpoint is written (kept for inspection)"""
+
+
+@dataclass
+class Fidelity:
+    episodes: int = 10
+    """episodes per constant-excitation level (seeds 0 .. episodes-1)"""
+    checkpoint: Optional[str] = None
+    """a Stage 3 or 4 checkpoint for the history measurement (obstacle 5); skipped when None"""
 
 
 def train_stage1(total_steps: int, seed: int, save: str, run_dir: str) -> list[dict[str, str]]:
@@ -149,7 +163,107 @@ def run_learning(args: Learning) -> None:
     print(f"  untrained pi_h (its mean) {i_len:5.2f} s | {i_imit:.3f} ± {i_sd:.3f}")
 
 
+def run_fidelity(args: Fidelity) -> None:
+    import math
+
+    import mujoco
+
+    env = smat_env.make_env(1)
+    ref, dt, w = env.reference, smat_env.CONTROL_DT_S, env.weights
+    phases = np.arange(200) / 200
+    q_ref_all, dq_ref_all = ref.q(phases), ref.dq(phases)
+
+    print("1. standing still (the mean reference pose held, zero velocity, constant activations)")
+    best = dt * (w["r_fwd"] + w["r_qpos"] * env.w_qpos.sum() + w["r_qvel"] * env.w_qvel.sum() + w["r_delta_a"])
+    q_mean = q_ref_all.mean(0)
+    standing = [w["r_fwd"] * smat_env.r_fwd(0.0, env.config.target_speed_m_s, dt)
+                + w["r_qpos"] * smat_env.r_qpos(q_mean, q, env.w_qpos, dt)
+                + w["r_qvel"] * smat_env.r_qvel(np.zeros_like(dq), dq, env.rho, env.w_qvel, dt) + w["r_delta_a"] * dt
+                for q, dq in zip(q_ref_all, dq_ref_all)]
+    err = np.abs(q_mean[1:] - q_ref_all[:, 1:]).max()
+    print(f"   per-step reward {np.mean(standing):.4f} of the best {best:.4f} ({np.mean(standing) / best:.0%}); "
+          f"r_fwd is at most {dt * w['r_fwd'] / best:.0%} of the best; largest joint error {err:.2f} rad "
+          f"(limit {env.config.max_joint_error_rad} rad); over 1000 steps with gamma 0.99 the discounted value "
+          f"is {np.mean(standing) / 0.01:.1f} against {best / 0.01:.1f} for perfect walking")
+
+    print("2. stride of the reference replayed on this model (heel-to-heel range over the cycle)")
+    m, d = env.model, env.data
+    heel = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"calcn_{s}") for s in ("r", "l")]
+    gap = []
+    for q in q_ref_all:
+        env.kin.set_reference_pose(d, q, q[0])
+        mujoco.mj_kinematics(m, d)
+        gap.append(-(d.xpos[heel[0]][1] - d.xpos[heel[1]][1]))  # forward is world -y
+    stride = max(gap) - min(gap)
+    v_kin = stride / ref.period_s
+    v_star = env.config.target_speed_m_s
+    r_fwd_frac = math.exp(-5.0 * (v_kin - v_star) ** 2)
+    print(f"   stride {stride:.2f} m in {ref.period_s:.2f} s -> {v_kin:.2f} m/s; v* = {v_star} m/s needs "
+          f"{v_star * ref.period_s:.2f} m. Imitating exactly at {v_kin:.2f} m/s keeps {r_fwd_frac:.0%} of r_fwd: "
+          f"a loss of {(1 - r_fwd_frac) * dt * w['r_fwd'] / best:.1%} of the best per-step reward")
+
+    print(f"3. constant mean excitations from reference-state initialisation ({args.episodes} episodes each)")
+    rng = np.random.default_rng(0)
+    for mean in (0.0, 0.1, 0.25, 0.5):
+        for std in (0.0, float(np.exp(-1.0))):
+            lengths = []
+            for ep in range(args.episodes):
+                env.reset(seed=ep)
+                n = 0
+                while True:
+                    a = np.clip(mean + std * rng.standard_normal(smat_env.N_MUSCLES), 0.0, 1.0)
+                    _, _, term, trunc, _ = env.step(a)
+                    n += 1
+                    if term or trunc:
+                        break
+                lengths.append(n * dt)
+            clipped = 0.5 * (1 + math.erf(-mean / (np.exp(-1.0) * math.sqrt(2)))) + \
+                0.5 * (1 - math.erf((1 - mean) / (np.exp(-1.0) * math.sqrt(2))))
+            print(f"   mean {mean:.2f}, noise std {std:.2f}: episodes {np.mean(lengths):.2f} s; "
+                  f"a Gaussian of std 0.37 at this mean clips {clipped:.0%} of the samples")
+
+    print("4. r_delta_tau (weight 1) on sampled exo commands vs the best r_exo^(4) (weight 4), per step")
+    cfg4 = smat_env.stage_config(4)
+    u = np.linspace(-1, 1, 2001)
+    per_joint = cfg4.alpha * u - cfg4.beta * u * u - cfg4.lambda_s * np.maximum(0, np.abs(u) - cfg4.delta) ** 2
+    best_exo = cfg4.weights["r_exo"] * dt * 2 * per_joint.max()
+    for log_std in (-0.5, -1.0, -1.6, -2.3):
+        sigma = math.exp(log_std)
+        a = np.clip(rng.normal(0.0, sigma, (100_000, 2, 2)), -1, 1)  # two successive samples, two joints
+        cost = cfg4.weights["r_delta_tau"] * -dt * ((a[:, 1] - a[:, 0]) ** 2).sum(-1).mean()
+        print(f"   pi_e std {sigma:.2f} (log std {log_std}): r_delta_tau {cost:+.4f} vs best r_exo^(4) "
+              f"{best_exo:+.4f} (|w_hat| = 1, u ~ 0.8 on both joints)")
+
+    if args.checkpoint:
+        import torch
+
+        print(f"5. pi_e of {args.checkpoint}: its history with sampled vs mean commands (Stage 3 env, 500 steps)")
+        ckpt = smat_env.load_checkpoint(args.checkpoint, (3, 4))
+        policy = smat_env.ExoPolicy.from_checkpoint(args.checkpoint)
+        sigma = float(torch.exp(ckpt["exo"]["log_std"]).mean())
+        env3 = smat_env.make_env(3)
+        obs, _ = env3.reset(seed=0)
+        hist_mean = smat_env.ExoObsHistory()
+        hip = env3.hip_qadr, env3.hip_dadr
+        hist_mean.reset(*env3.data.qpos[hip[0]], *env3.data.qvel[hip[1]])
+        diffs = []
+        human_zero = np.full(smat_env.N_MUSCLES, 0.25)
+        for _ in range(500):
+            u_mean = policy(obs["exo"])  # what the device would command from the sampled history
+            u_dev = policy(hist_mean.observation())  # from a history of mean commands, as on the device
+            diffs.append(np.abs(u_mean - u_dev).mean())
+            u = np.clip(u_mean + sigma * rng.standard_normal(2), -1, 1)
+            obs, _, term, trunc, _ = env3.step(np.r_[human_zero, u])
+            hist_mean.push_action(*np.clip(u_dev, -1, 1))
+            hist_mean.push_state(*env3.data.qpos[hip[0]], *env3.data.qvel[hip[1]])
+            if term or trunc:
+                obs, _ = env3.reset()
+                hist_mean.reset(*env3.data.qpos[hip[0]], *env3.data.qvel[hip[1]])
+        print(f"   pi_e std {sigma:.2f}: mean |u(sampled history) - u(mean history)| = {np.mean(diffs):.3f} "
+              f"(normalised command, range [-1, 1])")
+
+
 if __name__ == "__main__":
-    job: Union[Throughput, Learning] = tyro.extras.subcommand_cli_from_dict(
-        {"throughput": Throughput, "learning": Learning})
-    run_throughput(job) if isinstance(job, Throughput) else run_learning(job)
+    job: Union[Throughput, Learning, Fidelity] = tyro.extras.subcommand_cli_from_dict(
+        {"throughput": Throughput, "learning": Learning, "fidelity": Fidelity})
+    {Throughput: run_throughput, Learning: run_learning, Fidelity: run_fidelity}[type(job)](job)

@@ -805,8 +805,21 @@ HUMAN_OBS_LAYOUT = (
     ("muscle_force", 26), ("foot_force_bw", 4), ("phase_sin_cos", 2),
 )
 HUMAN_OBS_DIM = sum(n for _, n in HUMAN_OBS_LAYOUT)  # 145 (+2 exo torques in Stage 4)
+HUMAN_OBS_EXO_TORQUE_LAYOUT = (("exo_torque", 2),)  # Stage 4 appends the current normalized torques [u_r, u_l]
 CRITIC_EXTRA_LAYOUT = (("tau_max_frac", 1), ("exo_attached", 1), ("exo_abduction_q", 2), ("exo_abduction_dq", 2))
-CRITIC_OBS_DIM = HUMAN_OBS_DIM + EXO_OBS_DIM + sum(n for _, n in CRITIC_EXTRA_LAYOUT)  # 169 in every stage
+# The critic sees the human part (without the Stage 4 torques: its input is the same in every stage), the
+# exo observation and the extras.
+CRITIC_OBS_LAYOUT = (("human", HUMAN_OBS_DIM), ("exo", EXO_OBS_DIM)) + CRITIC_EXTRA_LAYOUT
+CRITIC_OBS_DIM = sum(n for _, n in CRITIC_OBS_LAYOUT)  # 169 in every stage
+
+
+def layout_slices(layout: tuple[tuple[str, int], ...]) -> dict[str, slice]:
+    """Name -> slice of each quantity in an observation laid out as ``layout`` ((name, size), ...)."""
+    out, start = {}, 0
+    for name, size in layout:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
 
 
 class SmatEnv(gym.Env):
@@ -897,10 +910,14 @@ class SmatEnv(gym.Env):
         high = np.ones(N_MUSCLES + self.n_exo, dtype=np.float32)
         self.action_space = spaces.Box(low, high, dtype=np.float32)
 
+        self.human_obs_layout = HUMAN_OBS_LAYOUT + (HUMAN_OBS_EXO_TORQUE_LAYOUT if config.human_obs_exo_torque else ())
+        self._human_slices = list(layout_slices(self.human_obs_layout).items())
+        self._critic_slices = list(layout_slices(CRITIC_OBS_LAYOUT).items())
         self._obs_h = np.zeros(hdim)
         self._obs_c = np.zeros(CRITIC_OBS_DIM)
-        self._obs_c[HUMAN_OBS_DIM + EXO_OBS_DIM] = config.tau_max_nm / TAU_MAX_PEAK_NM
-        self._obs_c[HUMAN_OBS_DIM + EXO_OBS_DIM + 1] = float(config.exo_attached)
+        self._critic_const = {"tau_max_frac": config.tau_max_nm / TAU_MAX_PEAK_NM,
+                              "exo_attached": float(config.exo_attached)}
+        self._no_abduction = np.zeros(2)
         self.exo_history = ExoObsHistory()
         self._u = np.zeros(2)
         self._u_prev = np.zeros(2)
@@ -1043,33 +1060,41 @@ class SmatEnv(gym.Env):
         return float(self._w @ np.asarray(terms))
 
     # ---- observations -------------------------------------------------------------------------------
-    def _observation(self) -> dict[str, np.ndarray]:
-        d, o = self.data, self._obs_h
-        qpos, qvel = d.qpos, d.qvel
-        o[0:12] = qpos[self.body_qadr]
-        o[12:24] = qvel[self.body_dadr]
-        o[24] = qpos[2]
-        o[25:29] = qpos[3:7]
-        o[29:35] = qvel[0:6]
-        o[35:61] = d.act[:N_MUSCLES]
-        o[61:87] = d.actuator_length[:N_MUSCLES]
-        o[87:113] = d.actuator_velocity[:N_MUSCLES]
-        o[113:139] = d.actuator_force[:N_MUSCLES] / self.muscle_peak_force
-        o[139:143] = d.sensordata[self.touch_adr] / self.body_weight_n
+    def _human_obs_parts(self) -> dict[str, Any]:
+        """Every quantity of ``HUMAN_OBS_LAYOUT`` (and the Stage 4 torques) by name: adding one to the
+        observation is one entry in the layout and one line here."""
+        d = self.data
         ph = 2.0 * math.pi * self.phase
-        o[143] = math.sin(ph)
-        o[144] = math.cos(ph)
-        if self.config.human_obs_exo_torque:
-            o[145:147] = self._u
-        c = self._obs_c
-        c[:HUMAN_OBS_DIM] = o[:HUMAN_OBS_DIM]
-        c[HUMAN_OBS_DIM:HUMAN_OBS_DIM + EXO_OBS_DIM] = self.exo_history._obs
-        if self.config.exo_attached:
-            k = HUMAN_OBS_DIM + EXO_OBS_DIM + 2
-            c[k:k + 2] = qpos[self.abd_qadr]
-            c[k + 2:k + 4] = qvel[self.abd_dadr]
-        return {"human": o.astype(np.float32), "exo": self.exo_history._obs.astype(np.float32),
-                "critic": c.astype(np.float32)}
+        return {
+            "joint_q": d.qpos[self.body_qadr],
+            "joint_dq": d.qvel[self.body_dadr],
+            "root_height": d.qpos[2],
+            "root_quat": d.qpos[3:7],
+            "root_lin_vel": d.qvel[0:3],
+            "root_ang_vel": d.qvel[3:6],
+            "muscle_act": d.act[:N_MUSCLES],
+            "muscle_length": d.actuator_length[:N_MUSCLES],
+            "muscle_velocity": d.actuator_velocity[:N_MUSCLES],
+            "muscle_force": d.actuator_force[:N_MUSCLES] / self.muscle_peak_force,
+            "foot_force_bw": d.sensordata[self.touch_adr] / self.body_weight_n,
+            "phase_sin_cos": (math.sin(ph), math.cos(ph)),
+            "exo_torque": self._u,
+        }
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        """The dict observation, each vector filled from its layout by name (``layout_slices``)."""
+        parts = self._human_obs_parts()
+        o, c = self._obs_h, self._obs_c
+        for name, sl in self._human_slices:
+            o[sl] = parts[name]
+        exo = self.exo_history._obs
+        attached = self.config.exo_attached
+        parts.update(self._critic_const, human=o[:HUMAN_OBS_DIM], exo=exo,
+                     exo_abduction_q=self.data.qpos[self.abd_qadr] if attached else self._no_abduction,
+                     exo_abduction_dq=self.data.qvel[self.abd_dadr] if attached else self._no_abduction)
+        for name, sl in self._critic_slices:
+            c[sl] = parts[name]
+        return {"human": o.astype(np.float32), "exo": exo.astype(np.float32), "critic": c.astype(np.float32)}
 
     # ---- rendering ----------------------------------------------------------------------------------
     def render(self) -> Optional[np.ndarray]:
