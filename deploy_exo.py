@@ -277,7 +277,14 @@ class MotorPair:
                     return got
 
     def _key(self, msg: can.Message) -> Optional[tuple[int, int]]:
-        if msg.is_extended_id or msg.is_error_frame or msg.dlc != 8:
+        """(side, command byte) of a well-formed reply; None for anything else, which is then ignored.
+
+        A reply is a classic data frame with a standard ID of one of our motors and 8 data bytes. Anything on
+        the bus may send other frames: a remote frame (RTR, e.g. ``cansend can0 241#R``) has a DLC but no data,
+        an error frame or an FD frame is no reply, so ``dlc`` alone is not trusted: the data must be there.
+        """
+        if (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame or msg.is_fd or msg.dlc != 8
+                or len(msg.data) != 8):
             return None
         side = self._side_of_reply.get(msg.arbitration_id)
         return None if side is None else (side, msg.data[0])
@@ -1143,7 +1150,8 @@ class SimulatedX8Motors:
         while not self._stop.is_set():
             msg = self._bus.recv(timeout=0.005)
             now = self.clock()
-            if msg is not None and not msg.is_extended_id and msg.dlc == 8:
+            if (msg is not None and not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame)
+                    and len(msg.data) == 8):
                 side = self.ids.index(msg.arbitration_id - REQUEST_BASE_ID)
                 self._last_rx[side] = now
                 reply = self._answer(side, bytes(msg.data), now - self._t0)
