@@ -58,7 +58,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from scipy import signal as sps
 
-from smat_env import CONTROL_DT_S, EXO_OBS_LAYOUT, ExoObsHistory, ExoPolicy, atomic_write
+from exo_contract import CONTROL_DT_S, EXO_OBS_LAYOUT, ExoObsHistory, ExoPolicy, atomic_write
 
 
 class EvaluationError(ValueError):
@@ -1218,38 +1218,26 @@ SIM_XLABEL = "Gait cycle (%, 0 = heel strike)"
 class CheckpointPolicy:
     """The deterministic policy of a stage checkpoint: the means of pi_h (and pi_e) on normalised inputs.
 
-    The networks are the stage scripts' own classes (identical in every script; taken from
-    ``stage4_coadapt``). Call with the env's observation dict; returns the env action.
+    The networks are read by ``smat_nets.load_networks`` (the canonical copies of the stage scripts' own
+    classes). Call with the env's observation dict; returns the env action.
     """
 
     def __init__(self, path: Path) -> None:
         import torch
 
-        import stage4_coadapt as nets
-        import smat_env
+        import smat_nets
 
         try:
-            ckpt = smat_env.load_checkpoint(path, expected_stage=(1, 2, 3, 4))
-        except smat_env.CheckpointError as exc:
+            nets = smat_nets.load_networks(path, expected_stage=(1, 2, 3, 4), parts=("human", "exo"))
+        except smat_nets.CheckpointError as exc:
             raise EvaluationError(str(exc)) from None
-        self.path, self.stage, self.args = Path(path), int(ckpt["stage"]), dict(ckpt["args"])
+        self.path, self.stage, self.args = Path(path), nets.stage, nets.args
         self._torch = torch
-        human_dim = ckpt["human"]["mean_net.0.weight"].shape[1]
-        self.human = nets.HumanActor(human_dim)
-        self.human.load_state_dict(ckpt["human"])
-        norm = ckpt["normalizer"]
-        self.human_rms = nets.RunningMeanStd(tuple(norm["human"]["mean"].shape))
-        self.human_rms.load_state_dict(norm["human"])
-        self.torque_rms = None
-        if norm["human_exo_torque"] is not None:
-            self.torque_rms = nets.RunningMeanStd((2,))
-            self.torque_rms.load_state_dict(norm["human_exo_torque"])
-        self.exo = None
-        if ckpt["exo"] is not None:
-            self.exo = nets.ExoActor()
-            self.exo.load_state_dict(ckpt["exo"])
-            self.exo_rms = nets.RunningMeanStd((smat_env.EXO_OBS_DIM,))
-            self.exo_rms.load_state_dict(norm["exo"])
+        self.human, self.human_rms, self.torque_rms = nets.human, nets.human_rms, nets.human_exo_torque_rms
+        self.exo, self.exo_rms = nets.exo, nets.exo_rms
+        if self.human is None:
+            raise EvaluationError(f"{path}: the checkpoint has no human actor")
+        human_dim = self.human.mean_net[0].in_features
         self.body_dim = self.human_rms.mean.shape[0]
         # the env this checkpoint was trained in: its stage, reward weights, reference, input widening
         self.env_overrides = dict(weights=self.args.get("weights") or {}, reference_path=self.args.get("reference"))

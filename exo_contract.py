@@ -1,0 +1,185 @@
+"""The contract that simulation, evaluation and the device share, in NumPy only (no torch, no MuJoCo).
+
+``deploy_exo.py`` runs on the exoskeleton's computer (a Raspberry Pi with numpy, python-can and tyro,
+``requirements-device.txt``) and imports this module, never ``smat_env``; ``smat_env`` re-exports every name
+here, so the stage scripts keep importing only ``smat_env`` and all three agree by construction on:
+
+* ``CONTROL_DT_S``: the control period (0.02 s, the paper's 50 Hz; the simulator's 10 x 2 ms substeps);
+* ``TAU_MAX_PEAK_NM``: the MyActuator X8-25 peak torque (25 N m), Stage 4's tau_max and the device's cap;
+* ``EXO_OBS_LAYOUT`` / ``EXO_OBS_DIM`` / ``ExoObsHistory``: the exo actor's 18-number observation, built the
+  same way from the simulator's joints and from the motors' encoders;
+* ``ExoPolicy`` / ``EXO_POLICY_FORMAT``: the trained exo actor as plain NumPy and its ``.npz`` file (only
+  ``ExoPolicy.from_checkpoint``, reading a ``.pt``, needs torch, and imports it when called);
+* ``atomic_write``: how every file of the project is written (tmp file, fsync, rename).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+CONTROL_DT_S = 0.02  # s: the paper's 50 Hz control period (Delta t)
+TAU_MAX_PEAK_NM = 25.0  # MyActuator X8-25 peak torque, Stage 4's tau_max
+
+
+# --------------------------------------------------------------------------------------------------
+# The exo actor's observation (paper Sec. II-A): 18 numbers
+# --------------------------------------------------------------------------------------------------
+EXO_OBS_LAYOUT = tuple(
+    [f"{k}_t-{lag}" if lag else f"{k}_t" for lag in (0, 1, 2) for k in ("q_r", "q_l", "dq_r", "dq_l")]
+    + [f"u_{s}_t-{lag}" for lag in (1, 2, 3) for s in ("r", "l")]
+)
+EXO_OBS_DIM = len(EXO_OBS_LAYOUT)  # 18
+
+
+class ExoObsHistory:
+    """Three-step history that forms the exo actor's 18-number observation.
+
+    Order (``EXO_OBS_LAYOUT``)::
+
+        [q_r, q_l, dq_r, dq_l](t), [...](t-1), [...](t-2), [u_r, u_l](t-1), (t-2), (t-3)
+
+    q = hip flexion angle (rad, flexion positive), dq = its angular velocity (rad/s), u = the actor's own
+    normalized torque command in [-1, 1] (as commanded by the policy, before any hardware safety
+    shaping). Use: at every control tick ``push_state`` the newest hip state, read ``observation()``, run
+    the policy, then ``push_action`` its command. ``reset`` fills the state history with the current state
+    and the action history with zeros.
+    """
+
+    def __init__(self) -> None:
+        self._obs = np.zeros(EXO_OBS_DIM, dtype=np.float64)
+
+    def reset(self, q_r: float, q_l: float, dq_r: float, dq_l: float) -> None:
+        self._obs[0:12] = np.tile([q_r, q_l, dq_r, dq_l], 3)
+        self._obs[12:18] = 0.0
+
+    def push_state(self, q_r: float, q_l: float, dq_r: float, dq_l: float) -> None:
+        self._obs[4:12] = self._obs[0:8]
+        self._obs[0] = q_r
+        self._obs[1] = q_l
+        self._obs[2] = dq_r
+        self._obs[3] = dq_l
+
+    def push_action(self, u_r: float, u_l: float) -> None:
+        self._obs[14:18] = self._obs[12:16]
+        self._obs[12] = u_r
+        self._obs[13] = u_l
+
+    def observation(self) -> np.ndarray:
+        """A copy of the current 18-number observation (float64)."""
+        return self._obs.copy()
+
+    @property
+    def last_action(self) -> np.ndarray:
+        """[u_r, u_l] pushed last (the command being applied now)."""
+        return self._obs[12:14]
+
+
+EXO_POLICY_FORMAT = "smat-exo-policy-v1"
+
+
+class ExoPolicy:
+    """The trained exo actor pi_e in plain NumPy (no torch), for deployment and offline evaluation.
+
+    Deterministic action: ``u = clip(MLP(clip((o - mean) / sqrt(var + eps), -clip, clip)), -1, 1)`` with the
+    MLP 18 -> 128 -> 64 -> 2, tanh hidden layers, linear output (the mean of the Gaussian policy trained by
+    the stage scripts). ``o`` is the 18-number observation of ``ExoObsHistory``.
+
+    Files: ``ExoPolicy.from_checkpoint("stage4.pt")`` reads a stage checkpoint (needs torch);
+    ``save(path)`` / ``load(path)`` use an ``.npz`` with keys ``format`` (= EXO_POLICY_FORMAT), ``W0 b0 W1
+    b1 W2 b2``, ``obs_mean obs_var obs_clip obs_eps``, ``stage`` and ``source``.
+    """
+
+    def __init__(self, weights: list[tuple[np.ndarray, np.ndarray]], obs_mean: np.ndarray, obs_var: np.ndarray,
+                 obs_clip: float = 10.0, obs_eps: float = 1e-8, stage: int = 0, source: str = "") -> None:
+        shapes = [(w.shape, b.shape) for w, b in weights]
+        expected = [((128, EXO_OBS_DIM), (128,)), ((64, 128), (64,)), ((2, 64), (2,))]
+        if shapes != expected:
+            raise ValueError(f"exo policy layers have shapes {shapes}; expected {expected}")
+        if np.shape(obs_mean) != (EXO_OBS_DIM,) or np.shape(obs_var) != (EXO_OBS_DIM,):
+            raise ValueError(f"exo normaliser statistics must have shape ({EXO_OBS_DIM},), got "
+                             f"{np.shape(obs_mean)} and {np.shape(obs_var)}")
+        arrays = [a for wb in weights for a in wb] + [np.asarray(obs_mean), np.asarray(obs_var)]
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            raise ValueError("exo policy weights or normaliser statistics contain NaN or inf")
+        self.weights = [(np.asarray(w, np.float64), np.asarray(b, np.float64)) for w, b in weights]
+        self.obs_mean = np.asarray(obs_mean, np.float64)
+        self.obs_scale = 1.0 / np.sqrt(np.asarray(obs_var, np.float64) + obs_eps)
+        self.obs_var = np.asarray(obs_var, np.float64)
+        self.obs_clip, self.obs_eps = float(obs_clip), float(obs_eps)
+        self.stage, self.source = int(stage), str(source)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """[u_r, u_l] in [-1, 1] for one 18-number observation (or a batch of shape (N, 18))."""
+        x = np.clip((np.asarray(obs, np.float64) - self.obs_mean) * self.obs_scale, -self.obs_clip, self.obs_clip)
+        (w0, b0), (w1, b1), (w2, b2) = self.weights
+        h = np.tanh(x @ w0.T + b0)
+        h = np.tanh(h @ w1.T + b1)
+        return np.clip(h @ w2.T + b2, -1.0, 1.0)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike) -> "ExoPolicy":
+        """Read the exo actor and its normaliser from a stage checkpoint (``stage3.pt`` / ``stage4.pt``).
+
+        Needs torch and the training code (``smat_nets``), imported here only: the device never gets here.
+        """
+        import smat_nets
+
+        p = Path(path)
+        nets = smat_nets.load_networks(p, expected_stage=(3, 4), parts=("exo",))
+        if nets.exo is None:
+            raise ValueError(f"{p}: a stage {nets.stage} checkpoint has no exo actor (train Stage 3 first)")
+        layers = [nets.exo.mean_net[i] for i in (0, 2, 4)]
+        weights = [(m.weight.detach().double().numpy(), m.bias.detach().double().numpy()) for m in layers]
+        rms = nets.exo_rms
+        return cls(weights, rms.mean.numpy(), rms.var.numpy(), float(rms.clip), float(rms.epsilon),
+                   stage=nets.stage, source=p.name)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the ``.npz`` form atomically (tmp file + rename)."""
+        arrays = {f"{n}{i}": a for i, (w, b) in enumerate(self.weights) for n, a in (("W", w), ("b", b))}
+        atomic_write(path, lambda f: np.savez(
+            f, format=np.array(EXO_POLICY_FORMAT), obs_mean=self.obs_mean, obs_var=self.obs_var,
+            obs_clip=np.array(self.obs_clip), obs_eps=np.array(self.obs_eps), stage=np.array(self.stage),
+            source=np.array(self.source), **arrays))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "ExoPolicy":
+        """Read an exported ``.npz`` (or a stage checkpoint ``.pt``, which needs torch)."""
+        p = Path(path)
+        if p.suffix == ".pt":
+            return cls.from_checkpoint(p)
+        if not p.exists():
+            raise FileNotFoundError(f"exo policy file not found: {p}")
+        try:
+            z = np.load(p, allow_pickle=False)
+        except Exception as exc:
+            raise ValueError(f"{p}: not a readable .npz exo policy ({exc})") from exc
+        with z:
+            fmt = str(z["format"]) if "format" in z.files else None
+            if fmt != EXO_POLICY_FORMAT:
+                raise ValueError(f"{p}: format {fmt!r}, expected {EXO_POLICY_FORMAT!r}")
+            missing = [k for k in ("W0", "b0", "W1", "b1", "W2", "b2", "obs_mean", "obs_var") if k not in z.files]
+            if missing:
+                raise ValueError(f"{p}: missing arrays {missing}")
+            return cls([(z[f"W{i}"], z[f"b{i}"]) for i in range(3)], z["obs_mean"], z["obs_var"],
+                       float(z["obs_clip"]), float(z["obs_eps"]), int(z["stage"]), str(z["source"]))
+
+
+def atomic_write(path: str | os.PathLike, write, mode: str = "wb") -> None:
+    """Write via ``write(fileobj)`` to a temporary file beside ``path``, fsync, then rename over it, so a
+    reader never sees a half-written file and a crash leaves the previous version. ``mode`` "w" for text."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
