@@ -46,7 +46,7 @@ class BenchArgs:
     """SCHED_FIFO priority for the loop (needs root or CAP_SYS_NICE); 0 = normal scheduling."""
     limit_nm: float = 10.0
     """Per-hip torque limit of the run, in N·m."""
-    stale_ticks: int = 3
+    stale_ticks: int = d.default("--stale-ticks")
     """deploy_exo's --stale-ticks for the run; on a VM whose host stalls the guest for 60+ ms use 10, or the
     stale-reply check ends the benchmark (as it should on the device)"""
 
@@ -106,7 +106,7 @@ def main(bench: BenchArgs) -> int:
             return result.exit_code
         s = result.summary
         ctrl = d.build_controller(args)
-        alone_mean, alone_p99 = compute_alone(ctrl, d.TorqueShaper(bench.limit_nm, args.kt_nm_per_a, 150.0))
+        alone_mean, alone_p99 = compute_alone(ctrl, d.TorqueShaper(bench.limit_nm, args.kt_nm_per_a, args.rate_limit_nm_per_s))
 
     what = "random-weight policy" if bench.controller == "policy" and bench.policy is None else bench.controller
     print(f"deploy_exo dry run on the virtual bus: {what}, {bench.duration_s:g} s armed, {s['ticks']} ticks, "

@@ -18,8 +18,9 @@ Safety pipeline, in this order on every tick (``TorqueShaper``): reject NaN/inf 
 per-hip limit -> soft-start ramp (and fade-out) -> torque-rate limit -> current = tau / K_T -> clamp, so
 that the commanded torque never exceeds ``--limit`` whatever the controller outputs.
 
-Faults latch (``DeployLoop``): stale or missing replies, a frozen encoder, hip angle or velocity outside a
-window, over-temperature, a motor error flag, a failed send, a non-finite controller output. Torque goes
+Faults latch (``DeployLoop``, codes ``FAULT_CODES``): stale or missing replies, a frozen encoder, hip angle or
+velocity outside a window, over-temperature, a motor error flag, a failed send, a non-finite controller output,
+a wearer not standing at the zero when armed. Torque goes
 to zero, both motors get 0x80 (motor off: freewheel, back-drivable; never 0x81, which holds), the cause is
 logged and printed, and only an operator re-arms (``DeployLoop.operator_reset``; on the command line:
 start the program again). The motors' own CAN watchdog (0xB3) is set at start so a crashed computer also
@@ -33,6 +34,8 @@ latched, 1 an internal error (a bug; the motors are off and the traceback is pri
 python-can's in-process ``virtual`` bus and moved by a walking hip trajectory; ``--inject FAULT`` makes
 one of the faults above happen ``--inject-at`` seconds after arming, for tests and operator rehearsal.
 The NumPy policy needs no torch on the Pi; only ``--export`` imports it.
+
+Every safety default and the range ``validate`` allows for it live in one table, ``SAFETY_SETTINGS``.
 """
 
 from __future__ import annotations
@@ -196,6 +199,84 @@ def describe_error_flags(flags: int) -> str:
     if unknown:
         names.append(f"unknown bits 0x{unknown:04X}")
     return ", ".join(names) if names else "none"
+
+
+# --------------------------------------------------------------------------------------------------
+# Safety settings: each default and the range validate() allows, in this one place. ``Args`` (the command
+# line) and ``LoopSettings`` take their defaults from here; ``validate`` checks every value against its range.
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Setting:
+    """A default and the allowed values ``lo``..``hi`` in ``unit``; ``lo_open`` / ``hi_open``: that end itself is
+    refused. ``why`` tells the operator what a value outside would do."""
+
+    flag: str
+    default: object
+    lo: float
+    hi: float
+    unit: str
+    why: str
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def allows(self, value: float) -> bool:
+        if not math.isfinite(value):
+            return False
+        above = value > self.lo if self.lo_open else value >= self.lo
+        below = value < self.hi if self.hi_open else value <= self.hi
+        return above and below
+
+    def describe(self) -> str:
+        """The allowed range in words, e.g. 'a positive number of at most 80 deg C', '40-1000 ms'."""
+        unit = f" {self.unit}" if self.unit else ""
+        positive = self.lo == 0 and self.lo_open
+        if not math.isfinite(self.hi):
+            return f"a positive number of {'seconds' if self.unit == 's' else self.unit}" if positive \
+                else f"at least {self.lo:g}{unit}"
+        top = f"below {self.hi:g}" if self.hi_open else f"of at most {self.hi:g}"
+        if positive:
+            return f"a positive number {top}{unit}"
+        if not (self.lo_open or self.hi_open):
+            return f"{self.lo:g}-{self.hi:g}{unit}"
+        return (f"{'above' if self.lo_open else 'at least'} {self.lo:g} and "
+                f"{'below' if self.hi_open else 'at most'} {self.hi:g}{unit}")
+
+
+_SWITCHES_OFF = "a larger value would switch the check off"
+SAFETY_SETTINGS: dict[str, Setting] = {s.flag: s for s in (
+    # The torque constant: set below the real one, the real torque would exceed --limit (real = limit x
+    # K_T,true / K_T,set), so never below the published minimum; above it only gives less torque.
+    Setting("--kt", X8_25_KT_RANGE_NM_PER_A[1], X8_25_KT_RANGE_NM_PER_A[0], 4.0, "N·m/A",
+            "the plausible range for the X8-25"),
+    Setting("--zero-s", 1.0, 0.0, math.inf, "s", "the standing zero needs a duration", lo_open=True),
+    Setting("--zero-tolerance-deg", 10.0, 0.0, 30.0, "deg", _SWITCHES_OFF, lo_open=True),
+    Setting("--arm-angle-max-deg", 10.0, 0.0, 30.0, "deg", _SWITCHES_OFF, lo_open=True),
+    Setting("--ramp-s", 2.0, 0.1, math.inf, "s", "a shorter ramp is no soft start"),
+    Setting("--fade-s", 0.5, 0.0, math.inf, "s", "the fade-out needs a duration", lo_open=True),
+    Setting("--rate-limit-nm-per-s", 150.0, 0.0, 500.0, "N·m/s", _SWITCHES_OFF + " (500 = 10 N·m per tick)",
+            lo_open=True),
+    Setting("--stale-ticks", 3, 1, 10, "ticks", "torque from the last reading for at most 0.2 s"),
+    Setting("--frozen-s", 1.0, 0.0, 5.0, "s", _SWITCHES_OFF, lo_open=True),
+    Setting("--angle-window-deg", (-35.0, 70.0), -60.0, 120.0, "deg", "beyond a hip's range of motion the window "
+            "checks nothing"),
+    Setting("--velocity-max-deg-s", 400.0, 0.0, 1000.0, "deg/s", _SWITCHES_OFF, lo_open=True),
+    Setting("--temp-max-c", 70.0, 0.0, 80.0, "deg C", _SWITCHES_OFF, lo_open=True),
+    Setting("--motor-watchdog-ms", 100, 2 * CONTROL_DT_S * 1e3, 1000, "ms",
+            "longer than two ticks so it never trips in normal running, short enough to cut torque quickly"),
+    Setting("--reply-timeout-ms", 4.0, 0.0, CONTROL_DT_S * 1e3 / 2, "ms",
+            f"a longer wait leaves no time in a {CONTROL_DT_S * 1e3:g} ms tick", lo_open=True, hi_open=True),
+    Setting("--realtime-priority", 0, 0, 99, "", "0 = normal scheduling, 1-99 = a SCHED_FIFO priority"),
+)}
+
+
+def default(flag: str):
+    """The default of a safety setting (``SAFETY_SETTINGS``)."""
+    return SAFETY_SETTINGS[flag].default
+
+
+# The fast frozen-encoder rule (FrozenEncoder): physical facts, not tuning, so not command-line options.
+FROZEN_MOVING_SPEED_DPS = 30.0  # the motor's own speed above this says the hip moves ...
+FROZEN_MOVING_TICKS = 3  # ... on this many readings in a row while the 0x92 angle does not change
 
 
 # --------------------------------------------------------------------------------------------------
@@ -535,15 +616,19 @@ class TorqueShaper:
 # --------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Fault:
-    code: str  # one of FAULT_CODES (or zeroing_failed, log_failed, internal_error)
+    code: str  # one of FAULT_CODES
     message: str
 
     def __str__(self) -> str:
         return f"{self.code}: {self.message}"
 
 
+# Every code a fault can carry (the README's fault table, in its order); a test checks the source raises no other.
 FAULT_CODES = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window", "over_temperature",
-               "motor_error", "send_failed", "non_finite_output")
+               "motor_error", "send_failed", "non_finite_output", "zeroing_failed", "not_standing", "log_failed",
+               "internal_error")
+INJECTABLE_FAULTS = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window", "over_temperature",
+                     "motor_error", "send_failed", "non_finite_output")  # what --inject makes happen in a dry run
 
 
 class StaleReplies:
@@ -562,21 +647,35 @@ class StaleReplies:
 
 
 class FrozenEncoder:
-    """An angle identical to 0.01 deg for ``max_ticks`` ticks while worn and running is a stuck encoder."""
+    """A stuck 0x92 angle, two ways (counted over the ticks with a complete reply from that motor):
 
-    def __init__(self, max_ticks: int) -> None:
-        self.max_ticks, self.same, self.last = max_ticks, [0, 0], [None, None]
+    * fast: the angle identical to 0.01 deg on ``moving_ticks`` readings in a row while the motor's own speed
+      (0x9C) reads more than ``moving_dps`` on each; a hip really turning at 30 deg/s moves 0.6 deg (60 counts)
+      per tick, so this cannot be a still hip, and the fault comes ~4 ticks (60-80 ms) after the angle stuck;
+    * slow: the angle identical for ``max_ticks`` readings whatever the speed says (the speed frozen too, or at
+      zero): torque on a frozen angle for at most that long (``--frozen-s``, 1 s).
+    """
+
+    def __init__(self, max_ticks: int, moving_ticks: int = FROZEN_MOVING_TICKS,
+                 moving_dps: float = FROZEN_MOVING_SPEED_DPS) -> None:
+        self.max_ticks, self.moving_ticks, self.moving_dps = max_ticks, moving_ticks, moving_dps
+        self.reset()
 
     def reset(self) -> None:
-        self.same, self.last = [0, 0], [None, None]
+        self.same, self.moving, self.last = [0, 0], [0, 0], [None, None]
 
     def check(self, samples: Sequence[Optional[MotorSample]], ids: Sequence[int]) -> Optional[Fault]:
         for s in (0, 1):
             if samples[s] is None:
                 continue
-            angle = samples[s].angle_counts
-            self.same[s] = self.same[s] + 1 if angle == self.last[s] else 0
+            angle, speed = samples[s].angle_counts, samples[s].speed_dps
+            unchanged = angle == self.last[s]
+            self.same[s] = self.same[s] + 1 if unchanged else 0
+            self.moving[s] = self.moving[s] + 1 if unchanged and abs(speed) > self.moving_dps else 0
             self.last[s] = angle
+            if self.moving[s] >= self.moving_ticks:
+                return Fault("frozen_encoder", f"{describe_motor(s, ids)} angle stuck at {angle / 100:.2f} deg "
+                                               f"for {self.moving[s]} ticks while its speed reads {speed} deg/s")
             if self.same[s] >= self.max_ticks:
                 return Fault("frozen_encoder", f"{describe_motor(s, ids)} angle stuck at {angle / 100:.2f} deg "
                                                f"for {self.same[s]} ticks")
@@ -728,24 +827,33 @@ class LoopState(str, enum.Enum):
     OFF = "off"  # finished, motors off
 
 
+def seconds_to_ticks(seconds: float, dt_s: float = CONTROL_DT_S) -> int:
+    """Whole control ticks in ``seconds`` (at least one)."""
+    return max(1, round(seconds / dt_s))
+
+
 @dataclass
 class LoopSettings:
-    """What the loop needs besides its parts; ``Args.loop_settings()`` fills it from the CLI."""
+    """What the loop needs besides its parts; ``Args.loop_settings()`` fills it from the CLI. The defaults are
+    those of ``SAFETY_SETTINGS`` in the loop's units (ticks, deg/s, s)."""
 
     dt_s: float = CONTROL_DT_S
-    zero_ticks: int = 50  # 0 = no standing zero (the calibration's zero is used)
-    ramp_s: float = 2.0
-    fade_s: float = 0.5
+    zero_ticks: int = seconds_to_ticks(default("--zero-s"))  # 0 = no standing zero (the calibration's zero is used)
+    ramp_s: float = default("--ramp-s")
+    fade_s: float = default("--fade-s")
     duration_s: Optional[float] = None
-    stale_ticks: int = 3
-    frozen_ticks: int = 50
-    angle_window_deg: tuple[float, float] = (-35.0, 70.0)
-    velocity_max_dps: float = 400.0
-    temp_max_c: float = 70.0
-    motor_watchdog_s: float = 0.1  # a tick later than this: the motors may have cut out -> soft start again
+    stale_ticks: int = default("--stale-ticks")
+    frozen_ticks: int = seconds_to_ticks(default("--frozen-s"))
+    frozen_moving_ticks: int = FROZEN_MOVING_TICKS
+    frozen_moving_dps: float = FROZEN_MOVING_SPEED_DPS
+    angle_window_deg: tuple[float, float] = default("--angle-window-deg")
+    velocity_max_dps: float = default("--velocity-max-deg-s")
+    temp_max_c: float = default("--temp-max-c")
+    # a tick later than this: the motors may have cut out -> soft start again
+    motor_watchdog_s: float = default("--motor-watchdog-ms") / 1e3
     reference_zero_deg: Optional[tuple[float, float]] = None  # calibrated offsets the standing zero must match
-    zero_tolerance_deg: float = 10.0
-    arm_angle_max_deg: float = 10.0  # at arming both hips within +- this of the zero (standing upright)
+    zero_tolerance_deg: float = default("--zero-tolerance-deg")
+    arm_angle_max_deg: float = default("--arm-angle-max-deg")  # at arming both hips within +- this of the zero
     exit_on_fault: bool = True  # the command line ends on a fault; an embedding program may call operator_reset
 
 
@@ -758,7 +866,7 @@ class DeployLoop:
         self.motors, self.controller, self.shaper = motors, controller, shaper
         self.calibration, self.settings, self.log, self.injector = calibration, settings, log, injector
         self.stale = StaleReplies(settings.stale_ticks)
-        self.frozen = FrozenEncoder(settings.frozen_ticks)
+        self.frozen = FrozenEncoder(settings.frozen_ticks, settings.frozen_moving_ticks, settings.frozen_moving_dps)
         self.zeroing = StandingZero(settings.zero_ticks) if settings.zero_ticks > 0 else None
         self.state = LoopState.ZEROING if self.zeroing else LoopState.RAMP
         self.cause = ""
@@ -1069,6 +1177,7 @@ class SimulatedX8Motors:
         self.temp_c, self.voltage_v, self.clock = temp_c, voltage_v, clock
         self.faults: list[set[str]] = [set(), set()]
         self.frozen_counts: list[Optional[int]] = [None, None]
+        self.frozen_speed = [False, False]  # frozen_encoder with the speed reading stuck at zero as well
         self.enabled = [False, False]
         self.iq_counts = [0, 0]
         self.watchdog_ms = [0, 0]
@@ -1100,16 +1209,20 @@ class SimulatedX8Motors:
             self._thread.join(timeout=2.0)
         self._bus.shutdown()
 
-    def inject(self, fault: str, side: int) -> None:
+    def inject(self, fault: str, side: int, *, speed_too: bool = False) -> None:
+        """Make ``fault`` happen on ``side``. ``frozen_encoder`` sticks the 0x92 angle at its present value while
+        0x9C still reports the hip's speed; with ``speed_too`` the speed reads 0 as well (the slow case)."""
         if fault not in SIM_FAULTS:
             raise ValueError(f"{fault!r} is not a motor-side fault; choose from {SIM_FAULTS}")
         if fault == "frozen_encoder":
             self.frozen_counts[side] = self._angle_counts(side, self.clock() - self._t0)
+            self.frozen_speed[side] = speed_too
         self.faults[side].add(fault)
 
     def clear_faults(self) -> None:
         self.faults = [set(), set()]
         self.frozen_counts = [None, None]
+        self.frozen_speed = [False, False]
 
     # ---- the walker ----
     def hip_deg(self, side: int, t: float) -> tuple[float, float]:
@@ -1141,8 +1254,8 @@ class SimulatedX8Motors:
         return round((self.zero_deg[side] + self.signs[side] * q) * ANGLE_COUNTS_PER_DEG)
 
     def _speed_dps(self, side: int, t: float) -> int:
-        if "frozen_encoder" in self.faults[side]:
-            return 0  # the speed comes from the same encoder
+        if "frozen_encoder" in self.faults[side] and self.frozen_speed[side]:
+            return 0
         return max(-INT16_MAX, min(INT16_MAX, round(self.signs[side] * self._kinematics(side, t)[1])))
 
     # ---- the protocol ----
@@ -1213,8 +1326,8 @@ class FaultInjector:
 
     def __init__(self, fault: str, at_armed_tick: int, side: int, sim: SimulatedX8Motors,
                  controller: Optional[NonFiniteOutput] = None) -> None:
-        if fault not in FAULT_CODES:
-            raise ValueError(f"unknown fault {fault!r}; choose from {FAULT_CODES}")
+        if fault not in INJECTABLE_FAULTS:
+            raise ValueError(f"fault {fault!r} cannot be injected; choose from {INJECTABLE_FAULTS}")
         self.fault, self.at_armed_tick, self.side, self.sim, self.controller = fault, at_armed_tick, side, sim, controller
         self.injected_at_tick: Optional[int] = None
 
@@ -1273,43 +1386,44 @@ class Args:
     """+1 if the right motor's positive angle is hip flexion, else -1 (check with --calibrate)."""
     sign_left: Literal[1, -1] = 1
     """+1 if the left motor's positive angle is hip flexion, else -1 (check with --calibrate)."""
-    kt_nm_per_a: Annotated[float, tyro.conf.arg(name="kt")] = 3.1
+    kt_nm_per_a: Annotated[float, tyro.conf.arg(name="kt")] = default("--kt")
     """Output torque constant in N·m/A. Default: the top of the published 1.9-3.1, so an unmeasured motor
     gives at most the commanded torque; measure yours (README) and set it."""
     zero_on_start: bool = True
     """Zero both hip angles at start while the wearer stands still (motors off)."""
-    zero_s: float = 1.0
+    zero_s: float = default("--zero-s")
     """How long the standing zero averages, in s."""
     zero_offsets_deg: Optional[tuple[float, float]] = None
     """Calibrated motor angles (deg, right left) meaning hip angle 0 (--calibrate prints them). Required with
     --no-zero-on-start; with the standing zero, that zero must agree with them within --zero-tolerance-deg."""
-    zero_tolerance_deg: float = 10.0
+    zero_tolerance_deg: float = default("--zero-tolerance-deg")
     """With --zero-offsets-deg and the standing zero: the largest allowed difference between the two, in deg
     (a wearer not upright, a slipped cuff)."""
-    arm_angle_max_deg: float = 10.0
+    arm_angle_max_deg: float = default("--arm-angle-max-deg")
     """At arming, both hip angles must be within +- this of the zero, in deg (the wearer stands upright)."""
 
-    ramp_s: float = 2.0
+    ramp_s: float = default("--ramp-s")
     """Soft start: seconds for the torque gain to rise from 0 to 1 after arming."""
-    fade_s: float = 0.5
+    fade_s: float = default("--fade-s")
     """Seconds for the torque to fade out on Ctrl-C, SIGTERM or the end of --duration."""
-    rate_limit_nm_per_s: float = 150.0
-    """Largest change of the commanded torque, in N·m/s (3 N·m per tick at 50 Hz)."""
-    stale_ticks: int = 3
+    rate_limit_nm_per_s: float = default("--rate-limit-nm-per-s")
+    """Largest change of the commanded torque, in N·m/s (per tick: a fiftieth of it)."""
+    stale_ticks: int = default("--stale-ticks")
     """A motor with no complete reply for this many consecutive ticks faults."""
-    frozen_s: float = 1.0
-    """An encoder angle unchanged (to 0.01 deg) for this long while running faults, in s."""
-    angle_window_deg: tuple[float, float] = (-35.0, 70.0)
+    frozen_s: float = default("--frozen-s")
+    """An encoder angle unchanged (to 0.01 deg) for this long while running faults, in s (sooner, within 4
+    ticks, while the motor's own speed reads over 30 deg/s)."""
+    angle_window_deg: tuple[float, float] = default("--angle-window-deg")
     """Allowed hip flexion angle, in deg (extension negative)."""
-    velocity_max_deg_s: float = 400.0
+    velocity_max_deg_s: float = default("--velocity-max-deg-s")
     """Largest allowed hip speed, in deg/s."""
-    temp_max_c: float = 70.0
+    temp_max_c: float = default("--temp-max-c")
     """Largest allowed motor temperature, in deg C."""
-    motor_watchdog_ms: int = 100
+    motor_watchdog_ms: int = default("--motor-watchdog-ms")
     """The motors' own comm watchdog (0xB3), in ms: they switch off when the computer stops talking."""
-    reply_timeout_ms: float = 4.0
+    reply_timeout_ms: float = default("--reply-timeout-ms")
     """How long a tick waits for the motors' replies, in ms."""
-    realtime_priority: int = 0
+    realtime_priority: int = default("--realtime-priority")
     """Run the loop under SCHED_FIFO at this priority (1-99; root or CAP_SYS_NICE), e.g. 50 on the Pi; 0 = normal."""
 
     dofc_kappa_nm: float = 5.0
@@ -1317,7 +1431,7 @@ class Args:
     dofc_delay_s: float = 0.25
     """DOFC delay Delta t, in s."""
 
-    inject: Optional[Literal[FAULT_CODES]] = None  # type: ignore[valid-type]
+    inject: Optional[Literal[INJECTABLE_FAULTS]] = None  # type: ignore[valid-type]
     """Dry run only: make this fault happen (to test or rehearse the response)."""
     inject_at_s: Annotated[float, tyro.conf.arg(name="inject-at")] = 1.0
     """Seconds after arming when --inject strikes."""
@@ -1325,11 +1439,10 @@ class Args:
     """Which motor the injected fault hits (motor-side faults)."""
 
     def loop_settings(self) -> LoopSettings:
-        dt = CONTROL_DT_S
         return LoopSettings(
-            dt_s=dt, zero_ticks=max(1, round(self.zero_s / dt)) if self.zero_on_start else 0,
+            dt_s=CONTROL_DT_S, zero_ticks=seconds_to_ticks(self.zero_s) if self.zero_on_start else 0,
             ramp_s=self.ramp_s, fade_s=self.fade_s, duration_s=self.duration_s, stale_ticks=self.stale_ticks,
-            frozen_ticks=max(1, round(self.frozen_s / dt)), angle_window_deg=self.angle_window_deg,
+            frozen_ticks=seconds_to_ticks(self.frozen_s), angle_window_deg=self.angle_window_deg,
             velocity_max_dps=self.velocity_max_deg_s, temp_max_c=self.temp_max_c,
             motor_watchdog_s=self.motor_watchdog_ms / 1e3,
             reference_zero_deg=self.zero_offsets_deg if self.zero_on_start else None,
@@ -1338,6 +1451,14 @@ class Args:
 
 class ConfigError(ValueError):
     """Bad command-line input; the message names the problem."""
+
+
+# The Args field of each safety setting (flag -> field; tyro names a field's flag after it unless told otherwise).
+_SETTING_FIELDS = {"--kt": "kt_nm_per_a"}
+
+
+def setting_value(args: Args, flag: str):
+    return getattr(args, _SETTING_FIELDS.get(flag, flag[2:].replace("-", "_")))
 
 
 def validate(args: Args) -> None:
@@ -1349,57 +1470,34 @@ def validate(args: Args) -> None:
         _check_limit(args.limit_nm)
     elif args.limit_nm is not None:
         _check_limit(args.limit_nm)
-    # A K_T set below the real one scales the real torque above --limit (real = limit x K_T,true / K_T,set):
-    # never below the published minimum; above it only gives less torque.
-    lo_kt, hi_kt = X8_25_KT_RANGE_NM_PER_A[0], 4.0
-    if not (math.isfinite(args.kt_nm_per_a) and lo_kt <= args.kt_nm_per_a <= hi_kt):
-        raise ConfigError(f"torque constant {args.kt_nm_per_a:g} N·m/A is outside the plausible {lo_kt:g}-{hi_kt:g} "
-                          f"for the X8-25 (sources give {X8_25_KT_RANGE_NM_PER_A[0]:g}-{X8_25_KT_RANGE_NM_PER_A[1]:g})")
+    kt = SAFETY_SETTINGS["--kt"]
+    if not kt.allows(args.kt_nm_per_a):
+        raise ConfigError(f"torque constant {args.kt_nm_per_a:g} N·m/A is outside the plausible {kt.lo:g}-{kt.hi:g} "
+                          f"for the X8-25 (sources give {X8_25_KT_RANGE_NM_PER_A[0]:g}-{X8_25_KT_RANGE_NM_PER_A[1]:g}; "
+                          "a value below the real one would scale the torque above --limit)")
     for name, mid in (("--right-id", args.right_id), ("--left-id", args.left_id)):
         if not MOTOR_ID_RANGE[0] <= mid <= MOTOR_ID_RANGE[1]:
-            raise ConfigError(f"{name} {mid} is not a MyActuator motor ID (1-32)")
+            raise ConfigError(f"{name} {mid} is not a MyActuator motor ID ({MOTOR_ID_RANGE[0]}-{MOTOR_ID_RANGE[1]})")
     if args.right_id == args.left_id:
         raise ConfigError(f"--right-id and --left-id are both {args.right_id}: the two motors need distinct IDs")
-    positive = {"--zero-s": args.zero_s, "--ramp-s": args.ramp_s, "--fade-s": args.fade_s,
-                "--rate-limit-nm-per-s": args.rate_limit_nm_per_s, "--frozen-s": args.frozen_s,
-                "--velocity-max-deg-s": args.velocity_max_deg_s, "--reply-timeout-ms": args.reply_timeout_ms}
-    for name, value in positive.items():
-        if not (math.isfinite(value) and value > 0):
-            raise ConfigError(f"{name} must be a positive number, got {value}")
-    if args.ramp_s < 0.1:
-        raise ConfigError(f"--ramp-s {args.ramp_s:g} s is too short for a soft start (at least 0.1 s)")
-    if args.reply_timeout_ms >= CONTROL_DT_S * 1e3 / 2:
-        raise ConfigError(f"--reply-timeout-ms {args.reply_timeout_ms:g} leaves no time in a "
-                          f"{CONTROL_DT_S * 1e3:g} ms tick (use less than {CONTROL_DT_S * 1e3 / 2:g})")
-    if not 0 <= args.realtime_priority <= 99:
-        raise ConfigError(f"--realtime-priority {args.realtime_priority} is not 0 (off) or a SCHED_FIFO priority 1-99")
-    if not 1 <= args.stale_ticks <= MAX_STALE_TICKS:
-        raise ConfigError(f"--stale-ticks must be 1-{MAX_STALE_TICKS} (torque from a frozen reading for at most "
-                          f"{MAX_STALE_TICKS * CONTROL_DT_S:g} s), got {args.stale_ticks}")
+    window = SAFETY_SETTINGS["--angle-window-deg"]
     lo, hi = args.angle_window_deg
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
         raise ConfigError(f"--angle-window-deg {lo:g} {hi:g} is empty: give the lower bound first")
-    if lo < ANGLE_WINDOW_BOUNDS_DEG[0] or hi > ANGLE_WINDOW_BOUNDS_DEG[1]:
+    if not (window.allows(lo) and window.allows(hi)):
         raise ConfigError(f"--angle-window-deg {lo:g} {hi:g} reaches beyond a hip's range of motion "
-                          f"({ANGLE_WINDOW_BOUNDS_DEG[0]:g} to {ANGLE_WINDOW_BOUNDS_DEG[1]:g} deg)")
-    caps = {"--temp-max-c": (args.temp_max_c, TEMP_MAX_BOUND_C, "deg C"),
-            "--velocity-max-deg-s": (args.velocity_max_deg_s, VELOCITY_MAX_BOUND_DPS, "deg/s"),
-            "--rate-limit-nm-per-s": (args.rate_limit_nm_per_s, RATE_LIMIT_BOUND_NM_PER_S, "N·m/s"),
-            "--frozen-s": (args.frozen_s, FROZEN_S_BOUND, "s"),
-            "--zero-tolerance-deg": (args.zero_tolerance_deg, 30.0, "deg"),
-            "--arm-angle-max-deg": (args.arm_angle_max_deg, 30.0, "deg")}
-    for name, (value, cap, unit) in caps.items():
-        if not (math.isfinite(value) and 0 < value <= cap):
-            raise ConfigError(f"{name} {value:g} must be a positive number of at most {cap:g} {unit}: a larger "
-                              "value would switch the check off")
+                          f"({window.lo:g} to {window.hi:g} deg): the window would check nothing")
+    for flag, setting in SAFETY_SETTINGS.items():
+        if flag in ("--kt", "--angle-window-deg"):
+            continue  # their own messages above
+        value = setting_value(args, flag)
+        if not setting.allows(value):
+            raise ConfigError(f"{flag} {value:g} must be {setting.describe()}: {setting.why}")
     if not args.zero_on_start and args.zero_offsets_deg is None:
         raise ConfigError("--no-zero-on-start needs --zero-offsets-deg R L, the motor angles meaning hip angle 0 "
                           "(print them with --calibrate); without them the raw motor angle would be the hip angle")
     if args.zero_offsets_deg is not None and not all(math.isfinite(v) for v in args.zero_offsets_deg):
         raise ConfigError(f"--zero-offsets-deg {args.zero_offsets_deg} must be finite numbers of degrees")
-    if not 2 * CONTROL_DT_S * 1e3 <= args.motor_watchdog_ms <= 1000:
-        raise ConfigError(f"--motor-watchdog-ms {args.motor_watchdog_ms} must be 40-1000 ms: longer than two ticks "
-                          "so it never trips in normal running, short enough to cut torque quickly")
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration_s}")
     if not (math.isfinite(args.dofc_kappa_nm) and args.dofc_kappa_nm >= 0):
@@ -1414,14 +1512,6 @@ def validate(args: Args) -> None:
     if args.controller == "policy" and running and not args.policy.exists():
         raise ConfigError(f"exo policy file not found: {args.policy} (export one with "
                           f"'python deploy_exo.py --export stage4.pt --policy {args.policy}')")
-
-
-MAX_STALE_TICKS = 10  # 0.2 s of torque from the last reading at most
-ANGLE_WINDOW_BOUNDS_DEG = (-60.0, 120.0)  # beyond a hip's range of motion the window checks nothing
-TEMP_MAX_BOUND_C = 80.0
-VELOCITY_MAX_BOUND_DPS = 1000.0
-RATE_LIMIT_BOUND_NM_PER_S = 500.0  # 10 N·m per tick
-FROZEN_S_BOUND = 5.0
 
 
 def _check_limit(limit_nm: float) -> None:

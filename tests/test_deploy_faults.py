@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import deploy_exo as d
-from smat_env import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
+from exo_contract import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
 
 ROOT = Path(d.__file__).resolve().parent
 TORQUE_STATES = ("ramp", "assist", "fade")
@@ -83,20 +83,44 @@ def fresh_ticks(rows, side, start):
     return [int(r["tick"]) for r in rows if int(r["tick"]) >= start and r["fresh"][side] != "-"]
 
 
+def frozen_encoder_tick(rows, args, side=0):
+    """The tick at which the frozen-encoder rules fire on the right hip's readings as logged: fast, the angle
+    unchanged on FROZEN_MOVING_TICKS fresh readings in a row while the motor's speed reads over
+    FROZEN_MOVING_SPEED_DPS; slow, unchanged on round(frozen_s / dt) fresh readings. Replaying the log (equal
+    0.01 deg counts give equal logged angles, integer deg/s speeds are recovered exactly) makes the expected
+    tick independent of which ticks a stalled machine lost."""
+    n_slow = round(args.frozen_s / d.CONTROL_DT_S)
+    q_col, dq_col = ("q_r_rad", "dq_r_rad_s") if side == 0 else ("q_l_rad", "dq_l_rad_s")
+    same = moving = 0
+    last = None
+    for r in rows:
+        if r["state"] not in TORQUE_STATES + ("fault",) or r["fresh"][side] == "-":
+            continue  # the check runs on armed ticks with a complete reply from that motor
+        unchanged = r[q_col] == last
+        speed_dps = abs(round(math.degrees(float(r[dq_col]))))
+        same = same + 1 if unchanged else 0
+        moving = moving + 1 if unchanged and speed_dps > d.FROZEN_MOVING_SPEED_DPS else 0
+        last = r[q_col]
+        if moving >= d.FROZEN_MOVING_TICKS or same >= n_slow:
+            return int(r["tick"])
+    return None
+
+
 def expected_detection(fault, rows, k, args):
     """The tick at which the loop must see the fault injected at the start of tick k (right motor)."""
     if fault in ("send_failed", "non_finite_output"):
         return k, k  # hits the loop itself at tick k
     if fault == "stale_reply":
         return k, k + args.stale_ticks - 1
-    fresh = fresh_ticks(rows, 0, k)
     if fault == "frozen_encoder":
-        n = round(args.frozen_s / d.CONTROL_DT_S)
-        return fresh[n - 1], fresh[n]  # n more identical readings after the first frozen one
+        tick = frozen_encoder_tick(rows, args)
+        assert tick is not None and tick >= k  # fired, and not before the angle froze
+        return tick, tick
+    fresh = fresh_ticks(rows, 0, k)
     return fresh[0], fresh[0]  # the first reply after the injection shows it
 
 
-@pytest.mark.parametrize("fault", d.FAULT_CODES)
+@pytest.mark.parametrize("fault", d.INJECTABLE_FAULTS)
 def test_injected_fault_latches_zero_torque_and_motors_off(fault, tmp_path, capsys):
     args = dry_args(tmp_path, inject=fault, inject_at_s=1.2, stale_ticks=3 if fault == "stale_reply" else 10)
     result, frames, rows = run_dry(args)
@@ -212,6 +236,64 @@ def test_crashed_computer_motor_watchdog_cuts_torque():
         assert not any(sim.enabled) and sim.iq_counts == [0, 0] and sim.watchdog_trips == [1, 1]
     bus.shutdown()
     sniffer.frames()
+
+
+# ---- the frozen encoder, on a simulated clock (the walker's phase and the ticks are the test's) ----
+class StepClock:
+    def __init__(self, t=0.0):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+def _frozen_run(speed_too, frozen_ticks=25, max_ticks=60):
+    """Walk, freeze the right 0x92 angle at peak hip speed, tick until a fault. Returns the loop, the tick at
+    which the angle froze and the fault's tick."""
+    sniffer = Sniffer()
+    clock = StepClock()
+    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0, clock=clock)
+    bus = can.Bus(interface="virtual", channel=sniffer.channel)
+    settings = d.LoopSettings(zero_ticks=0, ramp_s=0.1, stale_ticks=10, frozen_ticks=frozen_ticks,
+                              arm_angle_max_deg=30.0)
+    try:
+        with sim, d.MotorPair(bus, (1, 2), 0.2) as motors:  # 0.2 s reply timeout: a stalled VM loses no tick
+            # two strides into the walk (its 1 s fade-in over), at phase 0: the right hip at its fastest, 141 deg/s
+            clock.t = 2.0 / sim.stride_hz
+            motors.start(1000)
+            loop = d.DeployLoop(motors, ConstantController(), d.TorqueShaper(10.0, 2.5, 1e3),
+                                d.Calibration([10.0, 20.0], (1, 1), 2.5), settings)
+            frozen_at = None
+            for k in range(max_ticks):
+                clock.t += d.CONTROL_DT_S
+                if k == 5:  # from this tick's reading on: stuck
+                    sim.inject("frozen_encoder", 0, speed_too=speed_too)
+                    frozen_at = k
+                if not loop.tick(d.CONTROL_DT_S):
+                    return loop, frozen_at, k
+                assert loop.fresh == [True, True]
+    finally:
+        bus.shutdown()
+        sniffer.frames()
+    raise AssertionError(f"no fault in {max_ticks} ticks")
+
+
+def test_frozen_angle_while_the_motor_reports_speed_faults_within_four_ticks():
+    """0x92 stuck while 0x9C says the hip turns: the 3rd repeat of the reading (80 ms after it froze, 60 ms
+    after the first frozen reading) faults, not the 1 s rule."""
+    loop, frozen_at, fault_at = _frozen_run(speed_too=False)
+    assert loop.fault.code == "frozen_encoder" and "while its speed reads" in loop.fault.message
+    assert fault_at - frozen_at == d.FROZEN_MOVING_TICKS  # first frozen reading, then 3 repeats
+    assert (fault_at - frozen_at + 1) * d.CONTROL_DT_S <= 0.1
+    assert np.all(loop.commanded_torque_nm == 0)
+
+
+def test_frozen_angle_and_speed_fault_after_frozen_s():
+    """Both readings stuck (speed 0): only the slow rule can tell, after frozen_ticks repeats."""
+    loop, frozen_at, fault_at = _frozen_run(speed_too=True, frozen_ticks=25)
+    assert loop.fault.code == "frozen_encoder" and "for 25 ticks" in loop.fault.message
+    assert "speed" not in loop.fault.message
+    assert fault_at - frozen_at == 25
 
 
 # ---- operator stop: SIGINT / SIGTERM ----

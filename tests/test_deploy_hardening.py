@@ -1,9 +1,11 @@
 """deploy_exo.py safety details found in review: loop stalls, re-arming, the zero, settings that would switch a
 check off, the side signs of the motor current, the order of the pipeline, and the CAN reply handling."""
 
+import dataclasses
 import math
 import threading
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -234,3 +236,65 @@ def test_a_motor_that_does_not_accept_the_watchdog_value_stops_the_start():
         th.join()
         responder.shutdown()
         bus.shutdown()
+
+
+# ---- one source for the fault codes and the safety settings ------------------------------------------------
+def test_every_fault_the_loop_can_raise_is_a_listed_fault_code():
+    import ast
+    tree = ast.parse(Path(d.__file__).read_text())
+    raised = {node.args[0].value for node in ast.walk(tree)
+              if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "Fault"
+              and node.args and isinstance(node.args[0], ast.Constant)}
+    assert raised and raised <= set(d.FAULT_CODES), raised - set(d.FAULT_CODES)
+    assert "not_standing" in d.FAULT_CODES and set(d.INJECTABLE_FAULTS) <= set(d.FAULT_CODES)
+    assert len(set(d.FAULT_CODES)) == len(d.FAULT_CODES)
+
+
+def test_args_and_loop_settings_take_their_defaults_from_the_one_table():
+    args = d.Args()
+    for flag, setting in d.SAFETY_SETTINGS.items():
+        assert d.setting_value(args, flag) == setting.default, flag
+    built, plain = dataclasses.asdict(args.loop_settings()), dataclasses.asdict(d.LoopSettings())
+    assert built == plain  # what the command line gives by default is what LoopSettings() holds
+    assert plain["frozen_ticks"] == round(d.default("--frozen-s") / d.CONTROL_DT_S)
+    assert plain["motor_watchdog_s"] == d.default("--motor-watchdog-ms") / 1e3
+
+
+SCALAR_SETTINGS = [f for f in d.SAFETY_SETTINGS if f != "--angle-window-deg"]
+
+
+@pytest.mark.parametrize("flag", SCALAR_SETTINGS)
+def test_each_range_is_enforced_at_both_ends(flag):
+    """The default passes; each finite end passes if closed and is refused if open; beyond it is refused."""
+    setting = d.SAFETY_SETTINGS[flag]
+    field = d._SETTING_FIELDS.get(flag, flag[2:].replace("-", "_"))
+    message = "torque constant" if flag == "--kt" else flag
+    as_type = int if isinstance(setting.default, int) else float
+    step = 1 if as_type is int else 1e-3
+
+    def validate(value):
+        d.validate(d.Args(limit_nm=10.0, controller="zero", **{field: as_type(value)}))
+
+    validate(setting.default)
+    for end, is_open, beyond in ((setting.lo, setting.lo_open, setting.lo - step),
+                                 (setting.hi, setting.hi_open, setting.hi + step)):
+        if not math.isfinite(end):
+            continue
+        if is_open:
+            with pytest.raises(d.ConfigError, match=message):
+                validate(end)
+        else:
+            validate(end)
+        with pytest.raises(d.ConfigError, match=message):
+            validate(beyond)
+    if as_type is float:
+        with pytest.raises(d.ConfigError, match=message):
+            validate(math.nan)
+
+
+def test_angle_window_bounds():
+    lo, hi = d.SAFETY_SETTINGS["--angle-window-deg"].lo, d.SAFETY_SETTINGS["--angle-window-deg"].hi
+    d.validate(d.Args(limit_nm=10.0, controller="zero", angle_window_deg=(lo, hi)))
+    for window in ((lo - 1, 70.0), (-35.0, hi + 1)):
+        with pytest.raises(d.ConfigError, match="range of motion"):
+            d.validate(d.Args(limit_nm=10.0, controller="zero", angle_window_deg=window))

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import deploy_exo as d
-from smat_env import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
+from exo_contract import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
 
 any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
 limits = st.floats(0.0, d.TAU_MAX_PEAK_NM)
@@ -165,6 +165,47 @@ def test_frozen_encoder():
     assert results[3].code == "frozen_encoder" and "right motor (id 1)" in results[3].message
 
 
+def _frozen_fault_at(speeds_dps, max_ticks=50, side=1):
+    """Feed an unchanged angle with these speeds on ``side`` (the other side moving); the index that faults."""
+    check = d.FrozenEncoder(max_ticks)
+    for k, v in enumerate(speeds_dps):
+        moving = sample(angle_counts=k * 60, speed_dps=30)
+        stuck = sample(angle_counts=1234, speed_dps=v)
+        fault = check.check([moving, stuck] if side == 1 else [stuck, moving], (1, 2))
+        if fault is not None:
+            return k, fault
+    return None, None
+
+
+def test_frozen_encoder_fast_when_the_motor_says_the_hip_moves():
+    # the first reading sets the angle; its 3rd repeat with |speed| > 30 deg/s faults
+    k, fault = _frozen_fault_at([120, 120, -45, 31, 200])
+    assert k == 3 and fault.code == "frozen_encoder" and "left motor (id 2)" in fault.message
+    assert "while its speed reads 31 deg/s" in fault.message
+    k, _ = _frozen_fault_at([0, 31, 31, 31], side=0)
+    assert k == 3  # the speed of the first reading does not matter: nothing to compare it with yet
+
+
+def test_frozen_encoder_fast_rule_needs_the_speed_above_30_on_three_repeats_in_a_row():
+    assert _frozen_fault_at([100, 100, 30, 100, 100, 29, 100, -100]) == (None, None)  # 30 itself is not above
+    k, _ = _frozen_fault_at([100, 100, 30, 100, 100, 100])
+    assert k == 5
+    # standing still (speeds below 30) with an unchanged angle: only the slow rule, after max_ticks repeats
+    k, fault = _frozen_fault_at([5, -20, 30, 0] * 20, max_ticks=50)
+    assert k == 50 and "for 50 ticks" in fault.message and "speed" not in fault.message
+
+
+def test_frozen_encoder_ignores_missing_readings_and_a_moving_angle():
+    check = d.FrozenEncoder(max_ticks=50)
+    for k in range(20):  # fast hips whose angle changes are fine, and a missing reply counts for nothing
+        samples = [sample(angle_counts=100 * k, speed_dps=300), None if k % 2 else sample(angle_counts=5, speed_dps=0)]
+        assert check.check(samples, (1, 2)) is None
+    check.reset()
+    assert [check.check([sample(angle_counts=1, speed_dps=90), None], (1, 2)) for _ in range(3)] == [None] * 3
+    assert check.check([None, None], (1, 2)) is None  # a stalled tick: no reading, no count
+    assert check.check([sample(angle_counts=1, speed_dps=90), None], (1, 2)).code == "frozen_encoder"
+
+
 def test_windows_temperature_and_flags():
     assert d.check_angle_window(math.radians(69.9), 0, (-35, 70)) is None
     assert d.check_angle_window(math.radians(70.5), 0, (-35, 70)).code == "angle_window"
@@ -270,7 +311,7 @@ def test_real_time_loop_keeps_absolute_deadlines_and_counts_overruns():
     (["--limit", "10", "--policy", "missing.npz"], "exo policy file not found: missing.npz"),
     (["--limit", "10", "--angle-window-deg", "50", "-20", "--controller", "zero"], "is empty"),
     (["--limit", "10", "--motor-watchdog-ms", "10", "--controller", "zero"], "--motor-watchdog-ms 10 must be"),
-    (["--limit", "10", "--ramp-s", "0", "--controller", "zero"], "--ramp-s must be a positive number"),
+    (["--limit", "10", "--ramp-s", "0", "--controller", "zero"], "--ramp-s 0 must be at least 0.1 s"),
     (["--limit", "10", "--reply-timeout-ms", "15", "--controller", "zero"], "leaves no time"),
     (["--limit", "10", "--duration", "-3", "--controller", "zero"], "--duration must be a positive"),
 ])
