@@ -28,7 +28,7 @@ import numpy as np
 import tyro
 
 import deploy_exo as d
-from smat_env import EXO_OBS_DIM, ExoPolicy
+from exo_contract import EXO_OBS_DIM, ExoPolicy
 
 TARGET_PERIOD_P99_MS = 2.0
 TARGET_COMPUTE_MS = 1.0

@@ -10,7 +10,7 @@ A person wears this device, so the loop is built around its safety (SPEC §8, pa
 Every tick (CONTROL_DT_S = 0.02 s, on absolute deadlines): read both motors' multi-turn angle (0x92),
 speed and current (0x9C) and status (0x9A); turn them into hip angle and velocity (flexion positive, the
 standing zero and a sign per side); build the exo actor's 18-number observation exactly as in training
-(``smat_env.ExoObsHistory``, order ``EXO_OBS_LAYOUT``); run the controller (the policy in NumPy with the
+(``exo_contract.ExoObsHistory``, order ``EXO_OBS_LAYOUT``); run the controller (the policy in NumPy with the
 checkpoint's normaliser, the DOFC baseline of Lim et al. 2019, or zero torque); shape the command through
 the safety pipeline and send the current as a torque command (0xA1).
 
@@ -33,7 +33,9 @@ latched, 1 an internal error (a bug; the motors are off and the traceback is pri
 ``--dry-run`` runs the same loop against simulated X8-25 motors (``SimulatedX8Motors``) answering on
 python-can's in-process ``virtual`` bus and moved by a walking hip trajectory; ``--inject FAULT`` makes
 one of the faults above happen ``--inject-at`` seconds after arming, for tests and operator rehearsal.
-The NumPy policy needs no torch on the Pi; only ``--export`` imports it.
+On the device this module needs numpy, python-can and tyro only (``requirements-device.txt``): it imports the
+NumPy contract it shares with the simulator (``exo_contract``), never ``smat_env``; only ``--export`` (and a
+``.pt`` given as ``--policy``) imports torch and the training code, inside that code path.
 
 Every safety default and the range ``validate`` allows for it live in one table, ``SAFETY_SETTINGS``.
 """
@@ -64,7 +66,7 @@ import can
 import numpy as np
 import tyro
 
-from smat_env import CONTROL_DT_S, EXO_OBS_LAYOUT, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy
+from exo_contract import CONTROL_DT_S, EXO_OBS_LAYOUT, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy
 
 SIDES = ("right", "left")  # index 0 = right, 1 = left, as in the observation (q_r before q_l)
 
@@ -1802,11 +1804,16 @@ def run_calibration(args: Args, *, channel: Optional[str] = None, out=None) -> i
 
 
 def export_policy(checkpoint: Path, out_path: Path, out=None) -> int:
-    """Checkpoint (.pt) -> .npz the Pi can run without torch, verified against a torch forward pass."""
+    """Checkpoint (.pt) -> .npz the Pi can run without torch, verified against the training code's forward pass."""
     out = out or sys.stdout
     try:
         policy = ExoPolicy.from_checkpoint(checkpoint)
-    except (OSError, ValueError, ImportError) as exc:
+    except ImportError as exc:
+        print(f"deploy_exo: cannot export {checkpoint}: reading a checkpoint needs torch and the training code "
+              f"(requirements.txt), not installed here ({exc}); export on the training machine and copy the .npz",
+              file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as exc:
         print(f"deploy_exo: cannot export {checkpoint}: {exc}", file=sys.stderr)
         return 2
     policy.save(out_path)
@@ -1823,22 +1830,18 @@ def export_policy(checkpoint: Path, out_path: Path, out=None) -> int:
 
 
 def _compare_with_torch(checkpoint: Path, policy: ExoPolicy) -> float:
-    """Max |u_numpy - u_torch| on random observations, torch running the checkpoint's own tensors."""
+    """Max |u_numpy - u_torch| on random observations, torch running the checkpoint's actor and normaliser
+    through the training code's own classes (``smat_nets``, as in the stage scripts)."""
     import torch  # export only: the Pi never gets here
 
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    sd, norm = ckpt["exo"], ckpt["normalizer"]["exo"]
-    net = torch.nn.Sequential(torch.nn.Linear(18, 128), torch.nn.Tanh(), torch.nn.Linear(128, 64),
-                              torch.nn.Tanh(), torch.nn.Linear(64, 2)).double()
-    net.load_state_dict({f"{i}.{k}": sd[f"mean_net.{i}.{k}"].double() for i in (0, 2, 4) for k in ("weight", "bias")})
+    import smat_nets
+
+    nets = smat_nets.load_networks(checkpoint, expected_stage=(3, 4), parts=("exo",))
+    rms = nets.exo_rms
     rng = np.random.default_rng(0)
-    mean, var = norm["mean"].double().numpy(), norm["var"].double().numpy()
-    obs = mean + np.sqrt(var) * rng.normal(size=(256, len(EXO_OBS_LAYOUT))) * 2.0
+    obs = rms.mean.numpy() + np.sqrt(rms.var.numpy()) * rng.normal(size=(256, len(EXO_OBS_LAYOUT))) * 2.0
     with torch.no_grad():
-        x = torch.from_numpy(obs)
-        x = ((x - norm["mean"].double()) / torch.sqrt(norm["var"].double() + float(norm.get("epsilon", 1e-8))))
-        clip = float(norm.get("clip", 10.0))
-        u_torch = net(x.clamp(-clip, clip)).clamp(-1.0, 1.0).numpy()
+        u_torch = nets.exo.mean_net(rms.normalize(torch.from_numpy(obs))).clamp(-1.0, 1.0).double().numpy()
     return float(np.max(np.abs(policy(obs) - u_torch)))
 
 

@@ -1,0 +1,108 @@
+"""deploy_exo.py runs with what the device has (numpy, python-can, tyro): torch, mujoco, gymnasium, scipy and
+matplotlib made unimportable in a subprocess by a meta-path finder installed from a ``sitecustomize`` module."""
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from exo_contract import EXO_OBS_DIM, ExoPolicy
+
+ROOT = Path(__file__).resolve().parent.parent
+BLOCKED = ("torch", "mujoco", "gymnasium", "scipy", "matplotlib", "myo_sim")
+SITECUSTOMIZE = f'''
+import importlib.abc
+import sys
+
+BLOCKED = {BLOCKED!r}
+
+
+class NotOnTheDevice(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ModuleNotFoundError(f"blocked by the test: the device has no {{name.split('.')[0]}}")
+        return None
+
+
+sys.meta_path.insert(0, NotOnTheDevice())
+'''
+REQUIREMENTS_DEVICE = ROOT / "requirements-device.txt"
+
+
+@pytest.fixture(scope="module")
+def device_env(tmp_path_factory):
+    site = tmp_path_factory.mktemp("device_site")
+    (site / "sitecustomize.py").write_text(SITECUSTOMIZE)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONSTARTUP")}
+    env["PYTHONPATH"] = os.pathsep.join([str(site), str(ROOT)])
+    return env
+
+
+def run(env, *argv, cwd):
+    return subprocess.Popen([sys.executable, *argv], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def finish(proc, timeout=120):
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
+
+
+def test_the_blocker_blocks(device_env, tmp_path):
+    """Without this the other tests could pass on a machine that simply imported the heavy packages."""
+    for module in BLOCKED[:5] + ("smat_env", "smat_nets"):
+        code, _, err = finish(run(device_env, "-c", f"import {module}", cwd=tmp_path))
+        assert code == 1 and "blocked by the test: the device has no" in err, module
+    code, _, err = finish(run(device_env, "-c", "import numpy, can, tyro, exo_contract, deploy_exo", cwd=tmp_path))
+    assert code == 0, err
+
+
+def test_dry_run_of_every_controller_without_the_training_stack(device_env, tmp_path):
+    rng = np.random.default_rng(0)
+    shapes = [(128, EXO_OBS_DIM), (64, 128), (2, 64)]
+    policy = ExoPolicy([(rng.normal(0, 1 / math.sqrt(i), (o, i)), np.zeros(o)) for o, i in shapes],
+                       np.zeros(EXO_OBS_DIM), np.ones(EXO_OBS_DIM))
+    policy.save(tmp_path / "exo_policy.npz")
+    common = ["--dry-run", "--limit", "5", "--duration", "0.5", "--zero-s", "0.3", "--ramp-s", "0.3",
+              "--stale-ticks", "10"]
+    procs = {c: run(device_env, str(ROOT / "deploy_exo.py"), *common, "--controller", c, "--log", f"{c}.csv",
+                    cwd=tmp_path) for c in ("policy", "dofc", "zero")}
+    procs["inject"] = run(device_env, str(ROOT / "deploy_exo.py"), *common, "--controller", "dofc",
+                          "--inject", "frozen_encoder", "--inject-at", "0.2", cwd=tmp_path)
+    procs["calibrate"] = run(device_env, str(ROOT / "deploy_exo.py"), "--calibrate", "--dry-run", "--zero-s", "0.3",
+                             "--duration", "0.3", "--stale-ticks", "10", cwd=tmp_path)
+    results = {name: finish(p) for name, p in procs.items()}
+    for c in ("policy", "dofc", "zero"):
+        code, out, err = results[c]
+        assert code == 0, f"{c}: {err}"
+        assert "stopped (duration), both motors off (0x80)" in out and "Traceback" not in out + err
+        assert (tmp_path / f"{c}.csv").read_text().count("\n") > 25  # 0.3 s zero + 0.5 s armed at 50 Hz
+    code, out, err = results["inject"]
+    assert code == 3 and "FAULT: frozen_encoder" in err and "Traceback" not in out + err
+    code, out, err = results["calibrate"]
+    assert code == 0 and "calibrate: done, motors off" in out, err
+
+
+def test_what_needs_torch_says_so_on_the_device(device_env, tmp_path):
+    ckpt = tmp_path / "stage4.pt"
+    ckpt.write_bytes(b"not read: torch is missing first")
+    export = run(device_env, str(ROOT / "deploy_exo.py"), "--export", str(ckpt), "--policy", "out.npz", cwd=tmp_path)
+    as_policy = run(device_env, str(ROOT / "deploy_exo.py"), "--dry-run", "--limit", "5", "--policy", str(ckpt),
+                    cwd=tmp_path)
+    code, out, err = finish(export)
+    assert code == 2 and "needs torch" in err and "export on the training machine" in err
+    assert "Traceback" not in out + err and not (tmp_path / "out.npz").exists()
+    code, out, err = finish(as_policy)
+    assert code == 2 and "needs torch, which is not installed here" in err and "Traceback" not in out + err
+
+
+def test_requirements_device_pins_what_the_device_imports_as_requirements_txt_does():
+    pins = lambda path: dict(line.split("==") for line in path.read_text().splitlines()  # noqa: E731
+                             if line.strip() and not line.startswith("#"))
+    device, full = pins(REQUIREMENTS_DEVICE), pins(ROOT / "requirements.txt")
+    assert set(device) == {"numpy", "python-can", "tyro"}
+    assert all(device[name] == full[name] for name in device)
