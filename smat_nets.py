@@ -94,16 +94,16 @@ class RunningMeanStd:
     so every process holds the same statistics. ``normalize`` = clip((x - mean) / sqrt(var + eps), +-clip).
     """
 
-    def __init__(self, shape: tuple[int, ...], clip: float = 10.0, epsilon: float = 1e-8):
-        self.mean = torch.zeros(shape, dtype=torch.float64)
-        self.var = torch.ones(shape, dtype=torch.float64)
+    def __init__(self, shape: tuple[int, ...], clip: float = 10.0, epsilon: float = 1e-8, device="cpu"):
+        self.mean = torch.zeros(shape, dtype=torch.float64, device=device)
+        self.var = torch.ones(shape, dtype=torch.float64, device=device)
         self.count = 1e-4
         self.clip, self.epsilon = clip, epsilon
 
     def update(self, x: torch.Tensor) -> None:
         x = x.reshape(-1, *self.mean.shape).double()
-        moments = torch.cat([torch.tensor([float(x.shape[0])], dtype=torch.float64), x.sum(0).flatten(),
-                             (x * x).sum(0).flatten()])
+        n_batch = torch.full((1,), float(x.shape[0]), dtype=torch.float64, device=x.device)
+        moments = torch.cat([n_batch, x.sum(0).flatten(), (x * x).sum(0).flatten()])
         if dist.is_initialized():
             dist.all_reduce(moments)
         n = moments[0].item()
@@ -128,7 +128,8 @@ class RunningMeanStd:
         if tuple(sd["mean"].shape) != tuple(self.mean.shape):
             raise smat_env.CheckpointError(f"normaliser statistics have shape {tuple(sd['mean'].shape)}, expected "
                              f"{tuple(self.mean.shape)}")
-        self.mean, self.var = sd["mean"].double().clone(), sd["var"].double().clone()
+        self.mean = sd["mean"].to(self.mean.device, torch.float64).clone()
+        self.var = sd["var"].to(self.var.device, torch.float64).clone()
         self.count, self.clip, self.epsilon = float(sd["count"]), float(sd["clip"]), float(sd["epsilon"])
 
 
