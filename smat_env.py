@@ -28,6 +28,7 @@ flexion.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import copy
 import dataclasses
@@ -37,6 +38,7 @@ import multiprocessing as mp
 import os
 import sys
 import warnings
+import weakref
 from dataclasses import dataclass, field
 from multiprocessing import shared_memory
 from pathlib import Path
@@ -1197,6 +1199,9 @@ class SmatVecEnv(VectorEnv):
             self._shm = shared_memory.SharedMemory(create=True, size=_buffers_nbytes(specs))
             self._bufs = _attach_buffers(self._shm, specs)
             ctx = mp.get_context("spawn")  # no fork: the parent may hold torch threads
+            # Close before multiprocessing's own exit hook (atexit runs last-registered first), which would
+            # otherwise wait forever on workers that ignore its SIGTERM when the parent ends on an exception.
+            atexit.register(_close_at_exit, weakref.ref(self))
             bounds = np.linspace(0, num_envs, num_workers + 1).round().astype(int)
             for w in range(num_workers):
                 parent, child = ctx.Pipe()
@@ -1291,8 +1296,9 @@ class SmatVecEnv(VectorEnv):
                 pass
         for p in self._procs:
             p.join(timeout=5)
-            if p.is_alive():
-                p.terminate()
+            if p.is_alive():  # the workers ignore SIGTERM (the parent decides when they stop): SIGKILL
+                p.kill()
+                p.join(timeout=5)
         for conn in self._conns:
             conn.close()
         self._procs, self._conns = [], []
@@ -1308,6 +1314,12 @@ class SmatVecEnv(VectorEnv):
                 self.close()
         except Exception:
             pass
+
+
+def _close_at_exit(ref) -> None:
+    env = ref()
+    if env is not None and not env.closed:
+        env.close()
 
 
 def make_vec_env(stage: int, num_envs: int, seed: Optional[int] = None, num_workers: Optional[int] = None,
@@ -1470,7 +1482,8 @@ class StopRequest:
 
     The stage scripts poll ``requested`` between environment steps and after each PPO update, drop a
     half-collected rollout, save the checkpoint of the last finished iteration and exit with
-    ``exit_code`` (130 for SIGINT, 143 for SIGTERM). A second signal stops at once (KeyboardInterrupt).
+    ``exit_code`` (130 for SIGINT, 143 for SIGTERM). A second signal stops at once (SystemExit with the
+    same code, no traceback; the vector env's workers are still closed at exit).
     """
 
     def __init__(self) -> None:
@@ -1481,8 +1494,10 @@ class StopRequest:
 
     def _handle(self, signum, frame) -> None:
         if self.signum is not None:
-            raise KeyboardInterrupt
+            print(f"{signal_name(signum)} again: stopping now, without saving", file=sys.stderr, flush=True)
+            raise SystemExit(128 + signum)
         self.signum = signum
+        print(f"{signal_name(signum)}: stopping after the current step (again to stop at once)", flush=True)
 
     @property
     def requested(self) -> bool:
@@ -1490,9 +1505,7 @@ class StopRequest:
 
     @property
     def name(self) -> str:
-        import signal
-
-        return signal.Signals(self.signum).name if self.signum else ""
+        return signal_name(self.signum) if self.signum else ""
 
     @property
     def exit_code(self) -> int:
@@ -1503,6 +1516,12 @@ class StopRequest:
 
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+
+
+def signal_name(signum: int) -> str:
+    import signal
+
+    return signal.Signals(signum).name
 
 
 def usage_error(message: str) -> "NoReturn":  # noqa: F821
