@@ -147,6 +147,26 @@ ONE_EURO_MIN_CUTOFF_HZ = 2.0
 ONE_EURO_BETA = 0.3  # Hz of extra cutoff per unit of |dx/dt| (per rad/s^2 for a velocity signal)
 ONE_EURO_D_CUTOFF_HZ = 1.0  # cutoff of the derivative's own low-pass (Casiez et al.'s default)
 
+# Zero-phase low-pass for offline velocity (the `trial` default): a 2nd-order Butterworth run forward and
+# backward. 6 Hz is the usual cutoff for walking kinematics (Winter, Biomechanics and Motor Control of Human
+# Movement): the gait's harmonics below it pass (gain 0.9995 at a 0.9 Hz stride), and no phase shift means
+# the power tau * dq keeps its sign pattern (see VELOCITY_FILTERS).
+ZERO_PHASE_CUTOFF_HZ = 6.0
+ZERO_PHASE_ORDER = 2  # per pass; forward + backward gives a 4th-order magnitude, -6 dB at the cutoff
+
+# How `trial` filters the logged hip velocity before P = tau * dq. Measured on the known answer of
+# tests/test_evaluate_trial_filter.py (50 Hz, hip 22 deg sin(2 pi 0.9 t), torque 8 cos(2 pi 0.9 t + 0.5) N m,
+# velocity quantised to 1 deg/s; exact MPP 7.734 W, MNP -0.1123 W):
+#   zero-phase           MPP 7.731 W, MNP -0.1120 W
+#   one-euro-zero-phase  MPP 7.595 W (-1.8 %), MNP -0.1260 W (+12 %: the adaptive cutoff bends the waveform)
+#   one-euro (causal)    MPP 6.755 W (-13 %), MNP -0.3493 W (x3: ~40 ms of lag)
+VELOCITY_FILTERS = {
+    "zero-phase": "2nd-order Butterworth low-pass run forward and backward (no phase shift)",
+    "one-euro-zero-phase": "One Euro filter run forward, then backward over its output (no net lag)",
+    "one-euro": "causal One Euro filter, as a real-time controller would see it (lags ~40 ms at a 0.9 Hz stride)",
+    "none": "the logged velocity unfiltered",
+}
+
 N_CYCLE_POINTS = 101  # 0, 1, ..., 100 % of the gait cycle
 
 
@@ -194,6 +214,39 @@ def one_euro_filter(x: np.ndarray, fs_hz: float, min_cutoff_hz: float = ONE_EURO
         x_prev = xi
         out[i] = x_hat
     return out
+
+
+def zero_phase_lowpass(x: np.ndarray, fs_hz: float, cutoff_hz: float = ZERO_PHASE_CUTOFF_HZ,
+                       order: int = ZERO_PHASE_ORDER) -> np.ndarray:
+    """Zero-phase low-pass: an ``order``-th order Butterworth at ``cutoff_hz`` (Hz) run forward and backward
+    (``scipy.signal.sosfiltfilt``, odd extension at the ends), so nothing is delayed; the magnitude is the
+    filter's squared (-6 dB at ``cutoff_hz``). Offline only: the backward pass needs the future. ``x`` is
+    1-D, or 2-D with time along axis 0; output units = input units. Signals shorter than 2 samples are
+    returned as they are; short ones get a shorter end extension.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim not in (1, 2):
+        raise ValueError(f"zero_phase_lowpass: expected a 1-D or 2-D array, got shape {x.shape}")
+    if not (fs_hz > 0 and 0 < cutoff_hz < 0.5 * fs_hz and order >= 1):
+        raise ValueError(f"zero_phase_lowpass: need 0 < cutoff_hz ({cutoff_hz}) < fs_hz / 2 ({0.5 * fs_hz}) "
+                         f"and order >= 1")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("zero_phase_lowpass: the signal contains NaN or inf")
+    if x.shape[0] < 2:
+        return x.copy()
+    sos = sps.butter(order, cutoff_hz, fs=fs_hz, output="sos")
+    padlen = min(3 * (2 * len(sos) + 1), x.shape[0] - 1)  # scipy's default, shortened for short runs
+    return sps.sosfiltfilt(sos, x, axis=0, padlen=padlen)
+
+
+def one_euro_zero_phase(x: np.ndarray, fs_hz: float, min_cutoff_hz: float = ONE_EURO_MIN_CUTOFF_HZ,
+                        beta: float = ONE_EURO_BETA, d_cutoff_hz: float = ONE_EURO_D_CUTOFF_HZ) -> np.ndarray:
+    """``one_euro_filter`` run forward, then backward over its output: the lags of the two passes cancel
+    (no net delay), the smoothing applies twice. Being adaptive (non-linear), it still bends a sinusoid
+    a little: see ``VELOCITY_FILTERS`` for what that does to MPP/MNP. Same arguments and units."""
+    x = np.asarray(x, dtype=np.float64)
+    forward = one_euro_filter(x, fs_hz, min_cutoff_hz, beta, d_cutoff_hz)
+    return one_euro_filter(forward[::-1], fs_hz, min_cutoff_hz, beta, d_cutoff_hz)[::-1].copy()
 
 
 def segment_cycles(hip_angle: np.ndarray, fs_hz: float, *, min_cycle_s: float = 0.5, max_cycle_s: float = 3.0,
@@ -622,6 +675,12 @@ class TrialArgs:
     """leg shown in the table and figure (the paper reports the right leg); the JSON has both"""
     min_cycles: int = 3
     """fewest complete gait cycles a log must contain (per leg) before it is accepted"""
+    velocity_filter: Literal["zero-phase", "one-euro-zero-phase", "one-euro", "none"] = "zero-phase"
+    """filter of the logged hip velocity before P = tau * dq: zero-phase (Butterworth forward + backward, no
+    lag; the default, the analysis is offline), one-euro-zero-phase (the paper's One Euro filter run forward
+    and backward), one-euro (causal, to match online processing: its lag biases MPP/MNP), none"""
+    zero_phase_cutoff_hz: float = ZERO_PHASE_CUTOFF_HZ
+    """zero-phase filter: cutoff (Hz) of the 2nd-order Butterworth run forward and backward"""
     one_euro_min_cutoff_hz: float = ONE_EURO_MIN_CUTOFF_HZ
     """One Euro filter on the hip velocity: minimum cutoff (Hz)"""
     one_euro_beta: float = ONE_EURO_BETA
@@ -632,6 +691,50 @@ class TrialArgs:
     """shortest accepted gait cycle (s)"""
     max_cycle_s: float = 3.0
     """longest accepted gait cycle (s); longer ones (pauses) are dropped"""
+
+
+def filter_velocity(dq: np.ndarray, fs_hz: float, args: "TrialArgs") -> np.ndarray:
+    """The logged hip velocity filtered as ``args.velocity_filter`` says (see ``VELOCITY_FILTERS``)."""
+    method = args.velocity_filter
+    if method == "zero-phase":
+        return zero_phase_lowpass(dq, fs_hz, args.zero_phase_cutoff_hz)
+    if method in ("one-euro", "one-euro-zero-phase"):
+        fn = one_euro_filter if method == "one-euro" else one_euro_zero_phase
+        return fn(dq, fs_hz, args.one_euro_min_cutoff_hz, args.one_euro_beta, args.one_euro_d_cutoff_hz)
+    if method == "none":
+        return np.asarray(dq, dtype=np.float64).copy()
+    raise EvaluationError(f"--velocity-filter {method!r}: choose one of {', '.join(VELOCITY_FILTERS)}")
+
+
+def velocity_filter_text(settings: Mapping[str, Any]) -> str:
+    """One sentence naming the velocity filter (and its settings) ``trial`` used, for tables and captions."""
+    method = settings["velocity_filter"]
+    if method == "zero-phase":
+        return (f"zero-phase: {ZERO_PHASE_ORDER}nd-order Butterworth low-pass at {settings['zero_phase_cutoff_hz']:g} Hz "
+                "run forward and backward (no lag)")
+    euro = (f"min cutoff {settings['one_euro_min_cutoff_hz']:g} Hz, beta {settings['one_euro_beta']:g}, "
+            f"d cutoff {settings['one_euro_d_cutoff_hz']:g} Hz")
+    if method == "one-euro-zero-phase":
+        return f"One Euro filter run forward and backward (no net lag; {euro})"
+    if method == "one-euro":
+        return f"causal One Euro filter, as online ({euro}; its lag lowers MPP and inflates MNP)"
+    return "none (the logged velocity as it is)"
+
+
+def _check_trial_args(args: "TrialArgs") -> None:
+    if args.velocity_filter not in VELOCITY_FILTERS:
+        raise EvaluationError(f"--velocity-filter {args.velocity_filter!r}: choose one of {', '.join(VELOCITY_FILTERS)}")
+    nyquist = 0.5 * LOG_RATE_HZ
+    if not (math.isfinite(args.zero_phase_cutoff_hz) and 0 < args.zero_phase_cutoff_hz < nyquist):
+        raise EvaluationError(f"--zero-phase-cutoff-hz {args.zero_phase_cutoff_hz}: must lie between 0 and "
+                              f"{nyquist:g} Hz (half the {LOG_RATE_HZ:g} Hz log rate)")
+    if not (args.one_euro_min_cutoff_hz > 0 and args.one_euro_d_cutoff_hz > 0 and args.one_euro_beta >= 0):
+        raise EvaluationError("--one-euro-min-cutoff-hz and --one-euro-d-cutoff-hz must be > 0, --one-euro-beta >= 0")
+    if args.min_cycles < 1:
+        raise EvaluationError(f"--min-cycles {args.min_cycles}: must be at least 1")
+    if not (0 < args.min_cycle_s < args.max_cycle_s):
+        raise EvaluationError(f"--min-cycle-s {args.min_cycle_s} / --max-cycle-s {args.max_cycle_s}: need "
+                              "0 < min < max (s)")
 
 
 def _parse_limit(text: str, source: str) -> float:
@@ -686,7 +789,7 @@ def analyse_log(path: Path, limit_nm: float, args: TrialArgs) -> dict[str, Any]:
 
     Only ticks whose ``state`` is active and whose numbers are finite count; the log is split at any
     other tick and at missed ticks (gaps > ``LOG_GAP_PERIODS`` nominal periods: a late tick of a soft
-    real-time loop is not a gap, a lost stretch is), the velocity is One Euro filtered within
+    real-time loop is not a gap, a lost stretch is), the velocity is filtered (``filter_velocity``) within
     each contiguous run (the filter restarts after a gap) and cycles never span a break.
     """
     path = Path(path)
@@ -729,8 +832,7 @@ def analyse_log(path: Path, limit_nm: float, args: TrialArgs) -> dict[str, Any]:
         dq_f = np.full(n, np.nan)
         cycles: list[tuple[int, int]] = []
         for a, b in runs:
-            dq_f[a:b] = one_euro_filter(dq[a:b], fs, args.one_euro_min_cutoff_hz, args.one_euro_beta,
-                                        args.one_euro_d_cutoff_hz)
+            dq_f[a:b] = filter_velocity(dq[a:b], fs, args)
             cycles += [(a + c0, a + c1) for c0, c1 in segment_cycles(
                 q[a:b], fs, min_cycle_s=args.min_cycle_s, max_cycle_s=args.max_cycle_s)]
         leg = "right" if side == "r" else "left"
@@ -803,7 +905,8 @@ def analyse_trials(entries: Sequence[tuple[str, float, Path]], args: TrialArgs) 
     paper = dict(table_iv={_limit_key(k): v for k, v in PAPER_TABLE_IV.items()},
                  table_iv_mean={_limit_key(k): v for k, v in PAPER_TABLE_IV_MEAN.items()}, lim2019_dofc=LIM2019_DOFC)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()}
-    return dict(job="trial", settings=settings, log_columns=LOG_COLUMNS, active_states=sorted(LOG_ACTIVE_STATES),
+    return dict(job="trial", settings=settings, velocity_filter=velocity_filter_text(settings),
+                log_columns=LOG_COLUMNS, active_states=sorted(LOG_ACTIVE_STATES),
                 subjects=subjects, conditions=conditions, warnings=warnings, paper=paper)
 
 
@@ -813,9 +916,8 @@ def trial_markdown(result: dict[str, Any], side: str = "r") -> str:
     metrics, cfg = TRIAL_METRICS, result["settings"]
     headers = ["Subject", "cycles"] + [h for m in metrics for h in (METRIC_LABELS[m], "paper")]
     md = [f"# Hardware trials: exo torque and power ({leg} leg; paper Table IV)\n",
-          "Cycles segmented at peak hip flexion; velocity One Euro filtered "
-          f"(min cutoff {cfg['one_euro_min_cutoff_hz']:g} Hz, beta {cfg['one_euro_beta']:g}, "
-          f"d cutoff {cfg['one_euro_d_cutoff_hz']:g} Hz); per cycle τ_RMS, τ_MAX = peak |τ|, "
+          f"Velocity filter before P = τ·q̇: **{velocity_filter_text(cfg)}**. "
+          "Cycles segmented at peak hip flexion; per cycle τ_RMS, τ_MAX = peak |τ|, "
           "MPP/MNP = (1/n) Σ of positive/negative τ·q̇; averaged over cycles per subject; "
           "group mean ± SD (sample SD) over subjects. Paper values are the right leg.\n"]
     for key, cond in result["conditions"].items():
@@ -857,7 +959,7 @@ def trial_figure(result: dict[str, Any], side: str = "r") -> Figure:
         "over the gait cycle per torque limit (mean ± 1 SD; thin: subject means)"))
     panels = (("hip_angle_deg", f"{leg.capitalize()} hip angle (deg)", "Hip flexion angle (flexion +)"),
               ("torque_nm", "Exo torque (N·m)", "Commanded exo torque (flexion +)"),
-              ("power_w", "Power (W)", "Assistance power τ·q̇ (One Euro filtered q̇)"))
+              ("power_w", "Power (W)", f"Assistance power τ·q̇ (q̇ filter: {result['settings']['velocity_filter']})"))
     for i, (key, cond) in enumerate(result["conditions"].items()):
         color = _color(CONDITION_COLORS, cond["limit_nm"], i)
         prof = cond[f"profiles_{leg}"]
@@ -876,6 +978,7 @@ def trial_figure(result: dict[str, Any], side: str = "r") -> Figure:
 
 def run_trial(args: TrialArgs) -> dict[str, Any]:
     """The `trial` job: discover logs, analyse, write JSON, Markdown and Fig. 7; returns the result."""
+    _check_trial_args(args)
     result = analyse_trials(discover_logs(args.logs_dir, args.log), args)
     md = trial_markdown(result, args.side)
     paths = write_outputs(args.out_dir, "trial", result, md, {"fig7": trial_figure(result, args.side)})
