@@ -375,17 +375,62 @@ def torque_power_metrics(torque_nm: np.ndarray, velocity_rad_s: np.ndarray, hip_
     return out
 
 
+PERIODIC_MIN_AUTOCORR = 0.5  # phase_lag: a reference repeating this well (autocorrelation) counts as periodic
+
+
+def dominant_period_samples(x: np.ndarray) -> Optional[float]:
+    """The repeat period of ``x`` in samples, or None if it does not repeat within half its length.
+
+    The period is the lag T of the first peak of the normalised autocorrelation rho(k) (mean over the
+    N - k overlapping samples, rho(0) = 1) after rho first falls below zero, provided rho(T) >=
+    ``PERIODIC_MIN_AUTOCORR`` (0.5) and T <= N/2; refined below one sample by a parabola. Among peaks of
+    nearly equal height (within 0.1 of the highest past the first zero), the shortest lag wins, so a
+    periodic signal gives its period, not a multiple of it. Smooth noise repeats far less (rho < 0.5).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    x = x - x.mean()
+    n = x.size
+    if n < 8 or not np.any(x):
+        return None
+    k = np.arange(n // 2 + 1)
+    ac = sps.correlate(x, x, mode="full", method="auto")[n - 1:n - 1 + k.size] / (n - k)
+    rho = ac / ac[0]
+    below = np.flatnonzero(rho < 0)
+    if below.size == 0:
+        return None
+    start = int(below[0])
+    peaks, _ = sps.find_peaks(rho[start:])
+    if peaks.size == 0:
+        return None
+    peaks += start
+    best = float(rho[peaks].max())
+    if best < PERIODIC_MIN_AUTOCORR:
+        return None
+    i = int(peaks[np.flatnonzero(rho[peaks] >= best - 0.1)[0]])
+    y0, y1, y2 = rho[i - 1], rho[i], rho[i + 1]
+    den = y0 - 2.0 * y1 + y2
+    return float(i + (0.5 * (y0 - y2) / den if den < 0 else 0.0))
+
+
 def phase_lag(reference: np.ndarray, signal: np.ndarray, fs_hz: float, *, max_lag_s: Optional[float] = None,
               circular: bool = False) -> float:
     """Delay (s) of ``signal`` behind ``reference`` by cross-correlation; positive when ``signal`` lags.
 
     The lag is the shift k maximising c(k) = 1/(N - |k|) sum_n (s[n + k] - s̄)(r[n] - r̄), the mean over
     the N - |k| overlapping samples, so s(t) = r(t - d) gives +d; refined below one sample by a parabola
-    through the peak and its neighbours. The search covers |k| <= N/2, and |k| <= ``max_lag_s`` * fs_hz
-    if given: for periodic signals pass at most half a period, as a lag is only defined modulo the
-    period. ``circular=True`` treats both inputs as exactly one period (e.g. gait-cycle-normalised mean
-    curves; with ``fs_hz`` = points per cycle the result is the lag as a fraction of the cycle). Inputs:
-    1-D, equal length, any units (the scale of either does not matter).
+    through the peak and its neighbours. Search range (the rule):
+
+    * ``max_lag_s`` given: |k| <= ``max_lag_s`` * fs_hz (and <= N/2).
+    * not given, and the reference is periodic (``dominant_period_samples``: it repeats with period T,
+      autocorrelation >= 0.5, within half the record): |k| <= T/2, so the result is the smallest lag,
+      within half a period either way. A lag between periodic signals is only defined modulo the period;
+      the smallest one is what "how far behind" means (two 0.9 Hz sines 0.15 s apart give 0.15 s, not
+      0.15 s plus whole periods).
+    * otherwise: |k| <= N/2 (at least half the samples overlap).
+
+    ``circular=True`` treats both inputs as exactly one period (e.g. gait-cycle-normalised mean curves;
+    with ``fs_hz`` = points per cycle the result is the lag as a fraction of the cycle); the lag is then
+    within half of that period. Inputs: 1-D, equal length, any units (the scale of either does not matter).
     """
     r = np.asarray(reference, dtype=np.float64)
     s = np.asarray(signal, dtype=np.float64)
@@ -393,6 +438,8 @@ def phase_lag(reference: np.ndarray, signal: np.ndarray, fs_hz: float, *, max_la
         raise ValueError(f"phase_lag: need two 1-D signals of equal length >= 3, got {r.shape} and {s.shape}")
     if not (np.all(np.isfinite(r)) and np.all(np.isfinite(s))):
         raise ValueError("phase_lag: the signals contain NaN or inf")
+    if max_lag_s is not None and not max_lag_s > 0:
+        raise ValueError(f"phase_lag: max_lag_s = {max_lag_s} must be > 0 s")
     r, s = r - r.mean(), s - s.mean()
     if not (np.any(r) and np.any(s)):
         raise ValueError("phase_lag: a constant signal has no lag")
@@ -410,6 +457,12 @@ def phase_lag(reference: np.ndarray, signal: np.ndarray, fs_hz: float, *, max_la
         c = sps.correlate(s, r, mode="full", method="auto") / (n - np.abs(lags))
         keep = np.abs(lags) <= n // 2
         c, lags = c[keep], lags[keep]
+        if max_lag_s is None:
+            period = dominant_period_samples(r)
+            if period is not None:
+                # one sample of slack so a lag of exactly half a period is still inside
+                keep = np.abs(lags) <= 0.5 * period + 1.0
+                c, lags = c[keep], lags[keep]
     if max_lag_s is not None:
         keep = np.abs(lags) <= max_lag_s * fs_hz
         if not np.any(keep):

@@ -150,6 +150,42 @@ def test_phase_lag_periodic_gait_like_with_bounded_search():
     assert ev.phase_lag(ref, sig, fs, max_lag_s=period / 2) == pytest.approx(lag, abs=0.006)
 
 
+@pytest.mark.parametrize("noise", [0.0, 0.05, 0.3])
+def test_phase_lag_periodic_without_max_lag_returns_the_smallest_lag(noise):
+    # issue 12: two 0.9 Hz sines 0.15 s apart gave 9.04 s (eight periods plus the lag) before the rule
+    fs, f, d = 50.0, 0.9, 0.15
+    t = np.arange(0, 60, 1 / fs)
+    rng = np.random.default_rng(5)
+    ref = np.sin(2 * np.pi * f * t) + noise * rng.standard_normal(t.size)
+    sig = np.sin(2 * np.pi * f * (t - d)) + noise * rng.standard_normal(t.size)
+    assert ev.phase_lag(ref, sig, fs) == pytest.approx(d, abs=0.003)
+    assert ev.phase_lag(sig, ref, fs) == pytest.approx(-d, abs=0.003)
+    assert ev.dominant_period_samples(ref) / fs == pytest.approx(1 / f, rel=0.01)
+
+
+def test_phase_lag_periodic_rule_wraps_to_within_half_a_period():
+    fs, period = 50.0, 1.1
+    t = np.arange(0, 40, 1 / fs)
+
+    def gait(tt):  # strong second harmonic: the period is still the stride, not half of it
+        ph = 2 * np.pi * tt / period
+        return np.sin(ph) + 0.8 * np.sin(2 * ph + 0.5)
+
+    assert ev.dominant_period_samples(gait(t)) / fs == pytest.approx(period, rel=0.01)
+    assert ev.phase_lag(gait(t), gait(t - 0.40), fs) == pytest.approx(0.40, abs=0.004)
+    # 0.75 s behind is 0.35 s ahead: the smallest lag is -0.35 s
+    assert ev.phase_lag(gait(t), gait(t - 0.75), fs) == pytest.approx(0.75 - period, abs=0.004)
+    # an explicit max_lag_s still rules
+    assert ev.phase_lag(gait(t), gait(t - 0.40), fs, max_lag_s=0.2) == pytest.approx(0.2, abs=0.03)
+
+
+def test_dominant_period_none_for_aperiodic_signals():
+    fs = 200.0
+    for seed in range(5):
+        assert ev.dominant_period_samples(smooth_noise(4000, fs, 3.0, seed)) is None
+    assert ev.dominant_period_samples(np.linspace(0, 1, 100)) is None  # a ramp does not repeat
+
+
 def test_phase_lag_circular_on_cycle_normalised_curves():
     pct = np.linspace(0, 100, 100, endpoint=False)  # one period, 100 points
     ref = np.sin(2 * np.pi * pct / 100) + 0.3 * np.cos(4 * np.pi * pct / 100)

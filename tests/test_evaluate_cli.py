@@ -341,6 +341,21 @@ def test_dataset_end_to_end_known_peaks_and_lag(tmp_path, policy_path):
     assert size == (round(ev.FIG6_SIZE_IN[0] * ev.FIG_DPI), round(ev.FIG6_SIZE_IN[1] * ev.FIG_DPI))
 
 
+def test_dataset_power_uses_the_velocity_in_step_with_the_torque(tmp_path, policy_path):
+    # tau = L g q̇ from the same tick's q̇, so P = L g q̇^2 >= 0: MNP is exactly 0 and MPP is L g mean(q̇^2).
+    # A filter's lag between the q̇ in P and the q̇ the policy saw would make P negative near every
+    # velocity zero crossing (issue 13); the dataset job applies none.
+    root = tmp_path / "GT"
+    write_gt_trial(root, "AB01", 1.2, seconds=12.0)
+    out = tmp_path / "out"
+    assert ev.main(["dataset", "--root", str(root), "--policy", str(policy_path), "--out-dir", str(out)]) == 0
+    g = json.loads((out / "dataset_metrics.json").read_text())["speeds"]["1.2"]["right"]
+    w = 2 * np.pi / GT_STRIDE_S[1.2]
+    mean_dq2 = w**2 * (0.35**2 + 0.16**2) / 2  # q̇ = -w (0.35 sin phi + 0.16 sin 2 phi)
+    assert g["mnp"]["mean"] == pytest.approx(0.0, abs=1e-6)
+    assert g["mpp"]["mean"] == pytest.approx(15.0 * GT_GAIN * mean_dq2, rel=0.02)
+
+
 def test_dataset_figure_labels(tmp_path, policy_path):
     root = tmp_path / "GT"
     for speed in (0.6, 1.8):
