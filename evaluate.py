@@ -1858,6 +1858,57 @@ def run_ablation(args: AblationArgs) -> dict[str, Any]:
 
 
 # ==================================================================================================
+# curves: learning curves of stage runs (progress.csv) side by side
+# ==================================================================================================
+@dataclass
+class CurvesArgs:
+    """Learning curves of several stage runs overlaid (ablations, seeds, backends): episode length (s), return,
+    forward speed, imitation error and every reward term's per-episode sum against environment steps."""
+
+    runs: tyro.conf.Positional[list[Path]] = field(default_factory=list)
+    """run folders (each holding the progress.csv a stage script writes) or progress.csv files"""
+    labels: list[str] = field(default_factory=list)
+    """one legend label per run, in order (default: each run's folder name)"""
+    out: Path = Path("runs/eval/curves.png")
+    """PNG to write (atomically)"""
+    title: Optional[str] = None
+    """figure title (default: the labels)"""
+
+
+def run_curves(args: CurvesArgs) -> dict[str, Any]:
+    """The `curves` job: one PNG of the runs' learning curves; prints first -> last numbers per run."""
+    import learning_curves as lc
+
+    if not args.runs:
+        raise EvaluationError("curves: give at least one run folder or progress.csv, e.g. "
+                              "`evaluate.py curves runs/stage1_gait__1__* --out curves.png`")
+    if args.labels and len(args.labels) != len(args.runs):
+        raise EvaluationError(f"curves: {len(args.labels)} label(s) for {len(args.runs)} run(s); give one "
+                              "--labels entry per run, or none")
+    if args.out.suffix.lower() != ".png":
+        raise EvaluationError(f"curves: --out {args.out} must name a .png file")
+    try:
+        paths = [lc.resolve_progress(r) for r in args.runs]
+        labels = list(args.labels) or [p.parent.name for p in paths]
+        if len(set(labels)) < len(labels):  # same folder names (e.g. seeds in parallel trees): use the paths
+            labels = [str(p.parent) for p in paths]
+        summaries = {lbl: lc.run_summary(lc.read_progress(p)) for lbl, p in zip(labels, paths)}
+        lc.plot_runs(list(zip(labels, paths)), args.out, title=args.title)
+    except lc.LearningCurveError as exc:
+        raise EvaluationError(str(exc)) from None
+    g = lambda v, nd: "—" if v is None else f"{v:.{nd}f}"  # noqa: E731
+    for lbl, sm in summaries.items():
+        print(f"{lbl}: {sm['iterations']:.0f} iterations, {sm['last_step']:,.0f} steps | episode "
+              f"{g(sm['length_s_first'], 2)} -> {g(sm['length_s_last'], 2)} s | return "
+              f"{g(sm['charts/episodic_return_first'], 3)} -> {g(sm['charts/episodic_return_last'], 3)} | speed "
+              f"{g(sm['episode/forward_speed_m_s_first'], 2)} -> {g(sm['episode/forward_speed_m_s_last'], 2)} m/s"
+              f" | imitation RMSE {g(sm['episode/imitation_rmse_rad_first'], 3)} -> "
+              f"{g(sm['episode/imitation_rmse_rad_last'], 3)} rad")
+    print(f"wrote {args.out}")
+    return dict(runs={lbl: str(p) for lbl, p in zip(labels, paths)}, summaries=summaries, outputs={"png": str(args.out)})
+
+
+# ==================================================================================================
 # Command line
 # ==================================================================================================
 # name -> (options dataclass, runner). Add a job here.
@@ -1866,6 +1917,7 @@ SUBCOMMANDS: dict[str, tuple[type, Callable[[Any], dict]]] = {
     "ablation": (AblationArgs, run_ablation),
     "trial": (TrialArgs, run_trial),
     "dataset": (DatasetArgs, run_dataset),
+    "curves": (CurvesArgs, run_curves),
 }
 
 
