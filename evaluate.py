@@ -1430,7 +1430,9 @@ class CheckpointPolicy:
 
 
 def simulate(policy: Callable[[dict], np.ndarray], stage: int, seconds: float, seed: int,
-             env_overrides: Optional[dict] = None) -> dict[str, Any]:
+             env_overrides: Optional[dict] = None, *, progress: Optional[str] = None,
+             render_size: Optional[tuple[int, int]] = None,
+             on_step: Optional[Callable[[int, Any, dict], None]] = None) -> dict[str, Any]:
     """Roll ``policy`` out in the stage-``stage`` env for ``seconds`` of simulated time (50 Hz), restarting
     (reference-state initialisation, seeds ``seed``, ``seed`` + 1, ...) after each fall.
 
@@ -1438,33 +1440,52 @@ def simulate(policy: Callable[[dict], np.ndarray], stage: int, seconds: float, s
     (N, 2) hip flexion velocities (rad/s), ``u`` (N, 2) exo commands in [-1, 1], ``tau`` (N, 2) exo torque
     (N m), ``act`` (N, 26) muscle activations, ``foot_bw`` (N, 2) right/left ground contact force (body
     weights), ``speed`` (N,) forward pelvis speed (m/s), ``episode`` (N,) episode index; plus ``tau_max_nm``,
-    ``episode_lengths`` (steps) and ``episode_ended`` (True where the episode terminated, not truncated).
+    ``episode_lengths`` (steps) and ``episode_ended`` (True where the episode terminated, not truncated);
+    ``q_ref`` (N, 6) the reference gait's angles at the env's phase (rad, same joints and order as ``q``) and
+    ``reference_cycle``: per joint of SIM_JOINTS the reference over its own cycle, 0-100 % from heel strike
+    in N_CYCLE_POINTS points (rad; the left leg's is the right's half a cycle later, so one curve serves both).
+    ``progress``: a label; prints how far the rollout is every ~5 s of simulated time. ``render_size``
+    (height, width) px: the env renders (``render_mode="rgb_array"``, side view tracking the pelvis).
+    ``on_step(step, env, info)`` is called after every step, before a reset, with ``info`` = {``t_s``,
+    ``episode``, ``fell`` (the step ended the episode by a fall), ``u`` (2,), ``tau_nm`` (2,), ``tau_max_nm``}.
     """
     import smat_env
 
     n = int(round(seconds / CONTROL_DT_S))
     overrides = dict(env_overrides or {})
     overrides["max_episode_steps"] = n
-    env = smat_env.make_env(stage, **overrides)
+    env = smat_env.SmatEnv(smat_env.stage_config(stage, **overrides),
+                           render_mode="rgb_array" if render_size else None, render_size=render_size or (480, 640))
+    ref = env.reference
+    ref_cols = [smat_env.IMITATION_COORDS.index(j) for j in (f"{j}_{s}" for s in "rl" for j in SIM_JOINTS)]
     d, m = env.data, env.model
     joints = [f"{j}_{s}" for s in "rl" for j in SIM_JOINTS]
     qadr = [env.kin.qadr(j) for j in joints]
     sens = lambda name: int(m.sensor_adr[m.sensor(name).id])  # noqa: E731
     feet = [(sens(f"{s}_foot"), sens(f"{s}_toes")) for s in "rl"]
-    rec = {k: [] for k in ("q", "dq_hip", "u", "act", "foot_bw", "speed", "episode")}
+    rec = {k: [] for k in ("q", "q_ref", "dq_hip", "u", "act", "foot_bw", "speed", "episode")}
     lengths, ended = [], []
     episode, obs = 0, env.reset(seed=seed)[0]
     length = 0
-    for _ in range(n):
+    report_every = max(1, int(round(5.0 / CONTROL_DT_S)))
+    for step in range(n):
         obs, _, term, trunc, _ = env.step(policy(obs))
         length += 1
+        if progress and (step + 1) % report_every == 0 and step + 1 < n:
+            print(f"  {progress}: {(step + 1) * CONTROL_DT_S:.0f} / {n * CONTROL_DT_S:.0f} s simulated, "
+                  f"{episode + 1} episode(s)", flush=True)
         rec["q"].append(d.qpos[qadr].copy())
+        rec["q_ref"].append(ref.q(env.phase)[ref_cols])
         rec["dq_hip"].append(d.qvel[env.hip_dadr].copy())
         rec["u"].append(env.exo_history.last_action.copy())
         rec["act"].append(d.act[:smat_env.N_MUSCLES].copy())
         rec["foot_bw"].append([(d.sensordata[a] + d.sensordata[b]) / env.body_weight_n for a, b in feet])
         rec["speed"].append(-d.qvel[1])
         rec["episode"].append(episode)
+        if on_step is not None:
+            u = env.exo_history.last_action.copy()
+            on_step(step, env, dict(t_s=(step + 1) * CONTROL_DT_S, episode=episode, fell=bool(term), u=u,
+                                    tau_nm=u * env.config.tau_max_nm, tau_max_nm=env.config.tau_max_nm))
         if term or trunc:
             lengths.append(length)
             ended.append(bool(term))
@@ -1477,6 +1498,8 @@ def simulate(policy: Callable[[dict], np.ndarray], stage: int, seconds: float, s
     out["tau_max_nm"] = env.config.tau_max_nm
     out["tau"] = out["u"] * env.config.tau_max_nm
     out["episode_lengths"], out["episode_ended"] = lengths, ended
+    pct = np.linspace(0.0, 1.0, N_CYCLE_POINTS)
+    out["reference_cycle"] = {j: ref.q(pct)[:, smat_env.IMITATION_COORDS.index(f"{j}_r")] for j in SIM_JOINTS}
     env.close()
     return out
 
@@ -1520,7 +1543,9 @@ def sim_summary(run: dict[str, Any], min_cycles: int) -> dict[str, Any]:
         "seconds": len(run["speed"]) * CONTROL_DT_S, "episodes": len(run["episode_lengths"]),
         "falls": int(sum(run["episode_ended"])),
         "mean_episode_s": float(np.mean(run["episode_lengths"])) * CONTROL_DT_S,
-        "mean_speed_m_s": float(np.mean(run["speed"])), "tau_max_nm": run["tau_max_nm"],
+        # over every sample, resets included: with falls every fraction of a second this is mostly the
+        # reference-state start, not walking; mean_speed_m_s below is set only when the rollout walks
+        "mean_speed_all_samples_m_s": float(np.mean(run["speed"])), "tau_max_nm": run["tau_max_nm"],
         "n_cycles": {s: len(c) for s, c in cycles.items()},
         # over every sample, both legs: these need no gait cycles
         "mean_abs_u": float(np.mean(np.abs(u))), "max_abs_u": float(np.max(np.abs(u))),
@@ -1544,6 +1569,10 @@ def sim_summary(run: dict[str, Any], min_cycles: int) -> dict[str, Any]:
         out["symmetry_r"] = {j: _pearson(profiles["r"][f"{j}_mean"], profiles["l"][f"{j}_mean"]) for j in SIM_JOINTS}
     else:
         out["peak_normalized_torque"] = out["peak_torque_pct"] = out["symmetry_r"] = None
+    # "walking": at least min_cycles complete gait cycles per leg; only then do the mean speed and the
+    # mean activations describe a gait (the paper's Fig. 4 compares walking, not falling, activations)
+    out["walking"] = profiles is not None
+    out["mean_speed_m_s"] = out["mean_speed_all_samples_m_s"] if out["walking"] else None
     out["profiles"] = profiles
     return out
 
@@ -1611,21 +1640,56 @@ class SimArgs:
     """folder for sim_metrics.json, sim_table.md and the figures"""
 
 
-def _gait_axes_plot(ax: Any, runs: dict[str, dict], key: str, ylabel: str, title: str, scale: float = 1.0) -> None:
-    """Right (solid) and left (dashed) mean ± SD over the cycle of ``key`` for each run, or, without enough
-    cycles, the right side's time series of the first 4 s."""
-    colors = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+SIM_TIME_WINDOW_S = 4.0  # without enough gait cycles the figures show the first seconds as time series
+SIM_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+
+
+def _episode_starts(episode: np.ndarray) -> np.ndarray:
+    """Indices where a new episode begins (a reset after a fall)."""
+    return np.flatnonzero(np.diff(np.asarray(episode)) != 0) + 1
+
+
+def _broken_at(x: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Time (s) and ``x`` with a NaN inserted before each reset, so the line breaks there, not jumps."""
+    t = np.arange(x.size) * CONTROL_DT_S
+    return np.insert(t, starts, np.nan), np.insert(np.asarray(x, dtype=np.float64), starts, np.nan)
+
+
+def _gait_axes_plot(ax: Any, runs: dict[str, dict], key: str, ylabel: str, title: str, scale: float = 1.0,
+                    reference: bool = False) -> None:
+    """Right (solid) and left (dashed) mean ± SD over the gait cycle of ``key`` for each run, the reference gait
+    (black, ``reference``) over its cycle; or, when a run has too few cycles, both legs' time series of the
+    first SIM_TIME_WINDOW_S with the line broken at each reset after a fall (dotted verticals) and the
+    reference at the env's phase (thin, the run's colour)."""
     for i, (label, res) in enumerate(runs.items()):
+        color = SIM_COLORS[i % len(SIM_COLORS)]
         prof = res["summary"]["profiles"]
+        run = res["run"]
         if prof is not None:
             for side, ls in (("r", "-"), ("l", "--")):
                 plot_mean_band(ax, prof[side]["pct"], scale * prof[side][f"{key}_mean"], scale * prof[side][f"{key}_sd"],
-                               colors[i], f"{label} ({side})", linestyle=ls, linewidth=1.5)
-            ax.axvline(prof["r"]["toe_off_pct"], color=colors[i], linestyle=":", linewidth=1)
+                               color, f"{label} ({side}, {prof[side]['n']} cycles)", linestyle=ls, linewidth=1.5)
+            ax.axvline(prof["r"]["toe_off_pct"], color=color, linestyle=":", linewidth=1)
             ax.set_xlim(0, 100)
-        else:
-            series = res["series"][key][: int(4.0 / CONTROL_DT_S)]
-            ax.plot(np.arange(series.size) * CONTROL_DT_S, scale * series, color=colors[i], label=f"{label} (r, time)")
+            if reference and i == 0 and key in run["reference_cycle"]:
+                ax.plot(np.linspace(0, 100, N_CYCLE_POINTS), scale * np.degrees(run["reference_cycle"][key]),
+                        color="black", linewidth=1.2, label="reference gait")
+            continue
+        n = min(len(run["episode"]), int(round(SIM_TIME_WINDOW_S / CONTROL_DT_S)))
+        starts = _episode_starts(run["episode"][:n])
+        for side, ls in (("r", "-"), ("l", "--")):
+            series = _series(run, side)
+            if key not in series:
+                continue
+            t, y = _broken_at(scale * series[key][:n], starts)
+            ax.plot(t, y, color=color, linestyle=ls, linewidth=1.3, label=f"{label} ({side})")
+            if reference and side == "r" and key in SIM_JOINTS:
+                k = SIM_JOINTS.index(key)
+                t, y = _broken_at(scale * np.degrees(run["q_ref"][:n, k]), starts)
+                ax.plot(t, y, color=color, linewidth=0.8, alpha=0.6, label=f"{label} reference (r)")
+        for j, st in enumerate(starts):
+            ax.axvline(st * CONTROL_DT_S, color=color, linestyle=":", linewidth=0.8, alpha=0.7,
+                       label=f"{label}: reset after a fall" if j == 0 else None)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
     ax.grid(True, alpha=0.3)
@@ -1647,34 +1711,53 @@ def _toe_off_pcts(cycles: list[tuple[int, int, int]]) -> list[float]:
     return [100.0 * (t - a) / (b - a) for a, b, t in cycles]
 
 
+def _cycle_based(runs: dict[str, dict]) -> bool:
+    return all(r["summary"]["profiles"] is not None for r in runs.values())
+
+
 def _xlabel(ax: Any, runs: dict[str, dict]) -> None:
-    cyc = all(r["summary"]["profiles"] is not None for r in runs.values())
-    ax.set_xlabel(SIM_XLABEL if cyc else "Time (s) — too few complete gait cycles for a cycle average")
+    shown = min(SIM_TIME_WINDOW_S, max(len(r["run"]["episode"]) for r in runs.values()) * CONTROL_DT_S)
+    ax.set_xlabel(SIM_XLABEL if _cycle_based(runs) else
+                  f"Time (s), first {shown:g} s — too few complete gait cycles for a cycle average")
+
+
+def _fig_title(base: str, runs: dict[str, dict], reference: bool = False) -> str:
+    """Figure title saying what is drawn: cycle averages or time series, and the line styles."""
+    if _cycle_based(runs):
+        ref = "; black: reference gait" if reference else ""
+        return f"{base} over the gait cycle\n(mean ± SD; right solid, left dashed; dotted: right toe-off{ref})"
+    ref = "; thin: reference at the env's phase" if reference else ""
+    return (f"{base}, time series (too few gait cycles)\n(right solid, left dashed{ref}; "
+            "dotted verticals: resets after falls)")
 
 
 def sim_figures(runs: dict[str, dict]) -> dict[str, Figure]:
+    """Figs. 2-4 of the paper from the rollouts of ``run_sim`` (each run's dict holds ``summary`` and ``run``)."""
     figs = {}
     kin = {k: v for k, v in runs.items() if k in ("Stage 1", "Stage 2")} or runs
-    fig, axes = new_figure(3, 1, title="Fig. 2 — joint kinematics over the gait cycle (right solid, left dashed)")
-    for ax, (j, name) in zip(axes[:, 0], zip(SIM_JOINTS, ("Hip flexion", "Knee angle (flexion < 0)", "Ankle dorsiflexion"))):
-        _gait_axes_plot(ax, kin, j, f"{name} (deg)", name)
+    fig, axes = new_figure(3, 1, title=_fig_title("Fig. 2 — joint kinematics", kin, reference=True))
+    panels = (("hip_flexion", "Hip flexion (deg)", "(a) hip"),
+              ("knee_angle", "Knee angle (deg, flexion < 0)", "(b) knee"),
+              ("ankle_angle", "Ankle dorsiflexion (deg)", "(c) ankle"))
+    for ax, (j, ylabel, title) in zip(axes[:, 0], panels):
+        _gait_axes_plot(ax, kin, j, ylabel, title, reference=True)
     _xlabel(axes[-1, 0], kin)
     axes[0, 0].legend(fontsize=6, ncol=2)
     figs["fig2_kinematics"] = fig
     if "Stage 4" in runs:
         s4 = {"Stage 4": runs["Stage 4"]}
-        fig, axes = new_figure(3, 1, title="Fig. 3 — Stage 4 hip velocity, normalized exo torque and exo power")
-        _gait_axes_plot(axes[0, 0], s4, "dq_hip", "Hip velocity (rad/s)", "(b) hip angular velocity (+ flexion)")
-        _gait_axes_plot(axes[1, 0], s4, "u", "Normalized torque (–)", "(c) normalized exo torque û")
-        _gait_axes_plot(axes[2, 0], s4, "power", "Exo power (W)", "(d) exo mechanical power τω")
+        fig, axes = new_figure(3, 1, title=_fig_title("Fig. 3 — Stage 4 hip velocity, exo torque, exo power", s4))
+        _gait_axes_plot(axes[0, 0], s4, "dq_hip", "Hip velocity (rad/s)", "(a) hip angular velocity (+ flexion)")
+        _gait_axes_plot(axes[1, 0], s4, "u", "Normalized torque û (–)", "(b) normalized exo torque")
+        _gait_axes_plot(axes[2, 0], s4, "power", "Exo power (W)", "(c) exo mechanical power τω")
         _xlabel(axes[-1, 0], s4)
-        axes[0, 0].legend(fontsize=6)
+        axes[0, 0].legend(fontsize=6, ncol=2)
         figs["fig3_stage4_profiles"] = fig
     act = {k: v for k, v in runs.items() if k in ("Stage 2", "Stage 4")}
     if act:
-        fig, axes = new_figure(4, 1, size_in=(6.4, 8.0), title="Fig. 4 — hip muscle activation, Stage 2 vs Stage 4")
-        for ax, mus in zip(axes[:, 0], SIM_HIP_MUSCLES):
-            _gait_axes_plot(ax, act, mus, "Activation (–)", mus)
+        fig, axes = new_figure(4, 1, size_in=(6.4, 8.0), title=_fig_title("Fig. 4 — hip muscle activation, Stage 2 vs 4", act))
+        for ax, (letter, mus) in zip(axes[:, 0], zip("abcd", SIM_HIP_MUSCLES)):
+            _gait_axes_plot(ax, act, mus, "Activation (–)", f"({letter}) {mus}")
         _xlabel(axes[-1, 0], act)
         axes[0, 0].legend(fontsize=6, ncol=2)
         figs["fig4_hip_muscles"] = fig
@@ -1693,6 +1776,12 @@ def sim_markdown(result: dict[str, Any]) -> str:
                      fmt_num(s["mean_speed_m_s"], 2), f"{s['n_cycles']['r']}/{s['n_cycles']['l']}"])
     lines += ["\n## Rollouts\n\n", markdown_table(["run", "checkpoint", "episodes", "falls", "mean episode (s)",
                                                  "mean speed (m/s)", "gait cycles r/l"], rows)]
+    if not all(r["summary"]["walking"] for r in runs.values()):
+        lines.append(f"\nMean speed —: fewer than {result['min_cycles']} complete gait cycles per leg, so the "
+                     "rollout does not walk; averaged over falls and restarts, the pelvis speed is mostly the "
+                     "reference-state start (kept in the JSON as `mean_speed_all_samples_m_s`).\n")
+    if "activation_note" in result:
+        lines += ["\n## Right hip muscle activation, Stage 2 → Stage 4 (paper Fig. 4)\n\n", result["activation_note"], "\n"]
     if "activation_change_pct" in result:
         ch = result["activation_change_pct"]
         rows = [[m, fmt_num(runs["Stage 2"]["summary"]["hip_activation"][f"{m}_r"], 3),
@@ -1743,10 +1832,22 @@ def run_sim(args: SimArgs) -> dict[str, Any]:
         if policy.stage != want:
             raise EvaluationError(f"{path}: a Stage {policy.stage} checkpoint was given as --stage{want}")
         run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides)
-        runs[label] = {"checkpoint": str(path), "summary": sim_summary(run, args.min_cycles), "series": _series(run)}
+        runs[label] = {"checkpoint": str(path), "summary": sim_summary(run, args.min_cycles), "run": run}
     result: dict[str, Any] = {"seconds": args.seconds, "seed": args.seed, "runs": runs, "notes": [],
                               "paper": PAPER_SIM}
-    if "Stage 2" in runs and "Stage 4" in runs:
+    result["min_cycles"] = args.min_cycles
+    both_walk = all(runs[k]["summary"]["walking"] for k in ("Stage 2", "Stage 4") if k in runs)
+    if "Stage 2" in runs and "Stage 4" in runs and not both_walk:
+        # a change of mean activations between rollouts that fall within a second compares the first
+        # fractions of a second after reference-state starts (activations near 0), not two gaits
+        result["activation_note"] = (
+            "Not computed: the rollout(s) of " + " and ".join(
+                f"{k} ({runs[k]['summary']['n_cycles']['r']}/{runs[k]['summary']['n_cycles']['l']} gait cycles r/l)"
+                for k in ("Stage 2", "Stage 4") if not runs[k]["summary"]["walking"])
+            + f" have fewer than {args.min_cycles} complete gait cycles per leg. The paper's −10.1 % compares "
+            "the activations of two walking gaits; the means of rollouts that fall every fraction of a second "
+            "(kept in the JSON as `hip_activation`) do not. Train longer.")
+    if "Stage 2" in runs and "Stage 4" in runs and both_walk:
         a2, a4 = runs["Stage 2"]["summary"]["hip_activation"], runs["Stage 4"]["summary"]["hip_activation"]
         ch = {m: 100.0 * (a4[f"{m}_r"] - a2[f"{m}_r"]) / a2[f"{m}_r"] for m in SIM_HIP_MUSCLES}
         ch["mean"] = float(np.mean(list(ch.values())))
@@ -1858,6 +1959,168 @@ def run_ablation(args: AblationArgs) -> dict[str, Any]:
 
 
 # ==================================================================================================
+# video: a deterministic rollout seen from the side, exo torques drawn over it
+# ==================================================================================================
+@dataclass
+class VideoArgs:
+    """An MP4 and a PNG strip of frames of a checkpoint's deterministic rollout, seen from the side, with the
+    exo torques drawn over it (offscreen rendering: set MUJOCO_GL=egl, or osmesa without a GPU)."""
+
+    checkpoint: Path
+    """stage checkpoint (.pt) to roll out; Stages 1-2 show zero exo torque"""
+    seconds: float = 4.0
+    """simulated seconds (falls restart from the reference, marked in the frames)"""
+    seed: int = 0
+    """seed of the reference-state initialisations"""
+    out: Path = Path("runs/eval/video.mp4")
+    """MP4 to write (atomically); the strip goes beside it as <name>_strip.png"""
+    fps: int = 25
+    """frames per second of the video, real time: 50 / fps control steps per frame (50, 25, 10, ... )"""
+    width: int = 640
+    """frame width (px; rounded down to a multiple of 16 for the H.264 encoder)"""
+    height: int = 480
+    """frame height (px; rounded down to a multiple of 16)"""
+    strip_frames: int = 6
+    """frames in the PNG strip, evenly spaced over the rollout"""
+    strip_scale: float = 0.5
+    """size of each strip frame relative to the video's"""
+
+
+OVERLAY_COLORS = {"r": (31, 119, 180), "l": (255, 127, 14)}  # tab:blue / tab:orange, as the figures
+
+
+def _overlay_font(size: int):
+    from PIL import ImageFont
+    from matplotlib import font_manager
+
+    try:  # DejaVu Sans ships with matplotlib and has Greek letters (τ)
+        return ImageFont.truetype(font_manager.findfont("DejaVu Sans"), size)
+    except (OSError, ValueError):
+        return ImageFont.load_default()
+
+
+def draw_torque_overlay(frame: np.ndarray, info: Mapping[str, Any], label: str, font=None) -> np.ndarray:
+    """``frame`` (h, w, 3 uint8) with the exo torques drawn over it: per hip a bar from the centre line,
+    right of it for flexion (+), left for extension, full length = tau_max; the torque in N·m beside it;
+    top left the run label, time and episode; with ``info["fell"]`` a note that the episode ended in a fall
+    and the state was reset to the reference."""
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(np.ascontiguousarray(frame))
+    draw = ImageDraw.Draw(img, "RGBA")
+    h, w = frame.shape[:2]
+    font = font or _overlay_font(max(9, h // 32))
+    pad, bar_h = max(4, h // 60), max(6, h // 28)
+    draw.text((pad, pad), f"{label}   t = {info['t_s']:.2f} s   episode {info['episode'] + 1}", fill=(255, 255, 255),
+              font=font)
+    if info.get("fell"):
+        draw.text((pad, pad + 2 * bar_h), "fell: the episode restarts from the reference", fill=(255, 80, 80), font=font)
+    box_top = h - pad - 2 * (bar_h + pad) - pad
+    draw.rectangle([0, box_top, w, h], fill=(0, 0, 0, 150))
+    cx, half = w // 2, int(0.3 * w)
+    tau_max = float(info["tau_max_nm"])
+    for k, side in enumerate("rl"):
+        y0 = box_top + pad + k * (bar_h + pad)
+        tau = float(info["tau_nm"][k])
+        length = int(round(half * (tau / tau_max if tau_max > 0 else 0.0)))
+        draw.rectangle([cx - half, y0, cx + half, y0 + bar_h], outline=(160, 160, 160))
+        x_a, x_b = sorted((cx, cx + length))
+        draw.rectangle([x_a, y0, x_b, y0 + bar_h], fill=OVERLAY_COLORS[side] + (255,))
+        name = "right hip" if side == "r" else "left hip"
+        draw.text((pad, y0), name, fill=OVERLAY_COLORS[side], font=font)
+        draw.text((cx + half + pad, y0), f"τ {tau:+5.1f} N·m", fill=(255, 255, 255), font=font)
+    draw.line([cx, box_top + pad // 2, cx, h - pad // 2], fill=(255, 255, 255), width=1)
+    draw.text((cx - half, box_top - bar_h - pad), f"← extension   exo torque (full bar = {tau_max:g} N·m)   flexion →",
+              fill=(255, 255, 255), font=font)
+    return np.asarray(img)
+
+
+def _tmp_beside(path: Path) -> Path:
+    # the encoder picks the container from the extension, so the temporary name keeps it
+    return path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+
+
+def run_video(args: VideoArgs) -> dict[str, Any]:
+    """The `video` job: roll the checkpoint out, render every (50 / fps)-th step from the side with the torque
+    overlay into an MP4 (H.264 via imageio-ffmpeg) and a PNG strip; returns paths and the rollout's facts."""
+    _check_seconds(args.seconds, "video")
+    control_hz = round(1.0 / CONTROL_DT_S)
+    if args.fps < 1 or control_hz % args.fps:
+        raise EvaluationError(f"video: --fps {args.fps} must divide the {control_hz} Hz control rate "
+                              "(50, 25, 10, 5, 2, 1) so the video runs in real time")
+    width, height = (args.width // 16) * 16, (args.height // 16) * 16
+    if width < 64 or height < 64:
+        raise EvaluationError(f"video: --width {args.width} / --height {args.height} must be at least 64 px")
+    if args.strip_frames < 1 or not 0 < args.strip_scale <= 1:
+        raise EvaluationError("video: --strip-frames must be >= 1 and --strip-scale in (0, 1]")
+    if args.out.suffix.lower() != ".mp4":
+        raise EvaluationError(f"video: --out {args.out} must name an .mp4 file")
+    try:
+        import imageio.v2 as imageio
+    except ImportError:
+        raise EvaluationError("video: writing MP4 needs imageio and imageio-ffmpeg "
+                              "(pip install -r requirements.txt)") from None
+    from PIL import Image
+
+    policy = CheckpointPolicy(args.checkpoint)
+    every = control_hz // args.fps
+    n_steps = int(round(args.seconds / CONTROL_DT_S))
+    n_frames = (n_steps + every - 1) // every
+    strip_at = set(np.linspace(0, n_frames - 1, min(args.strip_frames, n_frames)).round().astype(int).tolist())
+    label = f"Stage {policy.stage}: {args.checkpoint.name}"
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    strip_path = out.with_name(f"{out.stem}_strip.png")
+    tmp = _tmp_beside(out)
+    font = _overlay_font(max(9, height // 32))
+    thumbs: list[np.ndarray] = []
+    state = {"frames": 0}
+    print(f"video: {label}, {args.seconds:g} s at {args.fps} fps = {n_frames} frames of {width}x{height} px",
+          flush=True)
+
+    def on_step(step: int, env: Any, info: dict) -> None:
+        state["fell"] = state.get("fell", False) or info["fell"]
+        if step % every:
+            return
+        info = dict(info, fell=state.pop("fell"))  # a fall since the last frame: this frame shows the reset
+        try:
+            frame = env.render()
+        except Exception as exc:  # no GL context: say what to set instead of a GL traceback
+            raise EvaluationError(f"video: offscreen rendering failed ({type(exc).__name__}: "
+                                  f"{str(exc).splitlines()[0][:120] if str(exc) else 'no detail'}); set "
+                                  "MUJOCO_GL=egl (GPU or Mesa EGL) or MUJOCO_GL=osmesa (CPU) before starting") from None
+        frame = draw_torque_overlay(frame, info, label, font)
+        writer.append_data(frame)
+        if state["frames"] in strip_at:
+            thumbs.append(np.asarray(Image.fromarray(frame).resize(
+                (max(1, int(width * args.strip_scale)), max(1, int(height * args.strip_scale))), Image.LANCZOS)))
+        state["frames"] += 1
+        if state["frames"] % 50 == 0:
+            print(f"  video: {state['frames']}/{n_frames} frames", flush=True)
+
+    writer = imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=args.fps, codec="libx264",
+                                pixelformat="yuv420p", macro_block_size=16, ffmpeg_log_level="error")
+    try:
+        with writer:
+            run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides,
+                           render_size=(height, width), on_step=on_step)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    strip = np.concatenate(thumbs, axis=1)
+    atomic_write(strip_path, lambda f: Image.fromarray(strip).save(f, format="PNG"))
+    facts = dict(checkpoint=str(args.checkpoint), stage=policy.stage, seconds=args.seconds, fps=args.fps,
+                 frames=state["frames"], size_px=[width, height], episodes=len(run["episode_lengths"]),
+                 falls=int(sum(run["episode_ended"])), tau_max_nm=run["tau_max_nm"],
+                 max_abs_tau_nm=float(np.max(np.abs(run["tau"]))) if run["tau"].size else 0.0)
+    print(f"{label}: {facts['frames']} frames, {facts['episodes']} episode(s), {facts['falls']} fall(s), "
+          f"peak |τ| {facts['max_abs_tau_nm']:.2f} N·m of {facts['tau_max_nm']:g}")
+    print(f"wrote {out}, {strip_path}")
+    return dict(facts, outputs={"mp4": str(out), "strip": str(strip_path)})
+
+
+# ==================================================================================================
 # curves: learning curves of stage runs (progress.csv) side by side
 # ==================================================================================================
 @dataclass
@@ -1917,6 +2180,7 @@ SUBCOMMANDS: dict[str, tuple[type, Callable[[Any], dict]]] = {
     "ablation": (AblationArgs, run_ablation),
     "trial": (TrialArgs, run_trial),
     "dataset": (DatasetArgs, run_dataset),
+    "video": (VideoArgs, run_video),
     "curves": (CurvesArgs, run_curves),
 }
 
