@@ -1,19 +1,34 @@
-"""SMAT evaluation: the paper's analyses (Sec. II-E, Table IV, Figs. 6-7) as one script with subcommands.
+"""SMAT evaluation: the paper's analyses (Sec. II-E, III; Table IV; Figs. 2-7), a gait video and learning
+curves, as one script with subcommands.
 
-    python evaluate.py trial   --logs-dir LOGS --out-dir runs/eval/trial
-    python evaluate.py dataset --root GT2024 --policy stage4.pt --limit 15 --out-dir runs/eval/dataset
+    python evaluate.py sim      --stage1 stage1.pt --stage2 stage2.pt --stage4 stage4.pt --out-dir runs/eval/sim
+    python evaluate.py ablation --checkpoint "SMAT=stage4.pt" "Stage 3 only=stage3.pt" --out-dir runs/eval/ablation
+    python evaluate.py trial    --logs-dir LOGS --out-dir runs/eval/trial
+    python evaluate.py dataset  --root GT2024 --policy stage4.pt --limit 15 --out-dir runs/eval/dataset
+    MUJOCO_GL=egl python evaluate.py video --checkpoint stage4.pt --out runs/eval/stage4.mp4
+    python evaluate.py curves   runs/stage1_quick__1__* runs/stage1_paper__1__* --labels quick paper --out curves.png
 
-Every subcommand writes three things into its ``--out-dir`` (atomically: tmp file + rename):
-``<job>_metrics.json`` (all numbers), ``<job>_table.md`` (our numbers beside the paper's) and PNG figures
-``<job>_fig*.png`` like the paper's.
+``sim``, ``ablation``, ``trial`` and ``dataset`` write three things into their ``--out-dir`` (atomically:
+tmp file + rename): ``<job>_metrics.json`` (all numbers), ``<job>_table.md`` (our numbers beside the
+paper's) and PNG figures ``<job>_fig*.png`` like the paper's. ``video`` and ``curves`` write the files
+named by ``--out``. Long jobs print their progress. Bad input stops with one line naming the problem
+(exit status 2).
 
 Subcommands
 -----------
+``sim``     stage checkpoints rolled out deterministically in smat_env (falls restart from the reference)
+            -> rollouts, Stage 2 -> 4 hip muscle activation change, toe-off, symmetry, peak normalized
+            torque, negative-work fraction, Stage 1 -> 2 joint RMSE (Sec. III-A/B) and Figs. 2-4. With too
+            few gait cycles (a policy that falls) the cycle measures are "n/a" with the reason, the mean
+            speed and the activation change are left out, and the figures show time series broken at resets.
+``ablation`` labelled checkpoints side by side (repeated labels averaged over seeds): the measures of
+            Fig. 5 and its right-hip torque over the cycle.
 ``trial``   deployment logs (the CSV ``deploy_exo.py`` writes, 50 Hz) -> per subject and assistance
             condition tau_RMS, tau_MAX, MPP, MNP of the right leg (paper Table IV) and the group-mean hip
-            angle / exo torque / power over the gait cycle (paper Fig. 7). Velocity is One Euro filtered,
-            cycles are segmented at peak hip flexion, only ticks in the ``assist`` state count.
-            Layout, either or both of:
+            angle / exo torque / power over the gait cycle (paper Fig. 7). The velocity is filtered with no
+            lag by default (``--velocity-filter zero-phase``; the causal One Euro filter stays an option,
+            see ``VELOCITY_FILTERS`` for what each does to MPP/MNP), cycles are segmented at peak hip
+            flexion, only ticks in the ``assist`` state count. Layout, either or both of:
               ``--logs-dir LOGS`` with ``LOGS/<subject>/<limit>Nm.csv`` (e.g. ``LOGS/S1/10Nm.csv``,
               ``LOGS/S1/0Nm.csv``; ``10Nm_part2.csv`` adds cycles to the same condition);
               ``--log S1:10:path/to/log.csv`` (SUBJECT:LIMIT_NM:PATH, repeatable).
@@ -24,11 +39,19 @@ Subcommands
             Layout: ``ROOT/<subject>/<trial>/<file>.csv`` (extra folders above ``<subject>`` are fine),
             trial folders like ``normal_walk_1_1-2_on`` (``0-6``/``1-2``/``1-8`` -> 0.6/1.2/1.8 m/s),
             files ``angle_filt.csv``, ``velocity.csv``, ``moment_filt_bio.csv`` or the dataset's own
-            ``<subject>_<trial>_angle_filt.csv`` naming; see ``GT_FILES``.
+            ``<subject>_<trial>_angle_filt.csv`` naming; see ``GT_FILES``. The dataset's own velocity
+            enters the power and the policy unfiltered, as on the device.
+``video``   a checkpoint's deterministic rollout seen from the side, the exo torques drawn over it -> an
+            MP4 (H.264, imageio-ffmpeg) and a PNG strip of frames. Offscreen rendering: MUJOCO_GL=egl
+            (or osmesa on a machine without GPU/EGL).
+``curves``  run folders / progress.csv files of stage runs -> one PNG of their learning curves overlaid
+            (``learning_curves.plot_runs``), and the first -> last numbers of each run printed.
 
 Analysis library (importable; every function documents its units and definition):
-``one_euro_filter``, ``segment_cycles``, ``normalize_cycles``, ``cycle_mean_sd``,
-``torque_power_metrics``, ``phase_lag``, ``run_exo_policy``.
+``one_euro_filter``, ``one_euro_zero_phase``, ``zero_phase_lowpass``, ``segment_cycles``,
+``normalize_cycles``, ``cycle_mean_sd``, ``torque_power_metrics``, ``phase_lag`` (with its search rule),
+``dominant_period_samples``, ``run_exo_policy``; for rollouts ``simulate``, ``sim_summary``,
+``heel_strike_cycles``.
 
 Adding a subcommand: write a dataclass of options (one docstring per field) and a ``run_<job>(args) ->
 dict`` that builds its numbers, a Markdown string and matplotlib Figures, and hands them to
@@ -49,6 +72,10 @@ import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Callable, Collection, Literal, Mapping, Optional, Sequence
+
+if __name__ == "__main__" and not os.environ.get("DISPLAY"):
+    # headless command line: offscreen rendering (video) needs EGL, and mujoco reads this at import
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import tyro
@@ -926,7 +953,8 @@ def _profiles(subject_curves: list[dict[str, np.ndarray]], names: Sequence[str])
 def analyse_trials(entries: Sequence[tuple[str, float, Path]], args: TrialArgs) -> dict[str, Any]:
     """All logs -> the JSON-ready result: per subject/condition metrics (both legs), group stats, profiles."""
     by_key: dict[tuple[str, float], list[dict]] = {}
-    for subject, limit, path in entries:
+    for i, (subject, limit, path) in enumerate(entries, start=1):
+        print(f"trial: [{i}/{len(entries)}] {subject} {limit:g} N·m: {path}", flush=True)
         by_key.setdefault((subject, limit), []).append(analyse_log(path, limit, args))
     subjects: dict[str, dict] = {}
     curves: dict[float, dict[str, dict[str, dict]]] = {}  # limit -> leg -> subject -> curves
@@ -1230,7 +1258,8 @@ def analyse_dataset(args: DatasetArgs) -> dict[str, Any]:
     except (OSError, ValueError, KeyError, ImportError) as exc:
         raise EvaluationError(f"{args.policy}: cannot load the exo policy ({exc})") from exc
     results, failed = [], []
-    for tr in trials:
+    for i, tr in enumerate(trials, start=1):
+        print(f"dataset: [{i}/{len(trials)}] {tr['subject']} {tr['trial']} ({tr['speed_m_s']:g} m/s)", flush=True)
         try:
             results.append(analyse_gt_trial(tr, policy, args))
         except EvaluationError as exc:
@@ -1826,12 +1855,16 @@ def run_sim(args: SimArgs) -> dict[str, Any]:
     if not given:
         raise EvaluationError("sim: give at least one of --stage1, --stage2, --stage4 (stage checkpoints)")
     runs: dict[str, dict] = {}
-    for label, path in given.items():
-        policy = CheckpointPolicy(path)
+    policies = {}
+    for label, path in given.items():  # load every checkpoint first: a wrong one fails before any rollout
+        policies[label] = CheckpointPolicy(path)
         want = int(label.split()[1])
-        if policy.stage != want:
-            raise EvaluationError(f"{path}: a Stage {policy.stage} checkpoint was given as --stage{want}")
-        run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides)
+        if policies[label].stage != want:
+            raise EvaluationError(f"{path}: a Stage {policies[label].stage} checkpoint was given as --stage{want}")
+    for i, (label, path) in enumerate(given.items(), start=1):
+        policy = policies[label]
+        print(f"sim: [{i}/{len(given)}] {label} ({path}): {args.seconds:g} s of simulated walking", flush=True)
+        run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides, progress=label)
         runs[label] = {"checkpoint": str(path), "summary": sim_summary(run, args.min_cycles), "run": run}
     result: dict[str, Any] = {"seconds": args.seconds, "seed": args.seed, "runs": runs, "notes": [],
                               "paper": PAPER_SIM}
@@ -1906,13 +1939,16 @@ def run_ablation(args: AblationArgs) -> dict[str, Any]:
     ax = axes[0, 0]
     colors = ("tab:blue", "tab:green", "tab:red", "tab:orange", "tab:purple", "tab:brown")
     cycle_plot = False
+    n_total, done = sum(len(v) for v in groups.values()), 0
     for i, (label, paths) in enumerate(groups.items()):
         per_run, curves = [], []
         for path in paths:
             policy = CheckpointPolicy(path)
             if policy.exo is None:
                 raise EvaluationError(f"{path}: a Stage {policy.stage} checkpoint has no exo policy to ablate")
-            run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides)
+            done += 1
+            print(f"ablation: [{done}/{n_total}] {label} ({path}): {args.seconds:g} s", flush=True)
+            run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides, progress=label)
             summ = sim_summary(run, args.min_cycles)
             prof = summ.pop("profiles")
             if prof is not None:
@@ -1930,8 +1966,9 @@ def run_ablation(args: AblationArgs) -> dict[str, Any]:
             mean, sd = cycle_mean_sd(np.array(curves))
             plot_mean_band(ax, np.linspace(0, 100, N_CYCLE_POINTS), mean, sd, color, f"{label} (n={len(paths)})")
         else:
-            u = run["u"][: int(4.0 / CONTROL_DT_S), 0]
-            ax.plot(np.arange(u.size) * CONTROL_DT_S, u, color=color, label=f"{label} (time series)")
+            n = int(round(SIM_TIME_WINDOW_S / CONTROL_DT_S))
+            t, u = _broken_at(run["u"][:n, 0], _episode_starts(run["episode"][:n]))  # broken at resets
+            ax.plot(t, u, color=color, label=f"{label} (time series, broken at resets)")
     ax.set_ylabel("Normalized torque û (–)")
     ax.set_xlabel(SIM_XLABEL if cycle_plot else "Time (s) — too few complete gait cycles for a cycle average")
     ax.grid(True, alpha=0.3)

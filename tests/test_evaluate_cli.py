@@ -198,7 +198,8 @@ def test_trial_end_to_end(tmp_path, capsys):
     fmt, size = png_size(out / "trial_fig7.png")
     assert fmt == "PNG"
     assert size == (round(ev.FIG7_SIZE_IN[0] * ev.FIG_DPI), round(ev.FIG7_SIZE_IN[1] * ev.FIG_DPI))
-    assert "wrote" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "wrote" in printed and "trial: [1/6] S1 0 N·m" in printed  # progress per log
     assert not list(out.glob(".*tmp"))  # atomic writes leave no tmp files
 
 

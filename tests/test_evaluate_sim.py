@@ -149,10 +149,12 @@ def _png(path):
         return im.size
 
 
-def test_sim_job_on_stage_checkpoints(chain, tmp_path):
+def test_sim_job_on_stage_checkpoints(chain, tmp_path, capsys):
     rc = evaluate.main(["sim", "--stage1", str(chain / "stage1.pt"), "--stage2", str(chain / "stage2.pt"),
                         "--stage4", str(chain / "stage4.pt"), "--seconds", "2", "--out-dir", str(tmp_path)])
     assert rc == 0
+    printed = capsys.readouterr().out
+    assert "sim: [1/3] Stage 1" in printed and "sim: [3/3] Stage 4" in printed  # progress before each rollout
     numbers = json.loads((tmp_path / "sim_metrics.json").read_text())
     assert set(numbers["runs"]) == {"Stage 1", "Stage 2", "Stage 4"}
     for run in numbers["runs"].values():
