@@ -182,11 +182,12 @@ ZERO_PHASE_CUTOFF_HZ = 6.0
 ZERO_PHASE_ORDER = 2  # per pass; forward + backward gives a 4th-order magnitude, -6 dB at the cutoff
 
 # How `trial` filters the logged hip velocity before P = tau * dq. Measured on the known answer of
-# tests/test_evaluate_trial_filter.py (50 Hz, hip 22 deg sin(2 pi 0.9 t), torque 8 cos(2 pi 0.9 t + 0.5) N m,
-# velocity quantised to 1 deg/s; exact MPP 7.734 W, MNP -0.1123 W):
-#   zero-phase           MPP 7.731 W, MNP -0.1120 W
-#   one-euro-zero-phase  MPP 7.595 W (-1.8 %), MNP -0.1260 W (+12 %: the adaptive cutoff bends the waveform)
-#   one-euro (causal)    MPP 6.755 W (-13 %), MNP -0.3493 W (x3: ~40 ms of lag)
+# tests/test_evaluate_trial_filter.py (deploy_exo.TickLog log, 50 Hz, 40 s, hip 22 deg sin(2 pi 0.9 t), torque
+# 8 cos(2 pi 0.9 t + 0.5) N m, velocity in whole deg/s; exact MPP 7.734 W, MNP -0.1123 W), mean of 34 cycles:
+#   zero-phase           MPP 7.729 W (-0.1 %), MNP -0.1121 W (-0.2 %)
+#   one-euro-zero-phase  MPP 7.594 W (-1.8 %), MNP -0.1262 W (+12 %: the adaptive cutoff bends the waveform)
+#   one-euro (causal)    MPP 6.754 W (-13 %),  MNP -0.3496 W (x3.1: ~40 ms of lag)
+# With 0.15 rad/s white noise added (seeds 1, 2): zero-phase MNP +0.7 / +3.9 %, unfiltered +7 / +10 %.
 VELOCITY_FILTERS = {
     "zero-phase": "2nd-order Butterworth low-pass run forward and backward (no phase shift)",
     "one-euro-zero-phase": "One Euro filter run forward, then backward over its output (no net lag)",
@@ -2058,8 +2059,8 @@ def draw_torque_overlay(frame: np.ndarray, info: Mapping[str, Any], label: str, 
     tau_max = float(info["tau_max_nm"])
     for k, side in enumerate("rl"):
         y0 = box_top + pad + k * (bar_h + pad)
-        tau = float(info["tau_nm"][k])
-        length = int(round(half * (tau / tau_max if tau_max > 0 else 0.0)))
+        tau = round(float(info["tau_nm"][k]), 1) + 0.0  # -0.04 shows as +0.0, not -0.0
+        length = int(round(half * (float(info["tau_nm"][k]) / tau_max if tau_max > 0 else 0.0)))
         draw.rectangle([cx - half, y0, cx + half, y0 + bar_h], outline=(160, 160, 160))
         x_a, x_b = sorted((cx, cx + length))
         draw.rectangle([x_a, y0, x_b, y0 + bar_h], fill=OVERLAY_COLORS[side] + (255,))
