@@ -13,7 +13,7 @@ Panels, each against ``global_step`` (environment steps): episode length in seco
 unweighted, in the order the file has them). All are means over the episodes that finished in an iteration.
 
 Robust to what real runs look like: a missing or all-NaN column is left out (its panel says so: older runs
-lack the newer columns), and iterations in which no episode finished (NaN rows) are skipped per curve, so
+lack the newer columns, and early iterations may have no finished episode yet), and iterations in which no episode finished (NaN rows) are skipped per curve, so
 the line joins the iterations that have a value instead of breaking into dots. Reward terms that are 0 in
 every row (inactive in that stage) are named, not drawn.
 
@@ -143,11 +143,12 @@ def _curves(cols: dict[str, np.ndarray]) -> dict[str, Optional[np.ndarray]]:
 
 
 def _check_plottable(path: Path, cols: dict[str, np.ndarray]) -> None:
-    curves = _curves(cols)
-    if all(v is None for v in curves.values()):
-        wanted = [LENGTH_S_COLUMN, LENGTH_STEPS_COLUMN] + [n for n, _, _ in MAIN_PANELS] + [TERM_PREFIX + "*"]
-        raise LearningCurveError(f"{path}: none of the learning-curve columns has a value; expected some of "
-                                 f"{', '.join(wanted)}")
+    """A file with none of the learning-curve columns is not a stage run's progress.csv. Columns that exist
+    but hold only NaN (no episode finished yet) are fine: their panels say so."""
+    known = [LENGTH_S_COLUMN, LENGTH_STEPS_COLUMN] + [n for n, _, _ in MAIN_PANELS]
+    if not any(k in cols for k in known) and not any(k.startswith(TERM_PREFIX) for k in cols):
+        raise LearningCurveError(f"{path}: none of the learning-curve columns; expected some of "
+                                 f"{', '.join(known + [TERM_PREFIX + '*'])}")
 
 
 def run_summary(cols: dict[str, np.ndarray]) -> dict[str, Optional[float]]:

@@ -97,10 +97,19 @@ def test_old_run_length_from_control_steps_and_missing_panels_say_so(tmp_path):
     assert "not in this progress.csv" in speed_ax.texts[0].get_text()
 
 
-def test_all_nan_column_is_skipped(tmp_path):
-    csv_path = write_progress(tmp_path / "r" / "progress.csv", nan_rows=tuple(range(12)))  # nothing finished
-    with pytest.raises(lc.LearningCurveError, match="none of the learning-curve columns has a value"):
-        lc.plot_run(csv_path, tmp_path / "x.png")
+def test_all_nan_columns_draw_empty_panels_not_an_error(tmp_path):
+    # the logger plots after every iteration: before any episode has finished every curve is NaN
+    csv_path = write_progress(tmp_path / "r" / "progress.csv", n=2, nan_rows=(0, 1))
+    assert is_png(lc.plot_run(csv_path, tmp_path / "x.png"))
+    fig = lc.figure_run(lc.read_progress(csv_path), "t")
+    assert all(not ax.get_lines() and ax.texts for ax in fig.get_axes())
+
+
+def test_file_without_curve_columns_is_an_error(tmp_path):
+    p = tmp_path / "progress.csv"
+    p.write_text("global_step,charts/SPS\n4096,500\n")
+    with pytest.raises(lc.LearningCurveError, match="none of the learning-curve columns"):
+        lc.plot_run(p, tmp_path / "x.png")
     assert not (tmp_path / "x.png").exists()
 
 
