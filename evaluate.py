@@ -1,19 +1,34 @@
-"""SMAT evaluation: the paper's analyses (Sec. II-E, Table IV, Figs. 6-7) as one script with subcommands.
+"""SMAT evaluation: the paper's analyses (Sec. II-E, III; Table IV; Figs. 2-7), a gait video and learning
+curves, as one script with subcommands.
 
-    python evaluate.py trial   --logs-dir LOGS --out-dir runs/eval/trial
-    python evaluate.py dataset --root GT2024 --policy stage4.pt --limit 15 --out-dir runs/eval/dataset
+    python evaluate.py sim      --stage1 stage1.pt --stage2 stage2.pt --stage4 stage4.pt --out-dir runs/eval/sim
+    python evaluate.py ablation --checkpoint "SMAT=stage4.pt" "Stage 3 only=stage3.pt" --out-dir runs/eval/ablation
+    python evaluate.py trial    --logs-dir LOGS --out-dir runs/eval/trial
+    python evaluate.py dataset  --root GT2024 --policy stage4.pt --limit 15 --out-dir runs/eval/dataset
+    MUJOCO_GL=egl python evaluate.py video --checkpoint stage4.pt --out runs/eval/stage4.mp4
+    python evaluate.py curves   runs/stage1_quick__1__* runs/stage1_paper__1__* --labels quick paper --out curves.png
 
-Every subcommand writes three things into its ``--out-dir`` (atomically: tmp file + rename):
-``<job>_metrics.json`` (all numbers), ``<job>_table.md`` (our numbers beside the paper's) and PNG figures
-``<job>_fig*.png`` like the paper's.
+``sim``, ``ablation``, ``trial`` and ``dataset`` write three things into their ``--out-dir`` (atomically:
+tmp file + rename): ``<job>_metrics.json`` (all numbers), ``<job>_table.md`` (our numbers beside the
+paper's) and PNG figures ``<job>_fig*.png`` like the paper's. ``video`` and ``curves`` write the files
+named by ``--out``. Long jobs print their progress. Bad input stops with one line naming the problem
+(exit status 2).
 
 Subcommands
 -----------
+``sim``     stage checkpoints rolled out deterministically in smat_env (falls restart from the reference)
+            -> rollouts, Stage 2 -> 4 hip muscle activation change, toe-off, symmetry, peak normalized
+            torque, negative-work fraction, Stage 1 -> 2 joint RMSE (Sec. III-A/B) and Figs. 2-4. With too
+            few gait cycles (a policy that falls) the cycle measures are "n/a" with the reason, the mean
+            speed and the activation change are left out, and the figures show time series broken at resets.
+``ablation`` labelled checkpoints side by side (repeated labels averaged over seeds): the measures of
+            Fig. 5 and its right-hip torque over the cycle.
 ``trial``   deployment logs (the CSV ``deploy_exo.py`` writes, 50 Hz) -> per subject and assistance
             condition tau_RMS, tau_MAX, MPP, MNP of the right leg (paper Table IV) and the group-mean hip
-            angle / exo torque / power over the gait cycle (paper Fig. 7). Velocity is One Euro filtered,
-            cycles are segmented at peak hip flexion, only ticks in the ``assist`` state count.
-            Layout, either or both of:
+            angle / exo torque / power over the gait cycle (paper Fig. 7). The velocity is filtered with no
+            lag by default (``--velocity-filter zero-phase``; the causal One Euro filter stays an option,
+            see ``VELOCITY_FILTERS`` for what each does to MPP/MNP), cycles are segmented at peak hip
+            flexion, only ticks in the ``assist`` state count. Layout, either or both of:
               ``--logs-dir LOGS`` with ``LOGS/<subject>/<limit>Nm.csv`` (e.g. ``LOGS/S1/10Nm.csv``,
               ``LOGS/S1/0Nm.csv``; ``10Nm_part2.csv`` adds cycles to the same condition);
               ``--log S1:10:path/to/log.csv`` (SUBJECT:LIMIT_NM:PATH, repeatable).
@@ -24,11 +39,19 @@ Subcommands
             Layout: ``ROOT/<subject>/<trial>/<file>.csv`` (extra folders above ``<subject>`` are fine),
             trial folders like ``normal_walk_1_1-2_on`` (``0-6``/``1-2``/``1-8`` -> 0.6/1.2/1.8 m/s),
             files ``angle_filt.csv``, ``velocity.csv``, ``moment_filt_bio.csv`` or the dataset's own
-            ``<subject>_<trial>_angle_filt.csv`` naming; see ``GT_FILES``.
+            ``<subject>_<trial>_angle_filt.csv`` naming; see ``GT_FILES``. The dataset's own velocity
+            enters the power and the policy unfiltered, as on the device.
+``video``   a checkpoint's deterministic rollout seen from the side, the exo torques drawn over it -> an
+            MP4 (H.264, imageio-ffmpeg) and a PNG strip of frames. Offscreen rendering: MUJOCO_GL=egl
+            (or osmesa on a machine without GPU/EGL).
+``curves``  run folders / progress.csv files of stage runs -> one PNG of their learning curves overlaid
+            (``learning_curves.plot_runs``), and the first -> last numbers of each run printed.
 
 Analysis library (importable; every function documents its units and definition):
-``one_euro_filter``, ``segment_cycles``, ``normalize_cycles``, ``cycle_mean_sd``,
-``torque_power_metrics``, ``phase_lag``, ``run_exo_policy``.
+``one_euro_filter``, ``one_euro_zero_phase``, ``zero_phase_lowpass``, ``segment_cycles``,
+``normalize_cycles``, ``cycle_mean_sd``, ``torque_power_metrics``, ``phase_lag`` (with its search rule),
+``dominant_period_samples``, ``run_exo_policy``; for rollouts ``simulate``, ``sim_summary``,
+``heel_strike_cycles``.
 
 Adding a subcommand: write a dataclass of options (one docstring per field) and a ``run_<job>(args) ->
 dict`` that builds its numbers, a Markdown string and matplotlib Figures, and hands them to
@@ -49,6 +72,10 @@ import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Callable, Collection, Literal, Mapping, Optional, Sequence
+
+if __name__ == "__main__" and not os.environ.get("DISPLAY"):
+    # headless command line: offscreen rendering (video) needs EGL, and mujoco reads this at import
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import tyro
@@ -147,6 +174,27 @@ ONE_EURO_MIN_CUTOFF_HZ = 2.0
 ONE_EURO_BETA = 0.3  # Hz of extra cutoff per unit of |dx/dt| (per rad/s^2 for a velocity signal)
 ONE_EURO_D_CUTOFF_HZ = 1.0  # cutoff of the derivative's own low-pass (Casiez et al.'s default)
 
+# Zero-phase low-pass for offline velocity (the `trial` default): a 2nd-order Butterworth run forward and
+# backward. 6 Hz is the usual cutoff for walking kinematics (Winter, Biomechanics and Motor Control of Human
+# Movement): the gait's harmonics below it pass (gain 0.9995 at a 0.9 Hz stride), and no phase shift means
+# the power tau * dq keeps its sign pattern (see VELOCITY_FILTERS).
+ZERO_PHASE_CUTOFF_HZ = 6.0
+ZERO_PHASE_ORDER = 2  # per pass; forward + backward gives a 4th-order magnitude, -6 dB at the cutoff
+
+# How `trial` filters the logged hip velocity before P = tau * dq. Measured on the known answer of
+# tests/test_evaluate_trial_filter.py (deploy_exo.TickLog log, 50 Hz, 40 s, hip 22 deg sin(2 pi 0.9 t), torque
+# 8 cos(2 pi 0.9 t + 0.5) N m, velocity in whole deg/s; exact MPP 7.734 W, MNP -0.1123 W), mean of 34 cycles:
+#   zero-phase           MPP 7.729 W (-0.1 %), MNP -0.1121 W (-0.2 %)
+#   one-euro-zero-phase  MPP 7.594 W (-1.8 %), MNP -0.1262 W (+12 %: the adaptive cutoff bends the waveform)
+#   one-euro (causal)    MPP 6.754 W (-13 %),  MNP -0.3496 W (x3.1: ~40 ms of lag)
+# With 0.15 rad/s white noise added (seeds 1, 2): zero-phase MNP +0.7 / +3.9 %, unfiltered +7 / +10 %.
+VELOCITY_FILTERS = {
+    "zero-phase": "2nd-order Butterworth low-pass run forward and backward (no phase shift)",
+    "one-euro-zero-phase": "One Euro filter run forward, then backward over its output (no net lag)",
+    "one-euro": "causal One Euro filter, as a real-time controller would see it (lags ~40 ms at a 0.9 Hz stride)",
+    "none": "the logged velocity unfiltered",
+}
+
 N_CYCLE_POINTS = 101  # 0, 1, ..., 100 % of the gait cycle
 
 
@@ -194,6 +242,39 @@ def one_euro_filter(x: np.ndarray, fs_hz: float, min_cutoff_hz: float = ONE_EURO
         x_prev = xi
         out[i] = x_hat
     return out
+
+
+def zero_phase_lowpass(x: np.ndarray, fs_hz: float, cutoff_hz: float = ZERO_PHASE_CUTOFF_HZ,
+                       order: int = ZERO_PHASE_ORDER) -> np.ndarray:
+    """Zero-phase low-pass: an ``order``-th order Butterworth at ``cutoff_hz`` (Hz) run forward and backward
+    (``scipy.signal.sosfiltfilt``, odd extension at the ends), so nothing is delayed; the magnitude is the
+    filter's squared (-6 dB at ``cutoff_hz``). Offline only: the backward pass needs the future. ``x`` is
+    1-D, or 2-D with time along axis 0; output units = input units. Signals shorter than 2 samples are
+    returned as they are; short ones get a shorter end extension.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim not in (1, 2):
+        raise ValueError(f"zero_phase_lowpass: expected a 1-D or 2-D array, got shape {x.shape}")
+    if not (fs_hz > 0 and 0 < cutoff_hz < 0.5 * fs_hz and order >= 1):
+        raise ValueError(f"zero_phase_lowpass: need 0 < cutoff_hz ({cutoff_hz}) < fs_hz / 2 ({0.5 * fs_hz}) "
+                         f"and order >= 1")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("zero_phase_lowpass: the signal contains NaN or inf")
+    if x.shape[0] < 2:
+        return x.copy()
+    sos = sps.butter(order, cutoff_hz, fs=fs_hz, output="sos")
+    padlen = min(3 * (2 * len(sos) + 1), x.shape[0] - 1)  # scipy's default, shortened for short runs
+    return sps.sosfiltfilt(sos, x, axis=0, padlen=padlen)
+
+
+def one_euro_zero_phase(x: np.ndarray, fs_hz: float, min_cutoff_hz: float = ONE_EURO_MIN_CUTOFF_HZ,
+                        beta: float = ONE_EURO_BETA, d_cutoff_hz: float = ONE_EURO_D_CUTOFF_HZ) -> np.ndarray:
+    """``one_euro_filter`` run forward, then backward over its output: the lags of the two passes cancel
+    (no net delay), the smoothing applies twice. Being adaptive (non-linear), it still bends a sinusoid
+    a little: see ``VELOCITY_FILTERS`` for what that does to MPP/MNP. Same arguments and units."""
+    x = np.asarray(x, dtype=np.float64)
+    forward = one_euro_filter(x, fs_hz, min_cutoff_hz, beta, d_cutoff_hz)
+    return one_euro_filter(forward[::-1], fs_hz, min_cutoff_hz, beta, d_cutoff_hz)[::-1].copy()
 
 
 def segment_cycles(hip_angle: np.ndarray, fs_hz: float, *, min_cycle_s: float = 0.5, max_cycle_s: float = 3.0,
@@ -322,17 +403,62 @@ def torque_power_metrics(torque_nm: np.ndarray, velocity_rad_s: np.ndarray, hip_
     return out
 
 
+PERIODIC_MIN_AUTOCORR = 0.5  # phase_lag: a reference repeating this well (autocorrelation) counts as periodic
+
+
+def dominant_period_samples(x: np.ndarray) -> Optional[float]:
+    """The repeat period of ``x`` in samples, or None if it does not repeat within half its length.
+
+    The period is the lag T of the first peak of the normalised autocorrelation rho(k) (mean over the
+    N - k overlapping samples, rho(0) = 1) after rho first falls below zero, provided rho(T) >=
+    ``PERIODIC_MIN_AUTOCORR`` (0.5) and T <= N/2; refined below one sample by a parabola. Among peaks of
+    nearly equal height (within 0.1 of the highest past the first zero), the shortest lag wins, so a
+    periodic signal gives its period, not a multiple of it. Smooth noise repeats far less (rho < 0.5).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    x = x - x.mean()
+    n = x.size
+    if n < 8 or not np.any(x):
+        return None
+    k = np.arange(n // 2 + 1)
+    ac = sps.correlate(x, x, mode="full", method="auto")[n - 1:n - 1 + k.size] / (n - k)
+    rho = ac / ac[0]
+    below = np.flatnonzero(rho < 0)
+    if below.size == 0:
+        return None
+    start = int(below[0])
+    peaks, _ = sps.find_peaks(rho[start:])
+    if peaks.size == 0:
+        return None
+    peaks += start
+    best = float(rho[peaks].max())
+    if best < PERIODIC_MIN_AUTOCORR:
+        return None
+    i = int(peaks[np.flatnonzero(rho[peaks] >= best - 0.1)[0]])
+    y0, y1, y2 = rho[i - 1], rho[i], rho[i + 1]
+    den = y0 - 2.0 * y1 + y2
+    return float(i + (0.5 * (y0 - y2) / den if den < 0 else 0.0))
+
+
 def phase_lag(reference: np.ndarray, signal: np.ndarray, fs_hz: float, *, max_lag_s: Optional[float] = None,
               circular: bool = False) -> float:
     """Delay (s) of ``signal`` behind ``reference`` by cross-correlation; positive when ``signal`` lags.
 
     The lag is the shift k maximising c(k) = 1/(N - |k|) sum_n (s[n + k] - s̄)(r[n] - r̄), the mean over
     the N - |k| overlapping samples, so s(t) = r(t - d) gives +d; refined below one sample by a parabola
-    through the peak and its neighbours. The search covers |k| <= N/2, and |k| <= ``max_lag_s`` * fs_hz
-    if given: for periodic signals pass at most half a period, as a lag is only defined modulo the
-    period. ``circular=True`` treats both inputs as exactly one period (e.g. gait-cycle-normalised mean
-    curves; with ``fs_hz`` = points per cycle the result is the lag as a fraction of the cycle). Inputs:
-    1-D, equal length, any units (the scale of either does not matter).
+    through the peak and its neighbours. Search range (the rule):
+
+    * ``max_lag_s`` given: |k| <= ``max_lag_s`` * fs_hz (and <= N/2).
+    * not given, and the reference is periodic (``dominant_period_samples``: it repeats with period T,
+      autocorrelation >= 0.5, within half the record): |k| <= T/2, so the result is the smallest lag,
+      within half a period either way. A lag between periodic signals is only defined modulo the period;
+      the smallest one is what "how far behind" means (two 0.9 Hz sines 0.15 s apart give 0.15 s, not
+      0.15 s plus whole periods).
+    * otherwise: |k| <= N/2 (at least half the samples overlap).
+
+    ``circular=True`` treats both inputs as exactly one period (e.g. gait-cycle-normalised mean curves;
+    with ``fs_hz`` = points per cycle the result is the lag as a fraction of the cycle); the lag is then
+    within half of that period. Inputs: 1-D, equal length, any units (the scale of either does not matter).
     """
     r = np.asarray(reference, dtype=np.float64)
     s = np.asarray(signal, dtype=np.float64)
@@ -340,6 +466,8 @@ def phase_lag(reference: np.ndarray, signal: np.ndarray, fs_hz: float, *, max_la
         raise ValueError(f"phase_lag: need two 1-D signals of equal length >= 3, got {r.shape} and {s.shape}")
     if not (np.all(np.isfinite(r)) and np.all(np.isfinite(s))):
         raise ValueError("phase_lag: the signals contain NaN or inf")
+    if max_lag_s is not None and not max_lag_s > 0:
+        raise ValueError(f"phase_lag: max_lag_s = {max_lag_s} must be > 0 s")
     r, s = r - r.mean(), s - s.mean()
     if not (np.any(r) and np.any(s)):
         raise ValueError("phase_lag: a constant signal has no lag")
@@ -357,6 +485,12 @@ def phase_lag(reference: np.ndarray, signal: np.ndarray, fs_hz: float, *, max_la
         c = sps.correlate(s, r, mode="full", method="auto") / (n - np.abs(lags))
         keep = np.abs(lags) <= n // 2
         c, lags = c[keep], lags[keep]
+        if max_lag_s is None:
+            period = dominant_period_samples(r)
+            if period is not None:
+                # one sample of slack so a lag of exactly half a period is still inside
+                keep = np.abs(lags) <= 0.5 * period + 1.0
+                c, lags = c[keep], lags[keep]
     if max_lag_s is not None:
         keep = np.abs(lags) <= max_lag_s * fs_hz
         if not np.any(keep):
@@ -622,6 +756,12 @@ class TrialArgs:
     """leg shown in the table and figure (the paper reports the right leg); the JSON has both"""
     min_cycles: int = 3
     """fewest complete gait cycles a log must contain (per leg) before it is accepted"""
+    velocity_filter: Literal["zero-phase", "one-euro-zero-phase", "one-euro", "none"] = "zero-phase"
+    """filter of the logged hip velocity before P = tau * dq: zero-phase (Butterworth forward + backward, no
+    lag; the default, the analysis is offline), one-euro-zero-phase (the paper's One Euro filter run forward
+    and backward), one-euro (causal, to match online processing: its lag biases MPP/MNP), none"""
+    zero_phase_cutoff_hz: float = ZERO_PHASE_CUTOFF_HZ
+    """zero-phase filter: cutoff (Hz) of the 2nd-order Butterworth run forward and backward"""
     one_euro_min_cutoff_hz: float = ONE_EURO_MIN_CUTOFF_HZ
     """One Euro filter on the hip velocity: minimum cutoff (Hz)"""
     one_euro_beta: float = ONE_EURO_BETA
@@ -632,6 +772,50 @@ class TrialArgs:
     """shortest accepted gait cycle (s)"""
     max_cycle_s: float = 3.0
     """longest accepted gait cycle (s); longer ones (pauses) are dropped"""
+
+
+def filter_velocity(dq: np.ndarray, fs_hz: float, args: "TrialArgs") -> np.ndarray:
+    """The logged hip velocity filtered as ``args.velocity_filter`` says (see ``VELOCITY_FILTERS``)."""
+    method = args.velocity_filter
+    if method == "zero-phase":
+        return zero_phase_lowpass(dq, fs_hz, args.zero_phase_cutoff_hz)
+    if method in ("one-euro", "one-euro-zero-phase"):
+        fn = one_euro_filter if method == "one-euro" else one_euro_zero_phase
+        return fn(dq, fs_hz, args.one_euro_min_cutoff_hz, args.one_euro_beta, args.one_euro_d_cutoff_hz)
+    if method == "none":
+        return np.asarray(dq, dtype=np.float64).copy()
+    raise EvaluationError(f"--velocity-filter {method!r}: choose one of {', '.join(VELOCITY_FILTERS)}")
+
+
+def velocity_filter_text(settings: Mapping[str, Any]) -> str:
+    """One sentence naming the velocity filter (and its settings) ``trial`` used, for tables and captions."""
+    method = settings["velocity_filter"]
+    if method == "zero-phase":
+        return (f"zero-phase: {ZERO_PHASE_ORDER}nd-order Butterworth low-pass at {settings['zero_phase_cutoff_hz']:g} Hz "
+                "run forward and backward (no lag)")
+    euro = (f"min cutoff {settings['one_euro_min_cutoff_hz']:g} Hz, beta {settings['one_euro_beta']:g}, "
+            f"d cutoff {settings['one_euro_d_cutoff_hz']:g} Hz")
+    if method == "one-euro-zero-phase":
+        return f"One Euro filter run forward and backward (no net lag; {euro})"
+    if method == "one-euro":
+        return f"causal One Euro filter, as online ({euro}; its lag lowers MPP and inflates MNP)"
+    return "none (the logged velocity as it is)"
+
+
+def _check_trial_args(args: "TrialArgs") -> None:
+    if args.velocity_filter not in VELOCITY_FILTERS:
+        raise EvaluationError(f"--velocity-filter {args.velocity_filter!r}: choose one of {', '.join(VELOCITY_FILTERS)}")
+    nyquist = 0.5 * LOG_RATE_HZ
+    if not (math.isfinite(args.zero_phase_cutoff_hz) and 0 < args.zero_phase_cutoff_hz < nyquist):
+        raise EvaluationError(f"--zero-phase-cutoff-hz {args.zero_phase_cutoff_hz}: must lie between 0 and "
+                              f"{nyquist:g} Hz (half the {LOG_RATE_HZ:g} Hz log rate)")
+    if not (args.one_euro_min_cutoff_hz > 0 and args.one_euro_d_cutoff_hz > 0 and args.one_euro_beta >= 0):
+        raise EvaluationError("--one-euro-min-cutoff-hz and --one-euro-d-cutoff-hz must be > 0, --one-euro-beta >= 0")
+    if args.min_cycles < 1:
+        raise EvaluationError(f"--min-cycles {args.min_cycles}: must be at least 1")
+    if not (0 < args.min_cycle_s < args.max_cycle_s):
+        raise EvaluationError(f"--min-cycle-s {args.min_cycle_s} / --max-cycle-s {args.max_cycle_s}: need "
+                              "0 < min < max (s)")
 
 
 def _parse_limit(text: str, source: str) -> float:
@@ -686,7 +870,7 @@ def analyse_log(path: Path, limit_nm: float, args: TrialArgs) -> dict[str, Any]:
 
     Only ticks whose ``state`` is active and whose numbers are finite count; the log is split at any
     other tick and at missed ticks (gaps > ``LOG_GAP_PERIODS`` nominal periods: a late tick of a soft
-    real-time loop is not a gap, a lost stretch is), the velocity is One Euro filtered within
+    real-time loop is not a gap, a lost stretch is), the velocity is filtered (``filter_velocity``) within
     each contiguous run (the filter restarts after a gap) and cycles never span a break.
     """
     path = Path(path)
@@ -729,8 +913,7 @@ def analyse_log(path: Path, limit_nm: float, args: TrialArgs) -> dict[str, Any]:
         dq_f = np.full(n, np.nan)
         cycles: list[tuple[int, int]] = []
         for a, b in runs:
-            dq_f[a:b] = one_euro_filter(dq[a:b], fs, args.one_euro_min_cutoff_hz, args.one_euro_beta,
-                                        args.one_euro_d_cutoff_hz)
+            dq_f[a:b] = filter_velocity(dq[a:b], fs, args)
             cycles += [(a + c0, a + c1) for c0, c1 in segment_cycles(
                 q[a:b], fs, min_cycle_s=args.min_cycle_s, max_cycle_s=args.max_cycle_s)]
         leg = "right" if side == "r" else "left"
@@ -771,7 +954,8 @@ def _profiles(subject_curves: list[dict[str, np.ndarray]], names: Sequence[str])
 def analyse_trials(entries: Sequence[tuple[str, float, Path]], args: TrialArgs) -> dict[str, Any]:
     """All logs -> the JSON-ready result: per subject/condition metrics (both legs), group stats, profiles."""
     by_key: dict[tuple[str, float], list[dict]] = {}
-    for subject, limit, path in entries:
+    for i, (subject, limit, path) in enumerate(entries, start=1):
+        print(f"trial: [{i}/{len(entries)}] {subject} {limit:g} N·m: {path}", flush=True)
         by_key.setdefault((subject, limit), []).append(analyse_log(path, limit, args))
     subjects: dict[str, dict] = {}
     curves: dict[float, dict[str, dict[str, dict]]] = {}  # limit -> leg -> subject -> curves
@@ -803,7 +987,8 @@ def analyse_trials(entries: Sequence[tuple[str, float, Path]], args: TrialArgs) 
     paper = dict(table_iv={_limit_key(k): v for k, v in PAPER_TABLE_IV.items()},
                  table_iv_mean={_limit_key(k): v for k, v in PAPER_TABLE_IV_MEAN.items()}, lim2019_dofc=LIM2019_DOFC)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()}
-    return dict(job="trial", settings=settings, log_columns=LOG_COLUMNS, active_states=sorted(LOG_ACTIVE_STATES),
+    return dict(job="trial", settings=settings, velocity_filter=velocity_filter_text(settings),
+                log_columns=LOG_COLUMNS, active_states=sorted(LOG_ACTIVE_STATES),
                 subjects=subjects, conditions=conditions, warnings=warnings, paper=paper)
 
 
@@ -813,9 +998,8 @@ def trial_markdown(result: dict[str, Any], side: str = "r") -> str:
     metrics, cfg = TRIAL_METRICS, result["settings"]
     headers = ["Subject", "cycles"] + [h for m in metrics for h in (METRIC_LABELS[m], "paper")]
     md = [f"# Hardware trials: exo torque and power ({leg} leg; paper Table IV)\n",
-          "Cycles segmented at peak hip flexion; velocity One Euro filtered "
-          f"(min cutoff {cfg['one_euro_min_cutoff_hz']:g} Hz, beta {cfg['one_euro_beta']:g}, "
-          f"d cutoff {cfg['one_euro_d_cutoff_hz']:g} Hz); per cycle τ_RMS, τ_MAX = peak |τ|, "
+          f"Velocity filter before P = τ·q̇: **{velocity_filter_text(cfg)}**. "
+          "Cycles segmented at peak hip flexion; per cycle τ_RMS, τ_MAX = peak |τ|, "
           "MPP/MNP = (1/n) Σ of positive/negative τ·q̇; averaged over cycles per subject; "
           "group mean ± SD (sample SD) over subjects. Paper values are the right leg.\n"]
     for key, cond in result["conditions"].items():
@@ -857,7 +1041,7 @@ def trial_figure(result: dict[str, Any], side: str = "r") -> Figure:
         "over the gait cycle per torque limit (mean ± 1 SD; thin: subject means)"))
     panels = (("hip_angle_deg", f"{leg.capitalize()} hip angle (deg)", "Hip flexion angle (flexion +)"),
               ("torque_nm", "Exo torque (N·m)", "Commanded exo torque (flexion +)"),
-              ("power_w", "Power (W)", "Assistance power τ·q̇ (One Euro filtered q̇)"))
+              ("power_w", "Power (W)", f"Assistance power τ·q̇ (q̇ filter: {result['settings']['velocity_filter']})"))
     for i, (key, cond) in enumerate(result["conditions"].items()):
         color = _color(CONDITION_COLORS, cond["limit_nm"], i)
         prof = cond[f"profiles_{leg}"]
@@ -876,6 +1060,7 @@ def trial_figure(result: dict[str, Any], side: str = "r") -> Figure:
 
 def run_trial(args: TrialArgs) -> dict[str, Any]:
     """The `trial` job: discover logs, analyse, write JSON, Markdown and Fig. 7; returns the result."""
+    _check_trial_args(args)
     result = analyse_trials(discover_logs(args.logs_dir, args.log), args)
     md = trial_markdown(result, args.side)
     paths = write_outputs(args.out_dir, "trial", result, md, {"fig7": trial_figure(result, args.side)})
@@ -1074,7 +1259,8 @@ def analyse_dataset(args: DatasetArgs) -> dict[str, Any]:
     except (OSError, ValueError, KeyError, ImportError) as exc:
         raise EvaluationError(f"{args.policy}: cannot load the exo policy ({exc})") from exc
     results, failed = [], []
-    for tr in trials:
+    for i, tr in enumerate(trials, start=1):
+        print(f"dataset: [{i}/{len(trials)}] {tr['subject']} {tr['trial']} ({tr['speed_m_s']:g} m/s)", flush=True)
         try:
             results.append(analyse_gt_trial(tr, policy, args))
         except EvaluationError as exc:
@@ -1262,7 +1448,9 @@ class CheckpointPolicy:
 
 
 def simulate(policy: Callable[[dict], np.ndarray], stage: int, seconds: float, seed: int,
-             env_overrides: Optional[dict] = None) -> dict[str, Any]:
+             env_overrides: Optional[dict] = None, *, progress: Optional[str] = None,
+             render_size: Optional[tuple[int, int]] = None,
+             on_step: Optional[Callable[[int, Any, dict], None]] = None) -> dict[str, Any]:
     """Roll ``policy`` out in the stage-``stage`` env for ``seconds`` of simulated time (50 Hz), restarting
     (reference-state initialisation, seeds ``seed``, ``seed`` + 1, ...) after each fall.
 
@@ -1270,33 +1458,52 @@ def simulate(policy: Callable[[dict], np.ndarray], stage: int, seconds: float, s
     (N, 2) hip flexion velocities (rad/s), ``u`` (N, 2) exo commands in [-1, 1], ``tau`` (N, 2) exo torque
     (N m), ``act`` (N, 26) muscle activations, ``foot_bw`` (N, 2) right/left ground contact force (body
     weights), ``speed`` (N,) forward pelvis speed (m/s), ``episode`` (N,) episode index; plus ``tau_max_nm``,
-    ``episode_lengths`` (steps) and ``episode_ended`` (True where the episode terminated, not truncated).
+    ``episode_lengths`` (steps) and ``episode_ended`` (True where the episode terminated, not truncated);
+    ``q_ref`` (N, 6) the reference gait's angles at the env's phase (rad, same joints and order as ``q``) and
+    ``reference_cycle``: per joint of SIM_JOINTS the reference over its own cycle, 0-100 % from heel strike
+    in N_CYCLE_POINTS points (rad; the left leg's is the right's half a cycle later, so one curve serves both).
+    ``progress``: a label; prints how far the rollout is every ~5 s of simulated time. ``render_size``
+    (height, width) px: the env renders (``render_mode="rgb_array"``, side view tracking the pelvis).
+    ``on_step(step, env, info)`` is called after every step, before a reset, with ``info`` = {``t_s``,
+    ``episode``, ``fell`` (the step ended the episode by a fall), ``u`` (2,), ``tau_nm`` (2,), ``tau_max_nm``}.
     """
     import smat_env
 
     n = int(round(seconds / CONTROL_DT_S))
     overrides = dict(env_overrides or {})
     overrides["max_episode_steps"] = n
-    env = smat_env.make_env(stage, **overrides)
+    env = smat_env.SmatEnv(smat_env.stage_config(stage, **overrides),
+                           render_mode="rgb_array" if render_size else None, render_size=render_size or (480, 640))
+    ref = env.reference
+    ref_cols = [smat_env.IMITATION_COORDS.index(j) for j in (f"{j}_{s}" for s in "rl" for j in SIM_JOINTS)]
     d, m = env.data, env.model
     joints = [f"{j}_{s}" for s in "rl" for j in SIM_JOINTS]
     qadr = [env.kin.qadr(j) for j in joints]
     sens = lambda name: int(m.sensor_adr[m.sensor(name).id])  # noqa: E731
     feet = [(sens(f"{s}_foot"), sens(f"{s}_toes")) for s in "rl"]
-    rec = {k: [] for k in ("q", "dq_hip", "u", "act", "foot_bw", "speed", "episode")}
+    rec = {k: [] for k in ("q", "q_ref", "dq_hip", "u", "act", "foot_bw", "speed", "episode")}
     lengths, ended = [], []
     episode, obs = 0, env.reset(seed=seed)[0]
     length = 0
-    for _ in range(n):
+    report_every = max(1, int(round(5.0 / CONTROL_DT_S)))
+    for step in range(n):
         obs, _, term, trunc, _ = env.step(policy(obs))
         length += 1
+        if progress and (step + 1) % report_every == 0 and step + 1 < n:
+            print(f"  {progress}: {(step + 1) * CONTROL_DT_S:.0f} / {n * CONTROL_DT_S:.0f} s simulated, "
+                  f"{episode + 1} episode(s)", flush=True)
         rec["q"].append(d.qpos[qadr].copy())
+        rec["q_ref"].append(ref.q(env.phase)[ref_cols])
         rec["dq_hip"].append(d.qvel[env.hip_dadr].copy())
         rec["u"].append(env.exo_history.last_action.copy())
         rec["act"].append(d.act[:smat_env.N_MUSCLES].copy())
         rec["foot_bw"].append([(d.sensordata[a] + d.sensordata[b]) / env.body_weight_n for a, b in feet])
         rec["speed"].append(-d.qvel[1])
         rec["episode"].append(episode)
+        if on_step is not None:
+            u = env.exo_history.last_action.copy()
+            on_step(step, env, dict(t_s=(step + 1) * CONTROL_DT_S, episode=episode, fell=bool(term), u=u,
+                                    tau_nm=u * env.config.tau_max_nm, tau_max_nm=env.config.tau_max_nm))
         if term or trunc:
             lengths.append(length)
             ended.append(bool(term))
@@ -1309,6 +1516,8 @@ def simulate(policy: Callable[[dict], np.ndarray], stage: int, seconds: float, s
     out["tau_max_nm"] = env.config.tau_max_nm
     out["tau"] = out["u"] * env.config.tau_max_nm
     out["episode_lengths"], out["episode_ended"] = lengths, ended
+    pct = np.linspace(0.0, 1.0, N_CYCLE_POINTS)
+    out["reference_cycle"] = {j: ref.q(pct)[:, smat_env.IMITATION_COORDS.index(f"{j}_r")] for j in SIM_JOINTS}
     env.close()
     return out
 
@@ -1352,7 +1561,9 @@ def sim_summary(run: dict[str, Any], min_cycles: int) -> dict[str, Any]:
         "seconds": len(run["speed"]) * CONTROL_DT_S, "episodes": len(run["episode_lengths"]),
         "falls": int(sum(run["episode_ended"])),
         "mean_episode_s": float(np.mean(run["episode_lengths"])) * CONTROL_DT_S,
-        "mean_speed_m_s": float(np.mean(run["speed"])), "tau_max_nm": run["tau_max_nm"],
+        # over every sample, resets included: with falls every fraction of a second this is mostly the
+        # reference-state start, not walking; mean_speed_m_s below is set only when the rollout walks
+        "mean_speed_all_samples_m_s": float(np.mean(run["speed"])), "tau_max_nm": run["tau_max_nm"],
         "n_cycles": {s: len(c) for s, c in cycles.items()},
         # over every sample, both legs: these need no gait cycles
         "mean_abs_u": float(np.mean(np.abs(u))), "max_abs_u": float(np.max(np.abs(u))),
@@ -1376,6 +1587,10 @@ def sim_summary(run: dict[str, Any], min_cycles: int) -> dict[str, Any]:
         out["symmetry_r"] = {j: _pearson(profiles["r"][f"{j}_mean"], profiles["l"][f"{j}_mean"]) for j in SIM_JOINTS}
     else:
         out["peak_normalized_torque"] = out["peak_torque_pct"] = out["symmetry_r"] = None
+    # "walking": at least min_cycles complete gait cycles per leg; only then do the mean speed and the
+    # mean activations describe a gait (the paper's Fig. 4 compares walking, not falling, activations)
+    out["walking"] = profiles is not None
+    out["mean_speed_m_s"] = out["mean_speed_all_samples_m_s"] if out["walking"] else None
     out["profiles"] = profiles
     return out
 
@@ -1443,21 +1658,56 @@ class SimArgs:
     """folder for sim_metrics.json, sim_table.md and the figures"""
 
 
-def _gait_axes_plot(ax: Any, runs: dict[str, dict], key: str, ylabel: str, title: str, scale: float = 1.0) -> None:
-    """Right (solid) and left (dashed) mean ± SD over the cycle of ``key`` for each run, or, without enough
-    cycles, the right side's time series of the first 4 s."""
-    colors = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+SIM_TIME_WINDOW_S = 4.0  # without enough gait cycles the figures show the first seconds as time series
+SIM_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+
+
+def _episode_starts(episode: np.ndarray) -> np.ndarray:
+    """Indices where a new episode begins (a reset after a fall)."""
+    return np.flatnonzero(np.diff(np.asarray(episode)) != 0) + 1
+
+
+def _broken_at(x: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Time (s) and ``x`` with a NaN inserted before each reset, so the line breaks there, not jumps."""
+    t = np.arange(x.size) * CONTROL_DT_S
+    return np.insert(t, starts, np.nan), np.insert(np.asarray(x, dtype=np.float64), starts, np.nan)
+
+
+def _gait_axes_plot(ax: Any, runs: dict[str, dict], key: str, ylabel: str, title: str, scale: float = 1.0,
+                    reference: bool = False) -> None:
+    """Right (solid) and left (dashed) mean ± SD over the gait cycle of ``key`` for each run, the reference gait
+    (black, ``reference``) over its cycle; or, when a run has too few cycles, both legs' time series of the
+    first SIM_TIME_WINDOW_S with the line broken at each reset after a fall (dotted verticals) and the
+    reference at the env's phase (thin, the run's colour)."""
     for i, (label, res) in enumerate(runs.items()):
+        color = SIM_COLORS[i % len(SIM_COLORS)]
         prof = res["summary"]["profiles"]
+        run = res["run"]
         if prof is not None:
             for side, ls in (("r", "-"), ("l", "--")):
                 plot_mean_band(ax, prof[side]["pct"], scale * prof[side][f"{key}_mean"], scale * prof[side][f"{key}_sd"],
-                               colors[i], f"{label} ({side})", linestyle=ls, linewidth=1.5)
-            ax.axvline(prof["r"]["toe_off_pct"], color=colors[i], linestyle=":", linewidth=1)
+                               color, f"{label} ({side}, {prof[side]['n']} cycles)", linestyle=ls, linewidth=1.5)
+            ax.axvline(prof["r"]["toe_off_pct"], color=color, linestyle=":", linewidth=1)
             ax.set_xlim(0, 100)
-        else:
-            series = res["series"][key][: int(4.0 / CONTROL_DT_S)]
-            ax.plot(np.arange(series.size) * CONTROL_DT_S, scale * series, color=colors[i], label=f"{label} (r, time)")
+            if reference and i == 0 and key in run["reference_cycle"]:
+                ax.plot(np.linspace(0, 100, N_CYCLE_POINTS), scale * np.degrees(run["reference_cycle"][key]),
+                        color="black", linewidth=1.2, label="reference gait")
+            continue
+        n = min(len(run["episode"]), int(round(SIM_TIME_WINDOW_S / CONTROL_DT_S)))
+        starts = _episode_starts(run["episode"][:n])
+        for side, ls in (("r", "-"), ("l", "--")):
+            series = _series(run, side)
+            if key not in series:
+                continue
+            t, y = _broken_at(scale * series[key][:n], starts)
+            ax.plot(t, y, color=color, linestyle=ls, linewidth=1.3, label=f"{label} ({side})")
+            if reference and side == "r" and key in SIM_JOINTS:
+                k = SIM_JOINTS.index(key)
+                t, y = _broken_at(scale * np.degrees(run["q_ref"][:n, k]), starts)
+                ax.plot(t, y, color=color, linewidth=0.8, alpha=0.6, label=f"{label} reference (r)")
+        for j, st in enumerate(starts):
+            ax.axvline(st * CONTROL_DT_S, color=color, linestyle=":", linewidth=0.8, alpha=0.7,
+                       label=f"{label}: reset after a fall" if j == 0 else None)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
     ax.grid(True, alpha=0.3)
@@ -1479,34 +1729,53 @@ def _toe_off_pcts(cycles: list[tuple[int, int, int]]) -> list[float]:
     return [100.0 * (t - a) / (b - a) for a, b, t in cycles]
 
 
+def _cycle_based(runs: dict[str, dict]) -> bool:
+    return all(r["summary"]["profiles"] is not None for r in runs.values())
+
+
 def _xlabel(ax: Any, runs: dict[str, dict]) -> None:
-    cyc = all(r["summary"]["profiles"] is not None for r in runs.values())
-    ax.set_xlabel(SIM_XLABEL if cyc else "Time (s) — too few complete gait cycles for a cycle average")
+    shown = min(SIM_TIME_WINDOW_S, max(len(r["run"]["episode"]) for r in runs.values()) * CONTROL_DT_S)
+    ax.set_xlabel(SIM_XLABEL if _cycle_based(runs) else
+                  f"Time (s), first {shown:g} s — too few complete gait cycles for a cycle average")
+
+
+def _fig_title(base: str, runs: dict[str, dict], reference: bool = False) -> str:
+    """Figure title saying what is drawn: cycle averages or time series, and the line styles."""
+    if _cycle_based(runs):
+        ref = "; black: reference gait" if reference else ""
+        return f"{base} over the gait cycle\n(mean ± SD; right solid, left dashed; dotted: right toe-off{ref})"
+    ref = "; thin: reference at the env's phase" if reference else ""
+    return (f"{base}, time series (too few gait cycles)\n(right solid, left dashed{ref}; "
+            "dotted verticals: resets after falls)")
 
 
 def sim_figures(runs: dict[str, dict]) -> dict[str, Figure]:
+    """Figs. 2-4 of the paper from the rollouts of ``run_sim`` (each run's dict holds ``summary`` and ``run``)."""
     figs = {}
     kin = {k: v for k, v in runs.items() if k in ("Stage 1", "Stage 2")} or runs
-    fig, axes = new_figure(3, 1, title="Fig. 2 — joint kinematics over the gait cycle (right solid, left dashed)")
-    for ax, (j, name) in zip(axes[:, 0], zip(SIM_JOINTS, ("Hip flexion", "Knee angle (flexion < 0)", "Ankle dorsiflexion"))):
-        _gait_axes_plot(ax, kin, j, f"{name} (deg)", name)
+    fig, axes = new_figure(3, 1, title=_fig_title("Fig. 2 — joint kinematics", kin, reference=True))
+    panels = (("hip_flexion", "Hip flexion (deg)", "(a) hip"),
+              ("knee_angle", "Knee angle (deg, flexion < 0)", "(b) knee"),
+              ("ankle_angle", "Ankle dorsiflexion (deg)", "(c) ankle"))
+    for ax, (j, ylabel, title) in zip(axes[:, 0], panels):
+        _gait_axes_plot(ax, kin, j, ylabel, title, reference=True)
     _xlabel(axes[-1, 0], kin)
     axes[0, 0].legend(fontsize=6, ncol=2)
     figs["fig2_kinematics"] = fig
     if "Stage 4" in runs:
         s4 = {"Stage 4": runs["Stage 4"]}
-        fig, axes = new_figure(3, 1, title="Fig. 3 — Stage 4 hip velocity, normalized exo torque and exo power")
-        _gait_axes_plot(axes[0, 0], s4, "dq_hip", "Hip velocity (rad/s)", "(b) hip angular velocity (+ flexion)")
-        _gait_axes_plot(axes[1, 0], s4, "u", "Normalized torque (–)", "(c) normalized exo torque û")
-        _gait_axes_plot(axes[2, 0], s4, "power", "Exo power (W)", "(d) exo mechanical power τω")
+        fig, axes = new_figure(3, 1, title=_fig_title("Fig. 3 — Stage 4 hip velocity, exo torque, exo power", s4))
+        _gait_axes_plot(axes[0, 0], s4, "dq_hip", "Hip velocity (rad/s)", "(a) hip angular velocity (+ flexion)")
+        _gait_axes_plot(axes[1, 0], s4, "u", "Normalized torque û (–)", "(b) normalized exo torque")
+        _gait_axes_plot(axes[2, 0], s4, "power", "Exo power (W)", "(c) exo mechanical power τω")
         _xlabel(axes[-1, 0], s4)
-        axes[0, 0].legend(fontsize=6)
+        axes[0, 0].legend(fontsize=6, ncol=2)
         figs["fig3_stage4_profiles"] = fig
     act = {k: v for k, v in runs.items() if k in ("Stage 2", "Stage 4")}
     if act:
-        fig, axes = new_figure(4, 1, size_in=(6.4, 8.0), title="Fig. 4 — hip muscle activation, Stage 2 vs Stage 4")
-        for ax, mus in zip(axes[:, 0], SIM_HIP_MUSCLES):
-            _gait_axes_plot(ax, act, mus, "Activation (–)", mus)
+        fig, axes = new_figure(4, 1, size_in=(6.4, 8.0), title=_fig_title("Fig. 4 — hip muscle activation, Stage 2 vs 4", act))
+        for ax, (letter, mus) in zip(axes[:, 0], zip("abcd", SIM_HIP_MUSCLES)):
+            _gait_axes_plot(ax, act, mus, "Activation (–)", f"({letter}) {mus}")
         _xlabel(axes[-1, 0], act)
         axes[0, 0].legend(fontsize=6, ncol=2)
         figs["fig4_hip_muscles"] = fig
@@ -1525,6 +1794,12 @@ def sim_markdown(result: dict[str, Any]) -> str:
                      fmt_num(s["mean_speed_m_s"], 2), f"{s['n_cycles']['r']}/{s['n_cycles']['l']}"])
     lines += ["\n## Rollouts\n\n", markdown_table(["run", "checkpoint", "episodes", "falls", "mean episode (s)",
                                                  "mean speed (m/s)", "gait cycles r/l"], rows)]
+    if not all(r["summary"]["walking"] for r in runs.values()):
+        lines.append(f"\nMean speed —: fewer than {result['min_cycles']} complete gait cycles per leg, so the "
+                     "rollout does not walk; averaged over falls and restarts, the pelvis speed is mostly the "
+                     "reference-state start (kept in the JSON as `mean_speed_all_samples_m_s`).\n")
+    if "activation_note" in result:
+        lines += ["\n## Right hip muscle activation, Stage 2 → Stage 4 (paper Fig. 4)\n\n", result["activation_note"], "\n"]
     if "activation_change_pct" in result:
         ch = result["activation_change_pct"]
         rows = [[m, fmt_num(runs["Stage 2"]["summary"]["hip_activation"][f"{m}_r"], 3),
@@ -1569,16 +1844,32 @@ def run_sim(args: SimArgs) -> dict[str, Any]:
     if not given:
         raise EvaluationError("sim: give at least one of --stage1, --stage2, --stage4 (stage checkpoints)")
     runs: dict[str, dict] = {}
-    for label, path in given.items():
-        policy = CheckpointPolicy(path)
+    policies = {}
+    for label, path in given.items():  # load every checkpoint first: a wrong one fails before any rollout
+        policies[label] = CheckpointPolicy(path)
         want = int(label.split()[1])
-        if policy.stage != want:
-            raise EvaluationError(f"{path}: a Stage {policy.stage} checkpoint was given as --stage{want}")
-        run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides)
-        runs[label] = {"checkpoint": str(path), "summary": sim_summary(run, args.min_cycles), "series": _series(run)}
+        if policies[label].stage != want:
+            raise EvaluationError(f"{path}: a Stage {policies[label].stage} checkpoint was given as --stage{want}")
+    for i, (label, path) in enumerate(given.items(), start=1):
+        policy = policies[label]
+        print(f"sim: [{i}/{len(given)}] {label} ({path}): {args.seconds:g} s of simulated walking", flush=True)
+        run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides, progress=label)
+        runs[label] = {"checkpoint": str(path), "summary": sim_summary(run, args.min_cycles), "run": run}
     result: dict[str, Any] = {"seconds": args.seconds, "seed": args.seed, "runs": runs, "notes": [],
                               "paper": PAPER_SIM}
-    if "Stage 2" in runs and "Stage 4" in runs:
+    result["min_cycles"] = args.min_cycles
+    both_walk = all(runs[k]["summary"]["walking"] for k in ("Stage 2", "Stage 4") if k in runs)
+    if "Stage 2" in runs and "Stage 4" in runs and not both_walk:
+        # a change of mean activations between rollouts that fall within a second compares the first
+        # fractions of a second after reference-state starts (activations near 0), not two gaits
+        result["activation_note"] = (
+            "Not computed: the rollout(s) of " + " and ".join(
+                f"{k} ({runs[k]['summary']['n_cycles']['r']}/{runs[k]['summary']['n_cycles']['l']} gait cycles r/l)"
+                for k in ("Stage 2", "Stage 4") if not runs[k]["summary"]["walking"])
+            + f" have fewer than {args.min_cycles} complete gait cycles per leg. The paper's −10.1 % compares "
+            "the activations of two walking gaits; the means of rollouts that fall every fraction of a second "
+            "(kept in the JSON as `hip_activation`) do not. Train longer.")
+    if "Stage 2" in runs and "Stage 4" in runs and both_walk:
         a2, a4 = runs["Stage 2"]["summary"]["hip_activation"], runs["Stage 4"]["summary"]["hip_activation"]
         ch = {m: 100.0 * (a4[f"{m}_r"] - a2[f"{m}_r"]) / a2[f"{m}_r"] for m in SIM_HIP_MUSCLES}
         ch["mean"] = float(np.mean(list(ch.values())))
@@ -1637,13 +1928,16 @@ def run_ablation(args: AblationArgs) -> dict[str, Any]:
     ax = axes[0, 0]
     colors = ("tab:blue", "tab:green", "tab:red", "tab:orange", "tab:purple", "tab:brown")
     cycle_plot = False
+    n_total, done = sum(len(v) for v in groups.values()), 0
     for i, (label, paths) in enumerate(groups.items()):
         per_run, curves = [], []
         for path in paths:
             policy = CheckpointPolicy(path)
             if policy.exo is None:
                 raise EvaluationError(f"{path}: a Stage {policy.stage} checkpoint has no exo policy to ablate")
-            run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides)
+            done += 1
+            print(f"ablation: [{done}/{n_total}] {label} ({path}): {args.seconds:g} s", flush=True)
+            run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides, progress=label)
             summ = sim_summary(run, args.min_cycles)
             prof = summ.pop("profiles")
             if prof is not None:
@@ -1661,8 +1955,9 @@ def run_ablation(args: AblationArgs) -> dict[str, Any]:
             mean, sd = cycle_mean_sd(np.array(curves))
             plot_mean_band(ax, np.linspace(0, 100, N_CYCLE_POINTS), mean, sd, color, f"{label} (n={len(paths)})")
         else:
-            u = run["u"][: int(4.0 / CONTROL_DT_S), 0]
-            ax.plot(np.arange(u.size) * CONTROL_DT_S, u, color=color, label=f"{label} (time series)")
+            n = int(round(SIM_TIME_WINDOW_S / CONTROL_DT_S))
+            t, u = _broken_at(run["u"][:n, 0], _episode_starts(run["episode"][:n]))  # broken at resets
+            ax.plot(t, u, color=color, label=f"{label} (time series, broken at resets)")
     ax.set_ylabel("Normalized torque û (–)")
     ax.set_xlabel(SIM_XLABEL if cycle_plot else "Time (s) — too few complete gait cycles for a cycle average")
     ax.grid(True, alpha=0.3)
@@ -1690,6 +1985,219 @@ def run_ablation(args: AblationArgs) -> dict[str, Any]:
 
 
 # ==================================================================================================
+# video: a deterministic rollout seen from the side, exo torques drawn over it
+# ==================================================================================================
+@dataclass
+class VideoArgs:
+    """An MP4 and a PNG strip of frames of a checkpoint's deterministic rollout, seen from the side, with the
+    exo torques drawn over it (offscreen rendering: set MUJOCO_GL=egl, or osmesa without a GPU)."""
+
+    checkpoint: Path
+    """stage checkpoint (.pt) to roll out; Stages 1-2 show zero exo torque"""
+    seconds: float = 4.0
+    """simulated seconds (falls restart from the reference, marked in the frames)"""
+    seed: int = 0
+    """seed of the reference-state initialisations"""
+    out: Path = Path("runs/eval/video.mp4")
+    """MP4 to write (atomically); the strip goes beside it as <name>_strip.png"""
+    fps: int = 25
+    """frames per second of the video, real time: 50 / fps control steps per frame (50, 25, 10, ... )"""
+    width: int = 640
+    """frame width (px; rounded down to a multiple of 16 for the H.264 encoder)"""
+    height: int = 480
+    """frame height (px; rounded down to a multiple of 16)"""
+    strip_frames: int = 6
+    """frames in the PNG strip, evenly spaced over the rollout"""
+    strip_scale: float = 0.5
+    """size of each strip frame relative to the video's"""
+
+
+OVERLAY_COLORS = {"r": (31, 119, 180), "l": (255, 127, 14)}  # tab:blue / tab:orange, as the figures
+
+
+def _overlay_font(size: int):
+    from PIL import ImageFont
+    from matplotlib import font_manager
+
+    try:  # DejaVu Sans ships with matplotlib and has Greek letters (τ)
+        return ImageFont.truetype(font_manager.findfont("DejaVu Sans"), size)
+    except (OSError, ValueError):
+        return ImageFont.load_default()
+
+
+def draw_torque_overlay(frame: np.ndarray, info: Mapping[str, Any], label: str, font=None) -> np.ndarray:
+    """``frame`` (h, w, 3 uint8) with the exo torques drawn over it: per hip a bar from the centre line,
+    right of it for flexion (+), left for extension, full length = tau_max; the torque in N·m beside it;
+    top left the run label, time and episode; with ``info["fell"]`` a note that the episode ended in a fall
+    and the state was reset to the reference."""
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(np.ascontiguousarray(frame))
+    draw = ImageDraw.Draw(img, "RGBA")
+    h, w = frame.shape[:2]
+    font = font or _overlay_font(max(9, h // 32))
+    pad, bar_h = max(4, h // 60), max(6, h // 28)
+    draw.text((pad, pad), f"{label}   t = {info['t_s']:.2f} s   episode {info['episode'] + 1}", fill=(255, 255, 255),
+              font=font)
+    if info.get("fell"):
+        draw.text((pad, pad + 2 * bar_h), "fell: the episode restarts from the reference", fill=(255, 80, 80), font=font)
+    box_top = h - pad - 2 * (bar_h + pad) - pad
+    draw.rectangle([0, box_top, w, h], fill=(0, 0, 0, 150))
+    cx, half = w // 2, int(0.3 * w)
+    tau_max = float(info["tau_max_nm"])
+    for k, side in enumerate("rl"):
+        y0 = box_top + pad + k * (bar_h + pad)
+        tau = round(float(info["tau_nm"][k]), 1) + 0.0  # -0.04 shows as +0.0, not -0.0
+        length = int(round(half * (float(info["tau_nm"][k]) / tau_max if tau_max > 0 else 0.0)))
+        draw.rectangle([cx - half, y0, cx + half, y0 + bar_h], outline=(160, 160, 160))
+        x_a, x_b = sorted((cx, cx + length))
+        draw.rectangle([x_a, y0, x_b, y0 + bar_h], fill=OVERLAY_COLORS[side] + (255,))
+        name = "right hip" if side == "r" else "left hip"
+        draw.text((pad, y0), name, fill=OVERLAY_COLORS[side], font=font)
+        draw.text((cx + half + pad, y0), f"τ {tau:+5.1f} N·m", fill=(255, 255, 255), font=font)
+    draw.line([cx, box_top + pad // 2, cx, h - pad // 2], fill=(255, 255, 255), width=1)
+    draw.text((cx - half, box_top - bar_h - pad), f"← extension   exo torque (full bar = {tau_max:g} N·m)   flexion →",
+              fill=(255, 255, 255), font=font)
+    return np.asarray(img)
+
+
+def _tmp_beside(path: Path) -> Path:
+    # the encoder picks the container from the extension, so the temporary name keeps it
+    return path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+
+
+def run_video(args: VideoArgs) -> dict[str, Any]:
+    """The `video` job: roll the checkpoint out, render every (50 / fps)-th step from the side with the torque
+    overlay into an MP4 (H.264 via imageio-ffmpeg) and a PNG strip; returns paths and the rollout's facts."""
+    _check_seconds(args.seconds, "video")
+    control_hz = round(1.0 / CONTROL_DT_S)
+    if args.fps < 1 or control_hz % args.fps:
+        raise EvaluationError(f"video: --fps {args.fps} must divide the {control_hz} Hz control rate "
+                              "(50, 25, 10, 5, 2, 1) so the video runs in real time")
+    width, height = (args.width // 16) * 16, (args.height // 16) * 16
+    if width < 64 or height < 64:
+        raise EvaluationError(f"video: --width {args.width} / --height {args.height} must be at least 64 px")
+    if args.strip_frames < 1 or not 0 < args.strip_scale <= 1:
+        raise EvaluationError("video: --strip-frames must be >= 1 and --strip-scale in (0, 1]")
+    if args.out.suffix.lower() != ".mp4":
+        raise EvaluationError(f"video: --out {args.out} must name an .mp4 file")
+    try:
+        import imageio.v2 as imageio
+    except ImportError:
+        raise EvaluationError("video: writing MP4 needs imageio and imageio-ffmpeg "
+                              "(pip install -r requirements.txt)") from None
+    from PIL import Image
+
+    policy = CheckpointPolicy(args.checkpoint)
+    every = control_hz // args.fps
+    n_steps = int(round(args.seconds / CONTROL_DT_S))
+    n_frames = (n_steps + every - 1) // every
+    strip_at = set(np.linspace(0, n_frames - 1, min(args.strip_frames, n_frames)).round().astype(int).tolist())
+    label = f"Stage {policy.stage}: {args.checkpoint.name}"
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    strip_path = out.with_name(f"{out.stem}_strip.png")
+    tmp = _tmp_beside(out)
+    font = _overlay_font(max(9, height // 32))
+    thumbs: list[np.ndarray] = []
+    state = {"frames": 0}
+    print(f"video: {label}, {args.seconds:g} s at {args.fps} fps = {n_frames} frames of {width}x{height} px",
+          flush=True)
+
+    def on_step(step: int, env: Any, info: dict) -> None:
+        state["fell"] = state.get("fell", False) or info["fell"]
+        if step % every:
+            return
+        info = dict(info, fell=state.pop("fell"))  # a fall since the last frame: this frame shows the reset
+        try:
+            frame = env.render()
+        except Exception as exc:  # no GL context: say what to set instead of a GL traceback
+            raise EvaluationError(f"video: offscreen rendering failed ({type(exc).__name__}: "
+                                  f"{str(exc).splitlines()[0][:120] if str(exc) else 'no detail'}); set "
+                                  "MUJOCO_GL=egl (GPU or Mesa EGL) or MUJOCO_GL=osmesa (CPU) before starting") from None
+        frame = draw_torque_overlay(frame, info, label, font)
+        writer.append_data(frame)
+        if state["frames"] in strip_at:
+            thumbs.append(np.asarray(Image.fromarray(frame).resize(
+                (max(1, int(width * args.strip_scale)), max(1, int(height * args.strip_scale))), Image.LANCZOS)))
+        state["frames"] += 1
+        if state["frames"] % 50 == 0:
+            print(f"  video: {state['frames']}/{n_frames} frames", flush=True)
+
+    writer = imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=args.fps, codec="libx264",
+                                pixelformat="yuv420p", macro_block_size=16, ffmpeg_log_level="error")
+    try:
+        with writer:
+            run = simulate(policy, policy.stage, args.seconds, args.seed, policy.env_overrides,
+                           render_size=(height, width), on_step=on_step)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    strip = np.concatenate(thumbs, axis=1)
+    atomic_write(strip_path, lambda f: Image.fromarray(strip).save(f, format="PNG"))
+    facts = dict(checkpoint=str(args.checkpoint), stage=policy.stage, seconds=args.seconds, fps=args.fps,
+                 frames=state["frames"], size_px=[width, height], episodes=len(run["episode_lengths"]),
+                 falls=int(sum(run["episode_ended"])), tau_max_nm=run["tau_max_nm"],
+                 max_abs_tau_nm=float(np.max(np.abs(run["tau"]))) if run["tau"].size else 0.0)
+    print(f"{label}: {facts['frames']} frames, {facts['episodes']} episode(s), {facts['falls']} fall(s), "
+          f"peak |τ| {facts['max_abs_tau_nm']:.2f} N·m of {facts['tau_max_nm']:g}")
+    print(f"wrote {out}, {strip_path}")
+    return dict(facts, outputs={"mp4": str(out), "strip": str(strip_path)})
+
+
+# ==================================================================================================
+# curves: learning curves of stage runs (progress.csv) side by side
+# ==================================================================================================
+@dataclass
+class CurvesArgs:
+    """Learning curves of several stage runs overlaid (ablations, seeds, backends): episode length (s), return,
+    forward speed, imitation error and every reward term's per-episode sum against environment steps."""
+
+    runs: tyro.conf.Positional[list[Path]] = field(default_factory=list)
+    """run folders (each holding the progress.csv a stage script writes) or progress.csv files"""
+    labels: list[str] = field(default_factory=list)
+    """one legend label per run, in order (default: each run's folder name)"""
+    out: Path = Path("runs/eval/curves.png")
+    """PNG to write (atomically)"""
+    title: Optional[str] = None
+    """figure title (default: the labels)"""
+
+
+def run_curves(args: CurvesArgs) -> dict[str, Any]:
+    """The `curves` job: one PNG of the runs' learning curves; prints first -> last numbers per run."""
+    import learning_curves as lc
+
+    if not args.runs:
+        raise EvaluationError("curves: give at least one run folder or progress.csv, e.g. "
+                              "`evaluate.py curves runs/stage1_gait__1__* --out curves.png`")
+    if args.labels and len(args.labels) != len(args.runs):
+        raise EvaluationError(f"curves: {len(args.labels)} label(s) for {len(args.runs)} run(s); give one "
+                              "--labels entry per run, or none")
+    if args.out.suffix.lower() != ".png":
+        raise EvaluationError(f"curves: --out {args.out} must name a .png file")
+    try:
+        paths = [lc.resolve_progress(r) for r in args.runs]
+        labels = list(args.labels) or [p.parent.name for p in paths]
+        if len(set(labels)) < len(labels):  # same folder names (e.g. seeds in parallel trees): use the paths
+            labels = [str(p.parent) for p in paths]
+        summaries = {lbl: lc.run_summary(lc.read_progress(p)) for lbl, p in zip(labels, paths)}
+        lc.plot_runs(list(zip(labels, paths)), args.out, title=args.title)
+    except lc.LearningCurveError as exc:
+        raise EvaluationError(str(exc)) from None
+    g = lambda v, nd: "—" if v is None else f"{v:.{nd}f}"  # noqa: E731
+    for lbl, sm in summaries.items():
+        print(f"{lbl}: {sm['iterations']:.0f} iterations, {sm['last_step']:,.0f} steps | episode "
+              f"{g(sm['length_s_first'], 2)} -> {g(sm['length_s_last'], 2)} s | return "
+              f"{g(sm['charts/episodic_return_first'], 3)} -> {g(sm['charts/episodic_return_last'], 3)} | speed "
+              f"{g(sm['episode/forward_speed_m_s_first'], 2)} -> {g(sm['episode/forward_speed_m_s_last'], 2)} m/s"
+              f" | imitation RMSE {g(sm['episode/imitation_rmse_rad_first'], 3)} -> "
+              f"{g(sm['episode/imitation_rmse_rad_last'], 3)} rad")
+    print(f"wrote {args.out}")
+    return dict(runs={lbl: str(p) for lbl, p in zip(labels, paths)}, summaries=summaries, outputs={"png": str(args.out)})
+
+
+# ==================================================================================================
 # Command line
 # ==================================================================================================
 # name -> (options dataclass, runner). Add a job here.
@@ -1698,6 +2206,8 @@ SUBCOMMANDS: dict[str, tuple[type, Callable[[Any], dict]]] = {
     "ablation": (AblationArgs, run_ablation),
     "trial": (TrialArgs, run_trial),
     "dataset": (DatasetArgs, run_dataset),
+    "video": (VideoArgs, run_video),
+    "curves": (CurvesArgs, run_curves),
 }
 
 
