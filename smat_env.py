@@ -1,6 +1,7 @@
 """SMAT simulation environment: a 26-muscle MuJoCo human with a bilateral hip exoskeleton.
 
-This module is the simulation of the paper (Sec. II-A/B, Eq. 1-8, Table I) and nothing else:
+This module is the simulation of the paper (Sec. II-A/B, Eq. 1-8, Table I), and the few things the four
+stage scripts share beside it (they import only this module):
 
 * ``build_model(exo_attached)`` loads myo-sim's ``myolegs26`` (26 muscles, 13 per side), fixes its scene
   (floor at z = 0, no invisible pedestal) and, for Stages 2-4, grafts ``assets/hip_exo.xml`` (5.94 kg) onto
@@ -17,9 +18,15 @@ This module is the simulation of the paper (Sec. II-A/B, Eq. 1-8, Table I) and n
   core) through shared memory, with same-step autoreset (see its docstring).
 * ``ReferenceGait`` / ``load_reference(path)`` read the imitation reference (our ``assets/`` file built
   from Fukuchi et al. 2018, a MyoAssist-style ``.npz`` or an OpenSim-named CSV).
-* ``ExoObsHistory`` builds the exo actor's 18-number observation; ``deploy_exo.py`` uses the same class
-  on the real device, so simulation and hardware cannot disagree about its order. It, ``ExoPolicy``, the
-  control period and the torque constants live in ``exo_contract`` (NumPy only) and are re-exported here.
+* ``ExoObsHistory`` (the exo actor's 18-number observation), ``ExoPolicy`` (the exported NumPy actor), the
+  control period and the torque constants live in ``exo_contract.py`` (NumPy only, also imported by
+  ``deploy_exo.py`` on the device) and are re-exported here, so simulation and hardware cannot disagree.
+* For the stage scripts: versioned, atomic checkpoints (``save_checkpoint`` / ``load_checkpoint``, errors
+  as ``CheckpointError``), argument checks (``check_training_args``, ``usage_error``), the training device
+  (``resolve_device``), Ctrl-C / SIGTERM handling (``StopRequest``), per-iteration episode statistics
+  (``EpisodeLog``) and the run log (``RunLogger``: TensorBoard, progress.csv, learning_curve.png).
+* ``make_vec_env(..., backend="warp")`` hands over to ``smat_warp.py``, the MuJoCo Warp version of the vector
+  env (GPU), which uses this module's model builder, reward definitions and layouts.
 
 Conventions: forward is world -y, up is +z; angles in rad, positive = hip flexion, knee extension
 (knee flexion is negative), ankle dorsiflexion; exo commands u in [-1, 1], torque = u * tau_max, positive =
