@@ -1537,6 +1537,10 @@ def usage_error(message: str) -> "NoReturn":  # noqa: F821
     raise SystemExit(2)
 
 
+# (num_envs, num_steps) per backend: Table II's 32 x 2048 on the CPU; on a GPU the same 65,536 samples per
+# iteration as 4096 worlds x 16 steps (a shorter GAE horizon, bootstrapped from V at the rollout's end).
+BATCH_DEFAULTS = {"cpu": (32, 2048), "warp": (4096, 16)}
+
 ENV_OVERRIDE_FIELDS = tuple(f.name for f in dataclasses.fields(StageConfig)
                             if f.type in ("float", "int", float, int) and f.name not in ("stage", "max_episode_steps"))
 
@@ -1544,9 +1548,17 @@ ENV_OVERRIDE_FIELDS = tuple(f.name for f in dataclasses.fields(StageConfig)
 def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]:
     """Validate a stage script's arguments in one place, before any slow work, and derive the batch sizes.
 
-    Every problem is reported by ``usage_error`` naming the flag. Returns ``batch_size`` (all processes),
-    ``minibatch_size``, ``local_envs``, ``local_minibatch`` and ``num_iterations``.
+    Every problem is reported by ``usage_error`` naming the flag. ``num_envs`` / ``num_steps`` left None get
+    the backend's defaults (``BATCH_DEFAULTS``: the paper's 65,536-sample batch either way). Returns
+    ``batch_size`` (all processes), ``minibatch_size``, ``local_envs``, ``local_minibatch`` and
+    ``num_iterations``.
     """
+    backend = getattr(args, "backend", "cpu")
+    if backend not in BATCH_DEFAULTS:
+        usage_error(f"--backend must be cpu or warp, got {backend!r}")
+    for name, default in zip(("num_envs", "num_steps"), BATCH_DEFAULTS[backend]):
+        if getattr(args, name, 0) is None:
+            setattr(args, name, default)
     positive = ["num_envs", "num_steps", "total_timesteps", "minibatch_size", "update_epochs", "learning_rate",
                 "max_episode_steps", "save_every"]
     for name in positive:
@@ -1576,8 +1588,6 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
                     f"{', '.join(ENV_OVERRIDE_FIELDS)}")
     if args.reference is not None and not Path(args.reference).is_file():
         usage_error(f"--reference: no such file {args.reference}")
-    if getattr(args, "backend", "cpu") not in ("cpu", "warp"):
-        usage_error(f"--backend must be cpu or warp, got {args.backend!r}")
     settings = dict(env)
     for name in ("tau_max_nm", "exo_reward"):  # Stage 3/4 flags that go straight into StageConfig
         if hasattr(args, name):

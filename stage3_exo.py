@@ -69,10 +69,11 @@ class Args:
     """total environment (control) steps of this stage, all processes together (paper: ~1.1 M)"""
     learning_rate: float = 3e-5
     """Adam learning rate (Table II, Stages 2-4)"""
-    num_envs: int = 32
-    """parallel environments, all processes together (Table II: 32)"""
-    num_steps: int = 2048
-    """rollout steps per environment per PPO iteration (Table II: 2048)"""
+    num_envs: Optional[int] = None
+    """parallel environments, all processes together (None: Table II's 32 on cpu, 4096 worlds on warp)"""
+    num_steps: Optional[int] = None
+    """rollout steps per environment per PPO iteration (None: Table II's 2048 on cpu, 16 on warp; either
+    way the paper's 65,536 samples per iteration)"""
     anneal_lr: bool = False
     """linearly anneal the learning rate to 0 (the paper does not say; off)"""
     gamma: float = 0.99
