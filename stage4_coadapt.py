@@ -123,9 +123,9 @@ class Args:
     """set pi_e's log std to this at the start of Stage 4 (std 0.2; None: keep Stage 3's, 0.61 at first).
     r_delta_tau punishes the sampled command noise, ~4 sigma^2 dt per step: at std 0.61 it costs more than
     r_exo^(4) can pay (the paper does not say; measured in the README, fidelity choices)"""
-    reward_scale_from_load: bool = False
+    reward_scale_from_load: bool = True
     """start the reward scaling from Stage 3's statistics (the scale the loaded critic's values are in)
-    instead of restarting it at 1 (measured: no clear difference; README, fidelity choices)"""
+    instead of restarting it at 1 (--no-reward-scale-from-load; measured in the README, fidelity choices)"""
     obs_clip: float = 10.0
     """normalised observations are clipped to +-obs_clip"""
     weights: dict[str, float] = field(default_factory=dict)

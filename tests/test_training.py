@@ -27,7 +27,12 @@ def test_chain_writes_versioned_checkpoints(chain):
         assert ckpt["version"] == smat_env.CHECKPOINT_VERSION and ckpt["stage"] == stage
         assert (ckpt["exo"] is None) == (stage < 3)
         assert ckpt["global_step"] == 64 and ckpt["args"]["num_envs"] == 2
-        assert ckpt["normalizer"]["reward"]["count"] < 1000  # reward scaling restarted in this stage
+        if stage < 4:
+            assert ckpt["normalizer"]["reward"]["count"] < 1000  # reward scaling restarted in this stage
+    # Stage 4 continues Stage 3's reward scaling (the critic's values are on that scale)
+    s3, s4 = load(chain / "stage3.pt"), load(chain / "stage4.pt")
+    assert s4["normalizer"]["reward"]["count"] == pytest.approx(s3["normalizer"]["reward"]["count"] + 64)
+    assert torch.exp(s4["exo"]["log_std"]).max() < 0.25  # --exo-log-std -1.6 (std 0.2) at the hand-off
     runs = list((chain / "runs").glob("*/progress.csv"))
     assert len(runs) == 6
     header = runs[0].read_text().splitlines()[0].split(",")
