@@ -246,12 +246,13 @@ def run_fidelity(args: Fidelity) -> None:
         hist_mean = smat_env.ExoObsHistory()
         hip = env3.hip_qadr, env3.hip_dadr
         hist_mean.reset(*env3.data.qpos[hip[0]], *env3.data.qvel[hip[1]])
-        diffs = []
+        diffs, sizes = [], []
         human_zero = np.full(smat_env.N_MUSCLES, 0.25)
         for _ in range(500):
             u_mean = policy(obs["exo"])  # what the device would command from the sampled history
             u_dev = policy(hist_mean.observation())  # from a history of mean commands, as on the device
             diffs.append(np.abs(u_mean - u_dev).mean())
+            sizes.append(np.abs(u_dev).mean())
             u = np.clip(u_mean + sigma * rng.standard_normal(2), -1, 1)
             obs, _, term, trunc, _ = env3.step(np.r_[human_zero, u])
             hist_mean.push_action(*np.clip(u_dev, -1, 1))
@@ -260,7 +261,7 @@ def run_fidelity(args: Fidelity) -> None:
                 obs, _ = env3.reset()
                 hist_mean.reset(*env3.data.qpos[hip[0]], *env3.data.qvel[hip[1]])
         print(f"   pi_e std {sigma:.2f}: mean |u(sampled history) - u(mean history)| = {np.mean(diffs):.3f} "
-              f"(normalised command, range [-1, 1])")
+              f"(normalised command; its mean |u| is {np.mean(sizes):.3f})")
 
 
 if __name__ == "__main__":
