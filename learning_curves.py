@@ -214,19 +214,11 @@ def _new_figure(size_in: tuple[float, float]) -> Figure:
 
 
 def _save_png(fig: Figure, png_path: str | os.PathLike) -> Path:
-    """Save atomically: a temporary file beside ``png_path``, fsynced, then renamed over it."""
+    """Save atomically (exo_contract.atomic_write: a temporary file beside ``png_path``, fsynced, renamed)."""
+    from exo_contract import atomic_write  # NumPy only: this module stays free of smat_env and torch
+
     path = Path(png_path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            fig.savefig(f, format="png", dpi=FIG_DPI)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=FIG_DPI))
     return path
 
 
