@@ -4,10 +4,12 @@
     python bench_train.py learning        # ~12 min on 2 cores (8 PPO iterations = 524,288 steps)
     python bench_train.py fidelity        # ~1 min: the numbers behind the README's fidelity choices
 
-throughput: stage1_gait.py at the paper's settings (32 envs x 2048 steps, 4 minibatches of 16384, 20
-  epochs) for ``--iterations`` PPO iterations, its SPS (from its progress.csv) against the environment-
-  only throughput of the same 32-env vector env stepped with the initial policy's action distribution,
-  measured before and after in the same run (their mean is the reference). Target ratio >= 0.75.
+throughput: stage1_gait.py with the paper's batch (65,536 samples, 4 minibatches of 16384, 20 epochs) for
+  ``--iterations`` PPO iterations, its end-to-end steps/s after the first iteration (from progress.csv)
+  against the environment-only throughput of the same vector env stepped with the initial policy's action
+  distribution, measured before and after in the same run (their mean is the reference). cpu: 32 envs x
+  2048 steps, target ratio >= 0.75; --backend warp: 4096 worlds x 16 steps, env and learner on the GPU,
+  target >= 0.8.
 fidelity: the measured numbers that decide the environment and training choices where the paper is silent
   (README "Fidelity choices"): what standing still earns, the stride of the reference replayed on this model,
   how long constant mean excitations stand, r_delta_tau's price of the exo's sampling noise against the best
@@ -26,7 +28,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Union
+from typing import Literal, Optional, Union
 
 import numpy as np
 import tyro
@@ -41,9 +43,13 @@ class Throughput:
     iterations: int = 2
     """PPO iterations of stage1_gait.py to time (65,536 steps each)"""
     env_steps: int = 512
-    """vector-env steps (x 32 envs) per environment-only measurement"""
+    """vector-env steps (x num_envs) per environment-only measurement (warp: 64 are enough)"""
     seed: int = 1
     """seed of the training run and of the env-only rollouts"""
+    backend: Literal["cpu", "warp"] = "cpu"
+    """simulator of both measurements: cpu (32 envs x 2048 steps) or warp (4096 worlds x 16 steps)"""
+    device: Optional[str] = None
+    """torch device (None: cuda for warp if a GPU exists)"""
 
 
 @dataclass
@@ -66,9 +72,9 @@ class Fidelity:
     """a Stage 3 or 4 checkpoint for the history measurement (obstacle 5); skipped when None"""
 
 
-def train_stage1(total_steps: int, seed: int, save: str, run_dir: str) -> list[dict[str, str]]:
+def train_stage1(total_steps: int, seed: int, save: str, run_dir: str, extra: tuple[str, ...] = ()) -> list[dict[str, str]]:
     cmd = [sys.executable, str(ROOT / "stage1_gait.py"), "--total-timesteps", str(total_steps), "--seed", str(seed),
-           "--save", save, "--run-dir", run_dir]
+           "--save", save, "--run-dir", run_dir, *extra]
     print("$ python", Path(cmd[1]).name, " ".join(cmd[2:]), flush=True)
     subprocess.run(cmd, check=True, cwd=ROOT)
     progress = next(Path(run_dir).glob("*/progress.csv"))
@@ -76,33 +82,60 @@ def train_stage1(total_steps: int, seed: int, save: str, run_dir: str) -> list[d
         return list(csv.DictReader(f))
 
 
-def env_only_sps(steps: int, seed: int) -> float:
-    envs = smat_env.make_vec_env(1, 32, seed=seed)
-    rng = np.random.default_rng(seed)
+def env_only_sps(steps: int, seed: int, backend: str = "cpu", device: Optional[str] = None) -> float:
+    """Steps/s of the vector env alone, stepped with stage1_gait.py's initial action distribution."""
+    num_envs = smat_env.BATCH_DEFAULTS[backend][0]
+    if backend == "cpu":
+        envs = smat_env.make_vec_env(1, num_envs, seed=seed)
+        rng = np.random.default_rng(seed)
+        actions = np.clip(rng.normal(0.25, np.exp(-1.0), (steps, num_envs, smat_env.N_MUSCLES)), 0, 1)
+        sync = lambda: None  # noqa: E731
+    else:
+        import torch
+
+        dev = smat_env.resolve_device(backend, device)
+        envs = smat_env.make_vec_env(1, num_envs, seed=seed, backend="warp", device=dev)
+        gen = torch.Generator(device=dev).manual_seed(seed)
+        actions = (0.25 + np.exp(-1.0) * torch.randn((steps, num_envs, smat_env.N_MUSCLES), generator=gen,
+                                                     device=dev)).clamp(0, 1)
+        sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
     envs.reset(seed=seed)
-    std = np.exp(-1.0)  # stage1_gait.py's initial human_log_std_init
-    actions = rng.normal(0.0, std, (steps, 32, smat_env.N_MUSCLES))
+    envs.step(actions[0])  # warm-up (CUDA graph capture, first-touch allocations)
+    sync()
     t0 = time.perf_counter()
     for a in actions:
         envs.step(a)
-    sps = steps * 32 / (time.perf_counter() - t0)
+    sync()
+    sps = len(actions) * num_envs / (time.perf_counter() - t0)
     envs.close()
     return sps
 
 
 def run_throughput(args: Throughput) -> None:
-    before = env_only_sps(args.env_steps, args.seed)
+    before = env_only_sps(args.env_steps, args.seed, args.backend, args.device)
+    extra = ("--backend", args.backend) + (("--device", args.device) if args.device else ())
     with tempfile.TemporaryDirectory() as tmp:
-        rows = train_stage1(args.iterations * 65536, args.seed, os.path.join(tmp, "s1.pt"), os.path.join(tmp, "runs"))
-    after = env_only_sps(args.env_steps, args.seed + 1)
-    train_sps = float(rows[-1]["charts/SPS"])
-    rollout = np.mean([float(r["charts/rollout_seconds"]) for r in rows])
-    update = np.mean([float(r["charts/update_seconds"]) for r in rows])
+        rows = train_stage1(args.iterations * 65536, args.seed, os.path.join(tmp, "s1.pt"), os.path.join(tmp, "runs"),
+                            extra)
+    after = env_only_sps(args.env_steps, args.seed + 1, args.backend, args.device)
+    # the first iteration carries start-up costs (CUDA graph capture, allocator warm-up): time the rest, from
+    # the cumulative SPS column (steps so far / wall time so far) of the first and the last row
+    timed = rows[1:] if len(rows) > 1 else rows
+    wall = lambda r: float(r["global_step"]) / float(r["charts/SPS"])  # noqa: E731
+    if len(rows) > 1:
+        train_sps = (float(rows[-1]["global_step"]) - float(rows[0]["global_step"])) / (wall(rows[-1]) - wall(rows[0]))
+    else:
+        train_sps = float(rows[0]["charts/SPS"])
+    rollout = np.mean([float(r["charts/rollout_seconds"]) for r in timed])
+    update = np.mean([float(r["charts/update_seconds"]) for r in timed])
     env_ref = 0.5 * (before + after)
-    print(f"environment only (32 envs): {before:.0f} and {after:.0f} steps/s (mean {env_ref:.0f})")
-    print(f"training (stage1_gait.py, paper settings, {args.iterations} iterations): {train_sps:.0f} steps/s; "
-          f"per iteration rollout {rollout:.1f} s, PPO update {update:.1f} s")
-    print(f"ratio training / environment-only: {train_sps / env_ref:.2f} (target >= 0.75)")
+    envs = smat_env.BATCH_DEFAULTS[args.backend][0]
+    target = 0.75 if args.backend == "cpu" else 0.8
+    print(f"environment only ({args.backend}, {envs} envs): {before:.0f} and {after:.0f} steps/s (mean {env_ref:.0f})")
+    print(f"training (stage1_gait.py, paper batch, {args.backend}, iterations {int(timed[0]['iteration'])}-"
+          f"{int(timed[-1]['iteration'])} of {args.iterations}): {train_sps:.0f} steps/s; per iteration rollout "
+          f"{rollout:.2f} s, PPO update {update:.2f} s")
+    print(f"ratio training / environment-only: {train_sps / env_ref:.2f} (target >= {target})")
 
 
 def evaluate_policy(policy, episodes: int) -> tuple[float, float, float]:
