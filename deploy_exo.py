@@ -1162,20 +1162,43 @@ class RealTimeLoop:
 SIM_FAULTS = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window", "over_temperature", "motor_error")
 
 
+SIM_WALK_AFTER = ("start", "torque", "polls")  # what starts the simulated wearer's walk (SimulatedX8Motors)
+
+
 class SimulatedX8Motors:
-    """Two X8-25 worn by a simulated walker: standing still for ``stand_s``, then hip flexion
-    ``mean + amplitude * sin(2 pi f t)`` (left half a cycle later), faded in over one second.
+    """Two X8-25 worn by a simulated walker: standing still, then hip flexion ``mean + amplitude *
+    sin(2 pi f t)`` (left half a cycle later), faded in over one second.
+
+    The wearer stands until ``stand_s`` seconds after the event ``walk_after`` names:
+
+    * ``"start"``: ``start()``, on the simulation's clock (for tests that drive ``clock`` themselves);
+    * ``"torque"``: the first 0xA1 it receives. The loop commands torque only once it has zeroed and checked
+      the standing pose, so the wearer stands through both however long the host stalls the process (a
+      wall-clock start would race the zero, which lasts a number of ticks: a stalled process loses wall time
+      without ticks, and the wearer would walk off while the loop still zeroes);
+    * ``"polls"``: the ``walk_after_polls``-th angle request (0x92) to a motor, for ``--calibrate``, which never
+      commands torque; ticks, not seconds, so a stall cannot bring it forward either.
 
     Answers 0xA1, 0x92, 0x9A, 0x9C, 0x80 and 0xB3 like the motor, echoes the commanded current, honours its
-    comm watchdog (output off when no command arrives in time) and can be made to misbehave (``inject``).
+    comm watchdog (output off when no command arrives in time, on the wall clock like the real one) and can be
+    made to misbehave (``inject``).
     """
 
     def __init__(self, channel: str, motor_ids: tuple[int, int] = (1, 2), signs: tuple[int, int] = (1, 1),
                  zero_deg: tuple[float, float] = (123.45, -67.89), stand_s: float = 1.5,
+                 walk_after: Literal["start", "torque", "polls"] = "start", walk_after_polls: int = 0,
                  stride_hz: float = 0.9, amplitude_deg: float = 25.0, mean_deg: float = 5.0,
                  temp_c: int = 35, voltage_v: float = 48.0, clock: Callable[[], float] = time.perf_counter) -> None:
+        if walk_after not in SIM_WALK_AFTER:
+            raise ValueError(f"walk_after {walk_after!r}: choose from {SIM_WALK_AFTER}")
+        if walk_after == "polls" and walk_after_polls < 1:
+            raise ValueError(f"walk_after 'polls' needs walk_after_polls >= 1, got {walk_after_polls}")
         self.channel, self.ids, self.signs, self.zero_deg = channel, tuple(motor_ids), signs, zero_deg
         self.stand_s, self.stride_hz, self.amplitude_deg, self.mean_deg = stand_s, stride_hz, amplitude_deg, mean_deg
+        self.walk_after, self.walk_after_polls = walk_after, walk_after_polls
+        # simulation time (s after start()) at which the walk begins; None: standing until walk_after happens
+        self.walk_from_s: Optional[float] = stand_s if walk_after == "start" else None
+        self.angle_polls = [0, 0]  # 0x92 requests received per motor
         self.temp_c, self.voltage_v, self.clock = temp_c, voltage_v, clock
         self.faults: list[set[str]] = [set(), set()]
         self.frozen_counts: list[Optional[int]] = [None, None]
@@ -1228,12 +1251,13 @@ class SimulatedX8Motors:
 
     # ---- the walker ----
     def hip_deg(self, side: int, t: float) -> tuple[float, float]:
-        """Hip flexion angle (deg) and velocity (deg/s) at time t (s)."""
+        """Hip flexion angle (deg) and velocity (deg/s) at t s after start()."""
         # Standing is never perfectly still: slow sway plus a small physiological tremor (~7 Hz).
         sway = 0.2 * math.sin(2 * math.pi * 0.3 * t) + 0.03 * math.sin(2 * math.pi * 7.3 * t)
         dsway = 0.2 * 2 * math.pi * 0.3 * math.cos(2 * math.pi * 0.3 * t) + 0.03 * 2 * math.pi * 7.3 * math.cos(
             2 * math.pi * 7.3 * t)
-        tw = t - self.stand_s
+        walk_from = self.walk_from_s  # read once: the motors' thread may set it meanwhile
+        tw = -1.0 if walk_from is None else t - walk_from
         if tw <= 0:
             return sway, dsway
         x = min(tw, 1.0)
@@ -1282,6 +1306,12 @@ class SimulatedX8Motors:
     def _answer(self, side: int, data: bytes, t: float) -> Optional[bytes]:
         cmd = data[0]
         temp = 90 if "over_temperature" in self.faults[side] else self.temp_c
+        if cmd == CMD_READ_ANGLE:
+            self.angle_polls[side] += 1
+        if self.walk_from_s is None and (
+                (self.walk_after == "torque" and cmd == CMD_TORQUE)
+                or (self.walk_after == "polls" and self.angle_polls[side] >= self.walk_after_polls)):
+            self.walk_from_s = t + self.stand_s  # set before this request is answered: its reply still stands
         if cmd == CMD_TORQUE:
             self.iq_counts[side] = _FRAME_TORQUE.unpack(data)[1]
             self.enabled[side] = True
@@ -1584,8 +1614,11 @@ def open_bus(args: Args, channel: Optional[str] = None) -> tuple[can.BusABC, Opt
     if args.dry_run:
         channel = channel or f"smat-dry-run-{os.getpid()}-{next(_dry_run_channels)}"
         zero = args.zero_offsets_deg if args.zero_offsets_deg is not None else (123.45, -67.89)
-        stand_s = args.zero_s + 0.5 if args.zero_on_start else 0.5
-        sim = SimulatedX8Motors(channel, ids, (args.sign_right, args.sign_left), zero, stand_s=stand_s)
+        if args.calibrate:  # no torque ever: the wearer walks half a second's ticks after the zero's
+            walk = dict(walk_after="polls", walk_after_polls=seconds_to_ticks(args.zero_s) + 25, stand_s=0.0)
+        else:  # stands through the zero and the arming check, then 0.5 s more once the first torque comes
+            walk = dict(walk_after="torque", stand_s=0.5)
+        sim = SimulatedX8Motors(channel, ids, (args.sign_right, args.sign_left), zero, **walk)
         return can.Bus(interface="virtual", channel=channel, can_filters=filters), sim
     try:
         bus = can.Bus(interface=args.interface, channel=args.channel, bitrate=args.bitrate, can_filters=filters)

@@ -456,3 +456,74 @@ def test_calibrate_prints_the_standing_zero(capsys):
     offsets = [float(x) for x in captured.out.split("--zero-offsets-deg ")[1].split(")")[0].split()]
     assert np.allclose(offsets, [123.45, -67.89], atol=0.5)  # the simulated motors' angles at hip zero
     assert "q_r" in captured.out and "motors off" in captured.out
+
+
+# ---- a stalled host: the simulated wearer must not start walking while the loop still zeroes ----
+def test_dry_run_stalled_while_zeroing_still_zeroes_arms_and_walks(monkeypatch, tmp_path):
+    """The loop thread blocked for 1 s of wall time in the middle of the standing zero, as a loaded host that
+    deschedules the process would: the zero lasts ticks, so the simulated wearer must still be standing."""
+    add, calls = d.StandingZero.add, itertools.count()
+
+    def stalled_add(self, samples):
+        add(self, samples)
+        if next(calls) == 5:  # 5 of the zero's 15 ticks done
+            time.sleep(1.0)  # longer than the 0.5 s by which a wall-clock walk would follow the zero
+    monkeypatch.setattr(d.StandingZero, "add", stalled_add)
+    args = dry_args(tmp_path, controller="dofc", duration_s=1.4)
+    result, _, rows = run_dry(args)
+    assert result.exit_code == 0, result.message
+    assert result.loop.faults == [] and result.loop.cause == "duration"
+    zeroing = [r for r in rows if r["state"] == "zeroing"]
+    assert len(zeroing) >= round(args.zero_s / d.CONTROL_DT_S) - 1  # the tick completing the zero is armed
+    assert any(float(r["period_ms"]) > 900 for r in zeroing)  # the stall happened while zeroing
+    assert np.all(np.abs(_floats(zeroing, "dq_r_rad_s", "dq_l_rad_s")) < math.radians(20.0))  # stood still
+    armed = [r for r in rows if r["state"] in TORQUE_STATES]
+    q = np.degrees(_floats(armed, "q_r_rad", "q_l_rad"))
+    assert np.all(np.abs(q[0]) <= args.arm_angle_max_deg)  # standing at arming
+    assert np.all(np.ptp(q, axis=0) > 15.0)  # and walking once armed: not a zero passed by never walking
+
+
+def _sim_hip_deg(motors, sim):
+    """Both hips' angle (deg) and speed (deg/s) as the simulated motors report them."""
+    samples = motors.poll()
+    assert all(s is not None for s in samples)
+    return [(s.angle_counts / 100 - z, s.speed_dps) for s, z in zip(samples, sim.zero_deg)]
+
+
+@pytest.mark.parametrize("walk_after", ["torque", "polls"])
+def test_simulated_wearer_stands_until_armed_however_much_time_passes(walk_after):
+    """On the simulation's own clock: hours may pass before the loop arms (first 0xA1) or before the
+    calibration's zero has had its ticks; the wearer stands all along, then walks stand_s later."""
+    sniffer = Sniffer()
+    clock = StepClock()
+    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.5, walk_after=walk_after,
+                              walk_after_polls=4, clock=clock)
+    bus = can.Bus(interface="virtual", channel=sniffer.channel)
+    try:
+        with sim, d.MotorPair(bus, (1, 2), 0.2) as motors:
+            motors.start(1000)
+            for t in (0.0, 1.0, 60.0):  # three polls, however far apart
+                clock.t = t
+                assert all(abs(q) < 0.3 and abs(dq) < 3 for q, dq in _sim_hip_deg(motors, sim))
+            assert sim.walk_from_s is None
+            if walk_after == "torque":
+                motors.command_current([0, 0])  # arming; zero current counts (the zero controller's)
+                motors.poll()
+            else:
+                motors.poll()  # the 4th angle request
+            start = clock.t
+            assert sim.walk_from_s == pytest.approx(start + 0.5)
+            clock.t = start + 0.5 + 2.25 / sim.stride_hz  # faded in (1 s), at a quarter stride: right hip at its peak
+            (q_r, dq_r), (q_l, _) = _sim_hip_deg(motors, sim)
+            assert q_r == pytest.approx(sim.mean_deg + sim.amplitude_deg, abs=0.3) and abs(dq_r) < 3
+            assert q_l == pytest.approx(sim.mean_deg - sim.amplitude_deg, abs=0.3)
+    finally:
+        bus.shutdown()
+        sniffer.frames()
+
+
+def test_simulated_walk_trigger_is_checked():
+    with pytest.raises(ValueError, match="walk_after"):
+        d.SimulatedX8Motors("unused", walk_after="soon")
+    with pytest.raises(ValueError, match="walk_after_polls"):
+        d.SimulatedX8Motors("unused", walk_after="polls")
