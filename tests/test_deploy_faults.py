@@ -106,6 +106,17 @@ def frozen_encoder_tick(rows, args, side=0):
     return None
 
 
+def torque_flowing_window(rows, n=10):
+    """The n armed rows before the fault (the last row), or, where a loaded host stalled the loop longer than
+    the motors' watchdog in them (logged "stall ...": the loop soft-starts again from zero torque, as it
+    must), the n rows before that restart."""
+    end = len(rows) - 1
+    restarts = [i for i in range(end - n, end) if rows[i]["cause"].startswith("stall")]
+    if restarts:
+        end = restarts[-1]
+    return rows[max(0, end - n):end]
+
+
 def expected_detection(fault, rows, k, args):
     """The tick at which the loop must see the fault injected at the start of tick k (right motor)."""
     if fault in ("send_failed", "non_finite_output"):
@@ -136,7 +147,7 @@ def test_injected_fault_latches_zero_torque_and_motors_off(fault, tmp_path, caps
     assert np.all(result.loop.commanded_torque_nm == 0.0)
     before = rows[-11:-1]  # torque was flowing right up to the fault
     assert all(r["state"] in ("ramp", "assist") for r in before)
-    assert max(abs(float(r["tau_r_nm"])) for r in before) > 1.0
+    assert max(abs(float(r["tau_r_nm"])) for r in torque_flowing_window(rows)) > 1.0
     if fault == "stale_reply":
         assert all(r["fresh"][0] == "-" for r in rows[-args.stale_ticks:])
 
@@ -177,7 +188,8 @@ class ConstantController:
 
 def test_fault_stays_latched_until_an_operator_resets(tmp_path):
     sniffer = Sniffer()
-    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0)
+    # walks from the first torque command on: the arming check sees a standing wearer however late it comes
+    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0, walk_after="torque")
     bus = can.Bus(interface="virtual", channel=sniffer.channel)
     settings = d.LoopSettings(zero_ticks=0, ramp_s=0.1, stale_ticks=10, exit_on_fault=False)
 
@@ -222,18 +234,30 @@ def test_fault_stays_latched_until_an_operator_resets(tmp_path):
 
 
 def test_crashed_computer_motor_watchdog_cuts_torque():
-    """0xB3 is set at start, so motors that stop hearing from the loop switch themselves off."""
+    """0xB3 is set at start, so motors that stop hearing from the loop switch themselves off. On the
+    simulation's clock, so a stalled test process can neither trip the watchdog early nor hide a trip."""
     sniffer = Sniffer()
-    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2))
+    clock = StepClock()
+    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2), clock=clock)
     bus = can.Bus(interface="virtual", channel=sniffer.channel)
+
+    def wait_for(condition):
+        deadline = time.monotonic() + 10
+        while not condition() and time.monotonic() < deadline:
+            time.sleep(0.002)
+        return condition()
+
     with sim:
-        motors = d.MotorPair(bus, (1, 2), 0.008)
+        motors = d.MotorPair(bus, (1, 2), 0.2)
         motors.start(watchdog_ms=60)
         motors.command_current([200, 200])
-        time.sleep(0.01)
-        assert all(sim.enabled) and sim.iq_counts == [200, 200]
-        time.sleep(0.3)  # the "crash": no 0x80, no more frames
-        assert not any(sim.enabled) and sim.iq_counts == [0, 0] and sim.watchdog_trips == [1, 1]
+        assert wait_for(lambda: sim.torque_commands == [1, 1])
+        clock.t = 0.059  # just inside the watchdog: still on
+        time.sleep(0.05)  # the motors' thread checks its watchdog every 5 ms
+        assert all(sim.enabled) and sim.iq_counts == [200, 200] and sim.watchdog_trips == [0, 0]
+        clock.t = 0.3  # the "crash": no 0x80, no more frames
+        assert wait_for(lambda: sim.watchdog_trips == [1, 1])
+        assert not any(sim.enabled) and sim.iq_counts == [0, 0]
     bus.shutdown()
     sniffer.frames()
 
@@ -297,32 +321,45 @@ def test_frozen_angle_and_speed_fault_after_frozen_s():
 
 
 # ---- operator stop: SIGINT / SIGTERM ----
-def _signal_when_running(sigs, delay_s):
-    """Send signals to this process once the loop's handler is in place and it has run delay_s."""
+def _signal_when_assisting(sigs, armed_ticks):
+    """Send signals to this process once the loop assists and has been armed for ``armed_ticks`` ticks (ticks,
+    not seconds: a stalled host must not move the signal into the zero). A second signal follows as soon as
+    the first has started the fade; ``sent_at_tick`` records the loop's tick index as each one is sent."""
+    sent_at_tick = []
+
+    def wait_for(condition):
+        deadline = time.monotonic() + 30
+        while not condition():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.002)
+        return True
+
     def wait_and_signal():
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            if isinstance(getattr(signal.getsignal(signal.SIGINT), "__self__", None), d.StopSignals):
-                break
-            time.sleep(0.005)
-        else:
+        if not wait_for(lambda: isinstance(getattr(signal.getsignal(signal.SIGINT), "__self__", None),
+                                           d.StopSignals)):
             return
-        time.sleep(delay_s)
-        for sig in sigs:
+        loop = signal.getsignal(signal.SIGINT).__self__.loop
+        if not wait_for(lambda: loop.state is d.LoopState.ASSIST and loop.armed_ticks >= armed_ticks):
+            return
+        for i, sig in enumerate(sigs):
+            if i and not wait_for(lambda: loop.state is d.LoopState.FADE):  # the first one is in effect
+                return
+            sent_at_tick.append(loop.tick_index)
             os.kill(os.getpid(), sig)
-            time.sleep(0.1)
     t = threading.Thread(target=wait_and_signal, daemon=True)
     t.start()
-    return t
+    return t, sent_at_tick
 
 
 @pytest.mark.parametrize("sigs", [[signal.SIGINT], [signal.SIGINT, signal.SIGINT]], ids=["fade", "second-stops-now"])
 def test_sigint_fades_out_then_switches_both_motors_off(sigs, tmp_path, capsys):
     args = dry_args(tmp_path, duration_s=None, fade_s=0.5)
     handler_before = signal.getsignal(signal.SIGINT)
-    thread = _signal_when_running(sigs, delay_s=1.4)
+    thread, sent_at_tick = _signal_when_assisting(sigs, armed_ticks=55)  # 1.1 s armed: walking, assisting
     result, frames, rows = run_dry(args, install_signals=True)
     thread.join()
+    assert len(sent_at_tick) == len(sigs)
 
     assert result.exit_code == 0 and result.loop.state is d.LoopState.OFF and result.loop.cause == "SIGINT"
     assert signal.getsignal(signal.SIGINT) is handler_before  # handlers restored
@@ -332,14 +369,22 @@ def test_sigint_fades_out_then_switches_both_motors_off(sigs, tmp_path, capsys):
     assert fade and all(r["cause"] == "SIGINT" for r in fade)
     assert abs(float(fade[0]["tau_r_nm"])) > 0.1 or abs(float(rows[-len(fade) - 2]["tau_r_nm"])) > 0.1
     n_fade = round(args.fade_s / d.CONTROL_DT_S)
+    # a loaded host that stalls the loop longer than the motors' watchdog during the fade ends it at once (the
+    # motors may have cut out), at that stalled tick, after its polls
+    cut_by_stall = float(rows[-1]["period_ms"]) > args.motor_watchdog_ms
     if len(sigs) == 1:
-        assert len(fade) == n_fade - 1  # the tick whose gain reaches 0 is the "off" one
+        # the tick whose gain reaches 0 is the "off" one, unless a stall cut the fade short
+        assert len(fade) == n_fade - 1 or (cut_by_stall and len(fade) < n_fade - 1)
+        assert all(float(r["period_ms"]) <= args.motor_watchdog_ms for r in fade[1:])
         for i, r in enumerate(fade):  # torque bounded by the falling gain
             assert abs(float(r["tau_r_nm"])) <= args.limit_nm * (1 - (i + 1) / n_fade) + 1e-6
     else:
-        assert len(fade) <= 8  # the second Ctrl-C, 0.1 s later, stops at once
-    # Fade end: 0x80 in the same tick as the last 0xA1; a second Ctrl-C: at the next tick's poll.
-    polls = 0 if len(sigs) == 1 else 2 * len(d.POLL_COMMANDS)
+        # the second Ctrl-C stops at once: off at the next tick that starts after it (its handler may run
+        # in the tick under way, after that tick's stop check), well before the fade would have ended
+        assert int(rows[-1]["tick"]) <= sent_at_tick[1] + 2
+        assert len(fade) < n_fade - 1
+    # Fade end: 0x80 in the same tick as the last 0xA1; a second Ctrl-C or a stall: at the next tick's poll.
+    polls = 0 if len(sigs) == 1 and not cut_by_stall else 2 * len(d.POLL_COMMANDS)
     assert_switched_off_right_after_last_torque_frame(frames, polls_between_max=polls)
     assert set(result.sim.off_received[-4:]) == {1, 2}
     captured = capsys.readouterr()
@@ -357,7 +402,11 @@ def test_signal_to_the_command_line_process(sig, tmp_path):
     try:
         banner = proc.stdout.readline()
         assert "zeroing" in banner
-        time.sleep(1.5)
+        # signal once the log (flushed every second) shows assistance: a time after the banner would fall
+        # into the zero on a host that stalls the process for longer than the zero lasts
+        deadline = time.monotonic() + 30
+        while ",assist," not in (log.read_text() if log.exists() else "") and time.monotonic() < deadline:
+            time.sleep(0.05)
         proc.send_signal(sig)
         out, err = proc.communicate(timeout=30)
     finally:

@@ -2,9 +2,11 @@
 check off, the side signs of the motor current, the order of the pipeline, and the CAN reply handling."""
 
 import dataclasses
+import itertools
 import math
 import threading
 import time
+import types
 from pathlib import Path
 
 import can
@@ -173,23 +175,30 @@ def _pair(channel):
     return bus, d.MotorPair(bus, (1, 2), 0.004)
 
 
-def test_replies_return_by_their_deadline_on_a_babbling_bus():
+def test_replies_return_by_their_deadline_on_a_babbling_bus(monkeypatch):
     channel = f"babble-{time.monotonic_ns()}"
     bus, motors = _pair(channel)
     talker = can.Bus(interface="virtual", channel=channel)
+    # the module's clock advances 0.1 ms per reading, whatever the host does: the deadline is counted in
+    # frames read, so a stalled test process cannot make it look missed (or kept)
+    fake_now = itertools.count()
+    monkeypatch.setattr(d, "time", types.SimpleNamespace(perf_counter=lambda: next(fake_now) * 1e-4))
+    n_queued = 20000
     try:
         # a motor left in active-reply mode (or a second tool on the bus): 20 000 unwanted replies queued
         frame = can.Message(arbitration_id=d.reply_id(1), data=bytes([0x9A, 0, 0, 0, 0, 0, 0, 0]),
                             is_extended_id=False)
-        for _ in range(20000):
+        for _ in range(n_queued):
             talker.send(frame)
-        t0 = time.perf_counter()
         got = motors._replies({(0, d.CMD_READ_ANGLE)}, 0.004)
-        elapsed = time.perf_counter() - t0
+        left = 0
+        while bus.recv(timeout=0.0) is not None:
+            left += 1
     finally:
         talker.shutdown()
         bus.shutdown()
-    assert got == {} and elapsed < 0.03  # 4 ms asked; reading all the queued frames would take far longer
+    # 4 ms asked = 40 clock readings: the clock is read on every pass, so at most 40 frames were taken
+    assert got == {} and n_queued - 40 <= left < n_queued
 
 
 def test_a_late_reply_from_an_earlier_tick_is_not_taken_as_fresh():
