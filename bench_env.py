@@ -10,11 +10,21 @@
    threads on 32 states (batched native stepping; the obs/reward Python work would still run serially).
 
 Each comparison alternates its two sides ``--repeats`` times and reports the median ratio.
+
+    python bench_env.py --backend warp --num-envs 1024 4096 8192      # on a GPU (device cuda)
+
+The MuJoCo Warp backend (smat_warp.WarpVecEnv): control steps/s per number of worlds (random actions
+drawn on the device, resets included), the share of a step spent outside the 10 physics substeps
+(observations, rewards, resets and the extra forward), and the ratio to the 32-env CPU vector env measured
+in the same run. On a GPU it also profiles one physics substep at the largest size (MuJoCo Warp's event
+tracer: collision, constraint, solver, ...) and reports the solver's iterations per world.
+``--device cpu`` runs the same on Warp's CPU device (tests only; use a few worlds).
 """
 
 from dataclasses import dataclass
 import statistics
 import time
+from typing import Literal, Optional
 
 import mujoco
 import mujoco.rollout
@@ -32,8 +42,15 @@ class Args:
     """Control steps per single-env measurement."""
     vec_steps: int = 100
     """Vector-env steps per measurement (x num_envs control steps)."""
-    num_envs: int = 32
-    """Sub-envs of the vector env (the paper's 32)."""
+    num_envs: Optional[tuple[int, ...]] = None
+    """Sub-envs of the vector env: one number for the CPU backend (default the paper's 32), one or more
+    for the Warp backend (default 1024 4096 8192)."""
+    backend: Literal["cpu", "warp"] = "cpu"
+    """cpu: SmatEnv and SmatVecEnv ([1]-[3]); warp: the MuJoCo Warp vector env."""
+    device: Optional[str] = None
+    """Warp backend: cuda, cuda:N or cpu (default cuda when available)."""
+    warp_steps: int = 200
+    """Warp backend: timed control steps per size (after 10 warm-up steps)."""
     repeats: int = 5
     """Alternations of each A/B comparison."""
     seed: int = 0
@@ -84,7 +101,115 @@ def run_bare(model, episodes, ctrls):
     return time.perf_counter() - t0
 
 
+def cpu_vec_sps(stage: int, num_envs: int, steps: int, seed: int) -> tuple[float, int]:
+    """Control steps/s of the CPU vector env (worker processes) with random excitations."""
+    vec = smat_env.make_vec_env(stage, num_envs, seed=seed)
+    rng = np.random.default_rng(seed)
+    actions = random_actions(smat_env.make_env(stage), steps * num_envs, rng)
+    vec.reset(seed=seed)
+    t0 = time.perf_counter()
+    for a in actions.reshape(steps, num_envs, -1):
+        vec.step(a)
+    sps = steps * num_envs / (time.perf_counter() - t0)
+    workers = vec.num_workers
+    vec.close()
+    return sps, workers
+
+
+def _flat_trace(trace: dict, depth: int = 0, prefix: str = "") -> list[tuple[str, float]]:
+    """MuJoCo Warp's EventTracer tree -> [(name, ms summed over calls)], two levels deep."""
+    out = []
+    for name, (events, sub) in trace.items():
+        out.append((prefix + name, float(sum(events))))
+        if depth < 1:
+            out += _flat_trace(sub, depth + 1, prefix + "  ")
+    return out
+
+
+def profile_substep(env, substeps: int = 10) -> None:
+    """One physics substep at this size, timed per MuJoCo Warp function (eager launches, not the graph)."""
+    import warp as wp
+    from mujoco_warp._src import warp_util
+
+    with wp.ScopedDevice(env.device):
+        with warp_util.EventTracer() as tracer:
+            for _ in range(substeps):
+                env._mjw.step(env._m, env._d)
+            wp.synchronize_device(env.device)
+            rows = _flat_trace(tracer.trace())
+    niter = env._d.solver_niter.numpy()
+    nefc = env._d.nefc.numpy()
+    print(f"    profile of one substep at {env.num_envs} worlds (ms, mean of {substeps}, eager launches):")
+    for name, ms in rows:
+        print(f"      {name:<34s} {ms / substeps:8.3f}")
+    print(f"    solver iterations per world: mean {niter.mean():.1f}, max {niter.max()} (opt.iterations "
+          f"{env._m.opt.iterations}); constraint rows per world: mean {nefc.mean():.0f}, max {nefc.max()} "
+          f"(njmax {env.njmax})")
+
+
+def main_warp(args: Args) -> None:
+    import torch
+
+    import smat_warp
+
+    sizes = args.num_envs or (1024, 4096, 8192)
+    device = smat_warp.resolve_device(args.device)
+    cuda = device.startswith("cuda")
+    sync = (lambda: torch.cuda.synchronize(device)) if cuda else (lambda: None)
+    print(f"Warp backend, stage {args.stage}, device {device}"
+          + (f" ({torch.cuda.get_device_name(device)})" if cuda else "")
+          + f"; {args.warp_steps} timed control steps x {smat_env.FRAME_SKIP} substeps per size", flush=True)
+    cpu_sps, workers = cpu_vec_sps(args.stage, 32, args.vec_steps, args.seed)
+    print(f"    reference: CPU SmatVecEnv(32 envs, {workers} workers) {cpu_sps:8.0f} control steps/s", flush=True)
+    for n in sizes:
+        t0 = time.perf_counter()
+        env = smat_env.make_vec_env(args.stage, n, seed=args.seed, backend="warp", device=device)
+        build_s = time.perf_counter() - t0
+        env.reset(seed=args.seed)
+        gen = torch.Generator(device=device).manual_seed(args.seed)
+        low = torch.as_tensor(env.single_action_space.low, device=device)
+        high = torch.as_tensor(env.single_action_space.high, device=device)
+        high = torch.where(low < 0, high, 0.3 * high)  # excitations in [0, 0.3] as above, exo u in [-1, 1]
+
+        def run(steps: int) -> float:
+            sync()
+            t = time.perf_counter()
+            for _ in range(steps):
+                env.step(low + (high - low) * torch.rand(n, env.adim, generator=gen, device=device))
+            sync()
+            return time.perf_counter() - t
+
+        run(10)
+        t_env = run(args.warp_steps)
+        sync()
+        t = time.perf_counter()
+        for _ in range(args.warp_steps):
+            env._launch("physics")
+        sync()
+        t_phys = time.perf_counter() - t
+        env.check_faults()
+        sps = n * args.warp_steps / t_env
+        print(f"{n:7d} worlds: {sps:9.0f} control steps/s = {sps * smat_env.FRAME_SKIP:10.0f} physics steps/s | "
+              f"physics alone {n * args.warp_steps / t_phys:9.0f} control steps/s | outside physics "
+              f"{max(0.0, 1 - t_phys / t_env):4.0%} of a step | {sps / cpu_sps:6.1f}x the CPU vector env | "
+              f"built in {build_s:.1f} s", flush=True)
+        if cuda and n == max(sizes):
+            try:
+                profile_substep(env)
+            except Exception as exc:  # the profile is extra information; never lose the numbers above
+                print(f"    (profile failed: {type(exc).__name__}: {exc})")
+        env.close()
+    print("(the first size's build time includes compiling or loading Warp's kernels)")
+    print("goal on one H100: >= 100,000 control steps/s at 8192 worlds; below 50,000 at 4096, see the profile")
+
+
 def main(args: Args) -> None:
+    if args.backend == "warp":
+        main_warp(args)
+        return
+    if args.num_envs is not None and len(args.num_envs) != 1:
+        raise SystemExit("error: the CPU backend takes one --num-envs (the vector env's size)")
+    args.num_envs = args.num_envs[0] if args.num_envs else 32
     rng = np.random.default_rng(args.seed)
     env = smat_env.make_env(args.stage)
     actions = random_actions(env, args.steps, rng)

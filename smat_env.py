@@ -313,6 +313,72 @@ def r_foot(f_r_n: float, f_l_n: float, body_weight_n: float, dt: float, threshol
     return -dt * max(0.0, (abs(f_r_n) + abs(f_l_n)) / body_weight_n - threshold)
 
 
+# Batched twins of the reward terms above, for the Warp vector env (smat_warp.py): the same formulas over
+# a leading batch axis of torch tensors (one row per world, float32 or float64), written with tensor
+# methods only so that this module does not import torch. The scalar functions stay the definition;
+# tests/test_warp_rewards.py checks each twin against them.
+def r_fwd_batch(v_m_s, v_target_m_s: float, dt: float):
+    """r_fwd per world: v (N,) -> (N,)."""
+    return dt * (-5.0 * (v_m_s - v_target_m_s) ** 2).exp()
+
+
+def r_muscle_batch(act, dt: float):
+    """r_muscle per world: act (N, n) -> (N,)."""
+    return -dt * act.mean(-1)
+
+
+def r_qpos_batch(q, q_ref, w, dt: float):
+    """r_qpos per world: q, q_ref (N, 8), w (8,) -> (N,)."""
+    e = q - q_ref
+    return dt * (w * (-8.0 * e * e).exp()).sum(-1)
+
+
+def r_qvel_batch(dq, dq_ref, rho: float, w, dt: float):
+    """r_qvel per world: dq, dq_ref (N, 8), w (8,) -> (N,)."""
+    e = dq - rho * dq_ref
+    return dt * (w * (-8.0 * e * e).exp()).sum(-1)
+
+
+def r_delta_a_batch(act, act_prev, dt: float):
+    """r_delta_a per world: act, act_prev (N, n) -> (N,)."""
+    e = act - act_prev
+    return dt * (-4.0 * e * e).exp().mean(-1)
+
+
+def r_hip_act_batch(act_hip, dt: float):
+    """r_hip_act per world: act_hip (N, 8) -> (N,)."""
+    return -dt * (act_hip * act_hip).mean(-1)
+
+
+def r_exo_stage3_batch(u, omega, dt: float, alpha_d: float):
+    """r_exo (Eq. 4) per world: u, omega (N, 2) -> (N,)."""
+    return dt * (alpha_d * u * u * (u * omega).sign()).sum(-1)
+
+
+def r_exo_stage4_batch(u, omega, dt: float, alpha: float, beta: float, lambda_s: float, delta: float,
+                       omega_s: float):
+    """r_exo (Eq. 5) per world: u, omega (N, 2) -> (N,)."""
+    w_hat = (omega / omega_s).clamp(-1.0, 1.0)
+    excess = (u.abs() - delta).clamp(min=0.0)
+    return dt * (alpha * u * w_hat - beta * u * u - lambda_s * excess * excess).sum(-1)
+
+
+def r_delta_tau_batch(u, u_prev, dt: float):
+    """r_delta_tau per world: u, u_prev (N, 2) -> (N,)."""
+    e = u - u_prev
+    return -dt * (e * e).sum(-1)
+
+
+def r_constraint_batch(joint_limit_forces, body_weight_n: float, dt: float):
+    """r_constraint per world: forces (N, k) -> (N,)."""
+    return -dt * joint_limit_forces.abs().amax(-1) / body_weight_n
+
+
+def r_foot_batch(f_r_n, f_l_n, body_weight_n: float, dt: float, threshold: float):
+    """r_foot per world: f_r, f_l (N,) -> (N,)."""
+    return -dt * ((f_r_n.abs() + f_l_n.abs()) / body_weight_n - threshold).clamp(min=0.0)
+
+
 # --------------------------------------------------------------------------------------------------
 # Stage configuration (Algorithm 1, Table I)
 # --------------------------------------------------------------------------------------------------
@@ -1376,9 +1442,29 @@ class SmatVecEnv(VectorEnv):
 
 
 def make_vec_env(stage: int, num_envs: int, seed: Optional[int] = None, num_workers: Optional[int] = None,
-                 **overrides: Any) -> SmatVecEnv:
-    """A SmatVecEnv of ``num_envs`` stage-``stage`` envs (``overrides`` as in make_env)."""
-    return SmatVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, num_workers=num_workers)
+                 backend: str = "cpu", device: Any = None, njmax: Optional[int] = None,
+                 nconmax: Optional[int] = None, **overrides: Any):
+    """``num_envs`` stage-``stage`` envs (``overrides`` as in make_env) on one of two backends.
+
+    ``backend="cpu"`` (default): a SmatVecEnv of SmatEnvs in ``num_workers`` processes, numpy in and out.
+    ``backend="warp"``: a ``smat_warp.WarpVecEnv`` stepping all worlds with MuJoCo Warp on ``device``
+    ('cuda', 'cuda:N' or 'cpu'; None = 'cuda' when available), torch tensors in and out; ``njmax`` /
+    ``nconmax`` size its constraint and contact buffers (see smat_warp). Needs requirements-gpu.txt.
+    """
+    if backend == "cpu":
+        if device not in (None, "cpu"):
+            raise ValueError(f"device={device!r} needs backend='warp'; the CPU vector env runs on CPU processes")
+        if njmax is not None or nconmax is not None:
+            raise ValueError("njmax / nconmax size MuJoCo Warp's buffers and need backend='warp'")
+        return SmatVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, num_workers=num_workers)
+    if backend == "warp":
+        if num_workers is not None:
+            raise ValueError("num_workers is for backend='cpu'; the Warp backend steps all worlds in one process")
+        import smat_warp  # imported here: only the Warp backend needs warp, mujoco_warp and torch
+
+        return smat_warp.WarpVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, device=device,
+                                    njmax=njmax, nconmax=nconmax)
+    raise ValueError(f"backend must be 'cpu' or 'warp', got {backend!r}")
 
 
 # --------------------------------------------------------------------------------------------------
