@@ -191,7 +191,7 @@ def main_warp(args: Args) -> None:
         sps = n * args.warp_steps / t_env
         print(f"{n:7d} worlds: {sps:9.0f} control steps/s = {sps * smat_env.FRAME_SKIP:10.0f} physics steps/s | "
               f"physics alone {n * args.warp_steps / t_phys:9.0f} control steps/s | outside physics "
-              f"{max(0.0, 1 - t_phys / t_env):4.0%} of a step | {sps / cpu_sps:6.1f}x the CPU vector env | "
+              f"{max(0.0, 1 - t_phys / t_env):4.0%} of a step | {sps / cpu_sps:6.3g}x the CPU vector env | "
               f"built in {build_s:.1f} s", flush=True)
         if cuda and n == max(sizes):
             try:

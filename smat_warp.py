@@ -31,10 +31,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 import smat_env
-from smat_env import (
-    CONTROL_DT_S, CRITIC_OBS_DIM, EXO_OBS_DIM, FRAME_SKIP, HUMAN_OBS_DIM, IMITATION_COORDS, N_MUSCLES,
-    REWARD_TERMS, TAU_MAX_PEAK_NM, StageConfig,
-)
+from smat_env import CONTROL_DT_S, EXO_OBS_DIM, FRAME_SKIP, METRICS, N_MUSCLES, REWARD_TERMS, TAU_MAX_PEAK_NM, StageConfig
 
 DEFAULT_NJMAX = 192
 """Constraint rows per world. CPU MuJoCo reaches 40-99 rows for this model; Warp's default (64) overflows."""
@@ -128,7 +125,7 @@ class WarpVecEnv(VectorEnv):
       bool (N,).
     * ``infos`` (every key always present, so that no host synchronisation decides what is returned):
       ``reward_terms`` {name: (N,)} unweighted, every ``smat_env.REWARD_TERMS``; ``reward_weights``
-      {name: (N,)}; ``metrics`` {``forward_speed_m_s``, ``imitation_rmse_rad``: (N,)} of this step;
+      {name: (N,)}; ``metrics`` {name: (N,)} of this step for every ``smat_env.METRICS``;
       ``final_obs`` dict of (N, dim) with mask ``_final_obs`` = terminated | truncated; ``episode`` =
       {``r``, ``l``, ``reward_terms`` (per-episode sums), ``metrics`` (per-episode means)} with mask
       ``_episode``. Rows outside a mask hold no valid value (zeros, or the unreset observation) and must
@@ -250,7 +247,10 @@ class WarpVecEnv(VectorEnv):
         self._ep_return = torch.zeros(n, dtype=f64, device=dev)
         self._ep_len = torch.zeros(n, dtype=torch.long, device=dev)
         self._ep_terms = torch.zeros(n, len(REWARD_TERMS), dtype=f64, device=dev)
-        self._ep_metrics = torch.zeros(n, 2, dtype=f64, device=dev)
+        self._ep_metrics = torch.zeros(n, len(METRICS), dtype=f64, device=dev)
+        # Forward root positions (world -y, m) over the last speed window: SmatEnv's slow-walking rule.
+        self._speed_window = probe._speed_window
+        self._fwd_pos = torch.zeros(n, self._speed_window + 1, dtype=f64, device=dev)
         self._gen = torch.Generator(device=dev)
         if seed is None:
             self._gen.seed()
@@ -268,6 +268,7 @@ class WarpVecEnv(VectorEnv):
             self._fault_slot = 0
 
         self._graphs: dict[str, Any] = {}
+        self._streams: dict[int, Any] = {}  # torch stream handle -> the Warp stream wrapping it
         t0 = time.perf_counter()
         self._build_launchers()
         self.compile_s = time.perf_counter() - t0  # kernel compile (cold) or load (cached) + graph capture
@@ -305,7 +306,10 @@ class WarpVecEnv(VectorEnv):
                 getattr(self, f"_{name}_fn")()
             return
         # Run on torch's current stream, so that Warp and the torch code around it stay in order.
-        stream = wp.stream_from_torch(self._torch.cuda.current_stream(self._dev))
+        torch_stream = self._torch.cuda.current_stream(self._dev)
+        stream = self._streams.get(torch_stream.cuda_stream)
+        if stream is None:
+            stream = self._streams[torch_stream.cuda_stream] = wp.stream_from_torch(torch_stream)
         graph = self._graphs.get(name)
         with wp.ScopedDevice(self.device), wp.ScopedStream(stream, sync_enter=False):
             if graph is not None:
@@ -446,6 +450,7 @@ class WarpVecEnv(VectorEnv):
         self._set_reference_state(everyone, phase)
         self._launch("forward")
         self._reset_exo_history(everyone)
+        self._fwd_pos.copy_((-self._qpos[:, 1:2]).double().expand(-1, self._speed_window + 1))
         self._ep_return.zero_()
         self._ep_len.zero_()
         self._ep_terms.zero_()
@@ -495,10 +500,15 @@ class WarpVecEnv(VectorEnv):
         terms = self._reward_terms(q, dq, q_ref, dq_ref, act, act_prev, self._u, u_prev)
         reward = terms @ self._w
         angle_err = (q[:, self._angle_idx] - q_ref[:, self._angle_idx]).abs()
-        terminated = (self._qpos[:, 2] < self.config.fall_height_m) | (
-            angle_err.amax(1) > self.config.max_joint_error_rad)
-        truncated = self._t >= self.config.max_episode_steps
-        metrics = torch.stack([-self._qvel[:, 1], angle_err.square().mean(1).sqrt()], 1)
+        # Slow walking: mean forward speed over the last full window (x_t - x_{t-w}) / (w dt), as SmatEnv.
+        w, cfg = self._speed_window, self.config
+        self._fwd_pos.scatter_(1, (self._t % (w + 1)).unsqueeze(1), (-self._qpos[:, 1:2]).double())
+        x_old = self._fwd_pos.gather(1, ((self._t - w) % (w + 1)).unsqueeze(1)).squeeze(1)
+        mean_speed = (-self._qpos[:, 1].double() - x_old) / (w * CONTROL_DT_S)
+        slow = (self._t >= w) & (mean_speed < cfg.min_mean_speed_m_s) & (cfg.min_mean_speed_m_s > 0)
+        terminated = (self._qpos[:, 2] < cfg.fall_height_m) | (angle_err.amax(1) > cfg.max_joint_error_rad) | slow
+        truncated = self._t >= cfg.max_episode_steps
+        metrics = torch.stack([-self._qvel[:, 1], angle_err.square().mean(1).sqrt()], 1)  # METRICS order
         final_obs = self._observe(phase)
 
         # Faults of this step, before reset_data clears the worlds' overflow flags.
@@ -519,8 +529,7 @@ class WarpVecEnv(VectorEnv):
         episode = {
             "r": torch.where(done, self._ep_return, zero).float(), "l": ep_len,
             "reward_terms": {k: ep_terms[:, j] for j, k in enumerate(REWARD_TERMS)},
-            "metrics": {"forward_speed_m_s": metric_means[:, 0].float(),
-                        "imitation_rmse_rad": metric_means[:, 1].float()},
+            "metrics": {k: metric_means[:, j].float() for j, k in enumerate(METRICS)},
         }
         keep = ~done
         self._ep_return *= keep
@@ -536,6 +545,7 @@ class WarpVecEnv(VectorEnv):
         self._set_reference_state(done, self._phase0)
         self._launch("forward")
         self._reset_exo_history(done)
+        self._fwd_pos = torch.where(d1, (-self._qpos[:, 1:2]).double(), self._fwd_pos)
         reset_obs = self._observe(self._phase())
         obs = {k: torch.where(d1, reset_obs[k], final_obs[k]) for k in final_obs}
 
@@ -543,7 +553,7 @@ class WarpVecEnv(VectorEnv):
             "reward_terms": {k: terms[:, j] for j, k in enumerate(REWARD_TERMS)},
             "_reward_terms": self._ones,
             "reward_weights": self._weights_out, "_reward_weights": self._ones,
-            "metrics": {"forward_speed_m_s": metrics[:, 0], "imitation_rmse_rad": metrics[:, 1]},
+            "metrics": {k: metrics[:, j] for j, k in enumerate(METRICS)},
             "_metrics": self._ones,
             "final_obs": final_obs, "_final_obs": done,
             "episode": episode, "_episode": done,
@@ -611,7 +621,7 @@ class WarpVecEnv(VectorEnv):
     def close_extras(self, **kwargs: Any) -> None:
         if self._cuda:
             self._torch.cuda.synchronize(self._dev)
-        self._graphs = {}
+        self._graphs, self._streams = {}, {}
         self._probe.close()
         for name in ("_m", "_d", "_reset_mask_wp"):
             if hasattr(self, name):

@@ -60,17 +60,6 @@ def random_actions(rng, adim, n=N):
     return a
 
 
-def cpu_metrics(env, info):
-    """SmatEnv's per-step metrics (from its info once it reports them, else recomputed from its state)."""
-    if "metrics" in info:
-        return info["metrics"]
-    q, _ = env._imitation_coords()
-    q_ref, _ = env.reference.lookup(env.phase)
-    idx = env._angle_idx
-    return {"forward_speed_m_s": -env.data.qvel[1],
-            "imitation_rmse_rad": float(np.sqrt(np.mean((q[idx] - q_ref[idx]) ** 2)))}
-
-
 # ---- spaces and reset -------------------------------------------------------------------------------
 @pytest.mark.parametrize("stage", [1, 4])
 def test_spaces_match_smat_vec_env(warp_envs, stage):
@@ -120,19 +109,24 @@ def test_step_parity_first_control_steps(warp_envs, stage):
         for k in se.REWARD_TERMS:
             np.testing.assert_allclose(infos["reward_terms"][k].cpu().numpy(), [o[4]["reward_terms"][k] for o in out],
                                        atol=TERM_TOL, rtol=0, err_msg=f"{k} at step {t}")
-        for k in ("forward_speed_m_s", "imitation_rmse_rad"):
-            cpu = np.array([cpu_metrics(c, o[4])[k] for c, o in zip(cpus, out)])
+        assert set(infos["metrics"]) == set(se.METRICS)
+        for k in se.METRICS:
+            cpu = np.array([o[4]["metrics"][k] for o in out])
             np.testing.assert_allclose(infos["metrics"][k].cpu().numpy(), cpu, atol=STEP_TOL, rtol=STEP_TOL)
         assert terminated.tolist() == [o[2] for o in out] and truncated.tolist() == [o[3] for o in out]
         assert not infos["_final_obs"].any() and not infos["_episode"].any()
     np.testing.assert_allclose(infos["reward_weights"]["r_qpos"].cpu().numpy(), cpus[0].weights["r_qpos"])
 
 
-def test_termination_step_matches_smat_env(warp_envs):
+@pytest.mark.parametrize("overrides", [
+    {},  # falls (root height) at steps 11, 18, 11
+    {"speed_window_s": 0.1, "min_mean_speed_m_s": 1.0},  # world 1 too slow at step 8 (0.985 m/s), falls
+], ids=["fall", "slow"])
+def test_termination_step_matches_smat_env(overrides):
     """With zero excitation the model collapses; both simulators end each episode at the same step."""
-    env = warp_envs[1]
+    env = se.make_vec_env(1, N, seed=0, backend="warp", device=DEVICE, **overrides)
     env.reset(options={"phase": PHASES})
-    cpus, _ = cpu_envs(1)
+    cpus, _ = cpu_envs(1, **overrides)
     first_warp, first_cpu = [None] * N, [None] * N
     zeros = np.zeros((N, env.adim))
     for t in range(1, 26):
@@ -146,6 +140,7 @@ def test_termination_step_matches_smat_env(warp_envs):
             break
     assert None not in first_cpu, "the CPU reference did not fall within 25 steps"
     assert first_warp == first_cpu
+    env.close()
 
 
 def test_autoreset_and_final_obs_bookkeeping():
