@@ -2,7 +2,8 @@
 CPU device with a few worlds (SMAT_WARP_TEST_DEVICE=cuda runs the same tests on a GPU).
 
 Warp simulates in float32, SmatEnv in float64, so trajectories agree closely for a few control steps and
-then drift apart (a grazing contact can split them): the parity tests compare short horizons only.
+then drift apart (a grazing contact, or one more float32 Newton iteration, can split them): the parity
+tests compare short horizons only.
 Tolerances, measured margins about 4x: observations |warp - cpu| <= 1e-4 (1 + |cpu|) after a reset and
 5e-3 (1 + |cpu|) over the first 5 control steps (largest seen 1.4e-3, a joint velocity); each unweighted
 reward term within 2e-5 and the reward within 5e-5 (largest seen 1.5e-6 and 1.4e-6; terms are O(dt)).
@@ -92,13 +93,20 @@ def test_random_reset_is_seeded(warp_envs):
 
 
 # ---- stepping ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize("stage", [1, 4])
-def test_step_parity_first_control_steps(warp_envs, stage):
-    env = warp_envs[stage]
+@pytest.mark.parametrize("stage, overrides", [
+    (1, None), (4, None),
+    (4, {"tau_max_nm": 10.0, "weights": {"r_exo": 0.5, "r_foot": 2.0}, "target_speed_m_s": 1.0}),
+], ids=["stage1", "stage4", "stage4-overrides"])
+def test_step_parity_first_control_steps(warp_envs, stage, overrides):
+    env = warp_envs[stage] if overrides is None else se.make_vec_env(stage, N, backend="warp", device=DEVICE,
+                                                                     **overrides)
     env.reset(options={"phase": PHASES})
-    cpus, _ = cpu_envs(stage)
+    cpus, _ = cpu_envs(stage, **(overrides or {}))
     rng = np.random.default_rng(stage)
-    for t in range(5):
+    # With these overrides world 2 splits at step 3: one more float32 Newton iteration in Warp moves
+    # qacc of mtp_angle_l from -989 (CPU MuJoCo's value) to +928 rad/s^2 (README_warp.md); 2 steps suffice
+    # to show that the overrides reach the physics and the rewards.
+    for t in range(5 if overrides is None else 2):
         a = random_actions(rng, env.adim)
         obs, reward, terminated, truncated, infos = env.step(torch.as_tensor(a, dtype=torch.float32))
         out = [c.step(a[i]) for i, c in enumerate(cpus)]
@@ -115,7 +123,10 @@ def test_step_parity_first_control_steps(warp_envs, stage):
             np.testing.assert_allclose(infos["metrics"][k].cpu().numpy(), cpu, atol=STEP_TOL, rtol=STEP_TOL)
         assert terminated.tolist() == [o[2] for o in out] and truncated.tolist() == [o[3] for o in out]
         assert not infos["_final_obs"].any() and not infos["_episode"].any()
-    np.testing.assert_allclose(infos["reward_weights"]["r_qpos"].cpu().numpy(), cpus[0].weights["r_qpos"])
+    for k in se.REWARD_TERMS:
+        np.testing.assert_allclose(infos["reward_weights"][k].cpu().numpy(), cpus[0].weights[k])
+    if overrides is not None:
+        env.close()
 
 
 @pytest.mark.parametrize("overrides", [
@@ -165,10 +176,10 @@ def test_autoreset_and_final_obs_bookkeeping():
     assert terminated.cpu().numpy().tolist() == done.tolist() and not truncated.any()
     assert infos["_final_obs"].cpu().numpy().tolist() == done.tolist()
     assert infos["_episode"].cpu().numpy().tolist() == done.tolist()
+    np_ = lambda t: t.cpu().numpy()  # noqa: E731
     for k in ("human", "exo", "critic"):
-        np.testing.assert_allclose(infos["final_obs"][k][done].cpu().numpy(), twin_obs1[k][done].cpu().numpy(),
-                                   atol=1e-6)
-        np.testing.assert_allclose(obs[k][~done].cpu().numpy(), twin_obs1[k][~done].cpu().numpy(), atol=1e-6)
+        np.testing.assert_allclose(np_(infos["final_obs"][k])[done], np_(twin_obs1[k])[done], atol=1e-6)
+        np.testing.assert_allclose(np_(obs[k])[~done], np_(twin_obs1[k])[~done], atol=1e-6)
     ep = infos["episode"]
     np.testing.assert_allclose(ep["r"].cpu().numpy()[done], twin_r1.cpu().numpy()[done], atol=1e-6)
     assert ep["l"].cpu().numpy().tolist() == done.astype(int).tolist()
@@ -188,8 +199,7 @@ def test_autoreset_and_final_obs_bookkeeping():
     obs2, r2, terminated2, truncated2, infos2 = env.step(a[1])
     alive = ~done
     assert truncated2.cpu().numpy().tolist() == alive.tolist()
-    np.testing.assert_allclose(infos2["final_obs"]["critic"][alive].cpu().numpy(),
-                               twin_obs2["critic"][alive].cpu().numpy(), atol=1e-6)
+    np.testing.assert_allclose(np_(infos2["final_obs"]["critic"])[alive], np_(twin_obs2["critic"])[alive], atol=1e-6)
     ep2 = infos2["episode"]
     assert ep2["l"].cpu().numpy()[alive].tolist() == [2] * int(alive.sum())
     np.testing.assert_allclose(ep2["r"].cpu().numpy()[alive], (twin_r1 + twin_r2).cpu().numpy()[alive], atol=1e-5)
