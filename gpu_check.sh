@@ -77,11 +77,11 @@ print(f"python {sys.version.split()[0]} torch {torch.__version__} (cuda {torch.c
 EOF
 
 # ---- 1. the Warp tests on the GPU (this also compiles the kernels of both models, cached afterwards) ----
-SMAT_WARP_TEST_DEVICE=$DEVICE step "pytest tests/test_warp_env.py on $DEVICE" 240 \
+SMAT_WARP_TEST_DEVICE=$DEVICE step "pytest tests/test_warp_env.py on $DEVICE" 300 \
   python3 -m pytest -q -x -p no:cacheprovider tests/test_warp_env.py
 
 # ---- 2. environment throughput ------------------------------------------------------------------------
-step "bench_env --backend warp" 170 python3 bench_env.py --backend warp --device "$DEVICE" --num-envs "${SIZES[@]}" --warp-steps 100
+step "bench_env --backend warp" 150 python3 bench_env.py --backend warp --device "$DEVICE" --num-envs "${SIZES[@]}" --warp-steps 100
 
 # ---- 3. training throughput (bench_train.py gains --backend with the stage scripts' Warp support) --------
 # has_flag SCRIPT... FLAG: whether the script's --help lists FLAG (the scripts gain flags in other branches)
@@ -89,7 +89,7 @@ has_flag() { local flag=${*: -1} help; help=$(python3 "${@:1:$#-1}" --help 2>/de
 device_flag() { has_flag "$@" --device && echo "--device $DEVICE"; }
 if has_flag bench_train.py throughput --backend; then
   # shellcheck disable=SC2046
-  step "bench_train throughput --backend warp" 150 python3 bench_train.py throughput --backend warp \
+  step "bench_train throughput --backend warp" 120 python3 bench_train.py throughput --backend warp \
     $(device_flag bench_train.py throughput)
 else
   log "SKIP bench_train: this bench_train.py has no --backend option yet"
@@ -99,7 +99,7 @@ fi
 if has_flag stage1_gait.py --backend; then
   RUN=/tmp/smat_stage1_warp
   rm -rf "$RUN"
-  step "stage1_gait --backend warp" $(( $(left) - 25 )) python3 stage1_gait.py --backend warp $(device_flag stage1_gait.py) --seed 1 \
+  step "stage1_gait --backend warp" $(( $(left) - 20 )) python3 stage1_gait.py --backend warp $(device_flag stage1_gait.py) --seed 1 \
     --save "$OUT/stage1_warp.pt" --run-dir "$RUN"
   progress=$(ls "$RUN"/*/progress.csv 2>/dev/null | head -1)
   if [[ -n "$progress" ]]; then

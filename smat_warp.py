@@ -431,6 +431,8 @@ class WarpVecEnv(VectorEnv):
         torch = self._torch
         self._check_open()
         if seed is not None:
+            if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
+                raise ValueError(f"WarpVecEnv.reset takes one int seed (of its phase generator), got {seed!r}")
             self._gen.manual_seed(int(seed))
         if options:
             unknown = set(options) - {"phase"}
