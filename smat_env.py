@@ -1,6 +1,7 @@
 """SMAT simulation environment: a 26-muscle MuJoCo human with a bilateral hip exoskeleton.
 
-This module is the simulation of the paper (Sec. II-A/B, Eq. 1-8, Table I) and nothing else:
+This module is the simulation of the paper (Sec. II-A/B, Eq. 1-8, Table I), and the few things the four
+stage scripts share beside it (they import only this module):
 
 * ``build_model(exo_attached)`` loads myo-sim's ``myolegs26`` (26 muscles, 13 per side), fixes its scene
   (floor at z = 0, no invisible pedestal) and, for Stages 2-4, grafts ``assets/hip_exo.xml`` (5.94 kg) onto
@@ -17,8 +18,15 @@ This module is the simulation of the paper (Sec. II-A/B, Eq. 1-8, Table I) and n
   core) through shared memory, with same-step autoreset (see its docstring).
 * ``ReferenceGait`` / ``load_reference(path)`` read the imitation reference (our ``assets/`` file built
   from Fukuchi et al. 2018, a MyoAssist-style ``.npz`` or an OpenSim-named CSV).
-* ``ExoObsHistory`` builds the exo actor's 18-number observation; ``deploy_exo.py`` uses the same class
-  on the real device, so simulation and hardware cannot disagree about its order.
+* ``ExoObsHistory`` (the exo actor's 18-number observation), ``ExoPolicy`` (the exported NumPy actor), the
+  control period and the torque constants live in ``exo_contract.py`` (NumPy only, also imported by
+  ``deploy_exo.py`` on the device) and are re-exported here, so simulation and hardware cannot disagree.
+* For the stage scripts: versioned, atomic checkpoints (``save_checkpoint`` / ``load_checkpoint``, errors
+  as ``CheckpointError``), argument checks (``check_training_args``, ``usage_error``), the training device
+  (``resolve_device``), Ctrl-C / SIGTERM handling (``StopRequest``), per-iteration episode statistics
+  (``EpisodeLog``) and the run log (``RunLogger``: TensorBoard, progress.csv, learning_curve.png).
+* ``make_vec_env(..., backend="warp")`` hands over to ``smat_warp.py``, the MuJoCo Warp version of the vector
+  env (GPU), which uses this module's model builder, reward definitions and layouts.
 
 Conventions: forward is world -y, up is +z; angles in rad, positive = hip flexion, knee extension
 (knee flexion is negative), ankle dorsiflexion; exo commands u in [-1, 1], torque = u * tau_max, positive =
@@ -27,6 +35,7 @@ flexion.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import copy
 import dataclasses
@@ -36,12 +45,18 @@ import multiprocessing as mp
 import os
 import sys
 import warnings
+import weakref
 from dataclasses import dataclass, field
 from multiprocessing import shared_memory
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
+
+from exo_contract import (  # noqa: F401  (re-exported: the stage scripts and tests import them from here)
+    CONTROL_DT_S, EXO_OBS_DIM, EXO_OBS_LAYOUT, EXO_POLICY_FORMAT, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy,
+    atomic_write,
+)
 
 # Offscreen rendering needs a GL backend chosen before mujoco is imported; EGL works headless.
 if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
@@ -62,9 +77,8 @@ DEFAULT_REFERENCE = ASSETS_DIR / "reference_gait.csv"
 # --------------------------------------------------------------------------------------------------
 SIM_TIMESTEP_S = 0.002  # MuJoCo step of myolegs26
 FRAME_SKIP = 10  # substeps per control step
-CONTROL_DT_S = SIM_TIMESTEP_S * FRAME_SKIP  # 0.02 s: the paper's 50 Hz control (Delta t)
+assert SIM_TIMESTEP_S * FRAME_SKIP == CONTROL_DT_S  # 0.02 s: the paper's 50 Hz control (exo_contract)
 TARGET_SPEED_M_S = 1.25  # v*
-TAU_MAX_PEAK_NM = 25.0  # MyActuator X8-25 peak torque, Stage 4's tau_max
 GRAVITY_M_S2 = 9.81
 
 MUSCLES = tuple(
@@ -106,147 +120,9 @@ REWARD_TERMS = (
 METRICS = ("forward_speed_m_s", "imitation_rmse_rad")
 
 # --------------------------------------------------------------------------------------------------
-# The exo actor's observation (paper Sec. II-A): 18 numbers, shared with deploy_exo.py
+# The exo actor's observation (paper Sec. II-A) and the exported policy: in exo_contract (NumPy only, shared
+# with deploy_exo.py on the device), re-exported here: EXO_OBS_LAYOUT, EXO_OBS_DIM, ExoObsHistory, ExoPolicy
 # --------------------------------------------------------------------------------------------------
-EXO_OBS_LAYOUT = tuple(
-    [f"{k}_t-{lag}" if lag else f"{k}_t" for lag in (0, 1, 2) for k in ("q_r", "q_l", "dq_r", "dq_l")]
-    + [f"u_{s}_t-{lag}" for lag in (1, 2, 3) for s in ("r", "l")]
-)
-EXO_OBS_DIM = len(EXO_OBS_LAYOUT)  # 18
-
-
-class ExoObsHistory:
-    """Three-step history that forms the exo actor's 18-number observation.
-
-    Order (``EXO_OBS_LAYOUT``)::
-
-        [q_r, q_l, dq_r, dq_l](t), [...](t-1), [...](t-2), [u_r, u_l](t-1), (t-2), (t-3)
-
-    q = hip flexion angle (rad, flexion positive), dq = its angular velocity (rad/s), u = the actor's own
-    normalized torque command in [-1, 1] (as commanded by the policy, before any hardware safety
-    shaping). Use: at every control tick ``push_state`` the newest hip state, read ``observation()``, run
-    the policy, then ``push_action`` its command. ``reset`` fills the state history with the current state
-    and the action history with zeros.
-    """
-
-    def __init__(self) -> None:
-        self._obs = np.zeros(EXO_OBS_DIM, dtype=np.float64)
-
-    def reset(self, q_r: float, q_l: float, dq_r: float, dq_l: float) -> None:
-        self._obs[0:12] = np.tile([q_r, q_l, dq_r, dq_l], 3)
-        self._obs[12:18] = 0.0
-
-    def push_state(self, q_r: float, q_l: float, dq_r: float, dq_l: float) -> None:
-        self._obs[4:12] = self._obs[0:8]
-        self._obs[0] = q_r
-        self._obs[1] = q_l
-        self._obs[2] = dq_r
-        self._obs[3] = dq_l
-
-    def push_action(self, u_r: float, u_l: float) -> None:
-        self._obs[14:18] = self._obs[12:16]
-        self._obs[12] = u_r
-        self._obs[13] = u_l
-
-    def observation(self) -> np.ndarray:
-        """A copy of the current 18-number observation (float64)."""
-        return self._obs.copy()
-
-    @property
-    def last_action(self) -> np.ndarray:
-        """[u_r, u_l] pushed last (the command being applied now)."""
-        return self._obs[12:14]
-
-
-EXO_POLICY_FORMAT = "smat-exo-policy-v1"
-
-
-class ExoPolicy:
-    """The trained exo actor pi_e in plain NumPy (no torch), for deployment and offline evaluation.
-
-    Deterministic action: ``u = clip(MLP(clip((o - mean) / sqrt(var + eps), -clip, clip)), -1, 1)`` with the
-    MLP 18 -> 128 -> 64 -> 2, tanh hidden layers, linear output (the mean of the Gaussian policy trained by
-    the stage scripts). ``o`` is the 18-number observation of ``ExoObsHistory``.
-
-    Files: ``ExoPolicy.from_checkpoint("stage4.pt")`` reads a stage checkpoint (needs torch);
-    ``save(path)`` / ``load(path)`` use an ``.npz`` with keys ``format`` (= EXO_POLICY_FORMAT), ``W0 b0 W1
-    b1 W2 b2``, ``obs_mean obs_var obs_clip obs_eps``, ``stage`` and ``source``.
-    """
-
-    def __init__(self, weights: list[tuple[np.ndarray, np.ndarray]], obs_mean: np.ndarray, obs_var: np.ndarray,
-                 obs_clip: float = 10.0, obs_eps: float = 1e-8, stage: int = 0, source: str = "") -> None:
-        shapes = [(w.shape, b.shape) for w, b in weights]
-        expected = [((128, EXO_OBS_DIM), (128,)), ((64, 128), (64,)), ((2, 64), (2,))]
-        if shapes != expected:
-            raise ValueError(f"exo policy layers have shapes {shapes}; expected {expected}")
-        if np.shape(obs_mean) != (EXO_OBS_DIM,) or np.shape(obs_var) != (EXO_OBS_DIM,):
-            raise ValueError(f"exo normaliser statistics must have shape ({EXO_OBS_DIM},), got "
-                             f"{np.shape(obs_mean)} and {np.shape(obs_var)}")
-        arrays = [a for wb in weights for a in wb] + [np.asarray(obs_mean), np.asarray(obs_var)]
-        if not all(np.all(np.isfinite(a)) for a in arrays):
-            raise ValueError("exo policy weights or normaliser statistics contain NaN or inf")
-        self.weights = [(np.asarray(w, np.float64), np.asarray(b, np.float64)) for w, b in weights]
-        self.obs_mean = np.asarray(obs_mean, np.float64)
-        self.obs_scale = 1.0 / np.sqrt(np.asarray(obs_var, np.float64) + obs_eps)
-        self.obs_var = np.asarray(obs_var, np.float64)
-        self.obs_clip, self.obs_eps = float(obs_clip), float(obs_eps)
-        self.stage, self.source = int(stage), str(source)
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        """[u_r, u_l] in [-1, 1] for one 18-number observation (or a batch of shape (N, 18))."""
-        x = np.clip((np.asarray(obs, np.float64) - self.obs_mean) * self.obs_scale, -self.obs_clip, self.obs_clip)
-        (w0, b0), (w1, b1), (w2, b2) = self.weights
-        h = np.tanh(x @ w0.T + b0)
-        h = np.tanh(h @ w1.T + b1)
-        return np.clip(h @ w2.T + b2, -1.0, 1.0)
-
-    @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike) -> "ExoPolicy":
-        """Read the exo actor and its normaliser from a stage checkpoint (``stage3.pt`` / ``stage4.pt``)."""
-        ckpt = load_checkpoint(path, expected_stage=(3, 4))
-        p = Path(path)
-        if ckpt["exo"] is None:
-            raise ValueError(f"{p}: a stage {ckpt.get('stage')} checkpoint has no exo actor (train Stage 3 first)")
-        sd = ckpt["exo"]
-        try:
-            weights = [(sd[f"mean_net.{i}.weight"].double().numpy(), sd[f"mean_net.{i}.bias"].double().numpy())
-                       for i in (0, 2, 4)]
-            norm = ckpt["normalizer"]["exo"]
-            mean, var = norm["mean"].double().numpy(), norm["var"].double().numpy()
-        except (KeyError, TypeError, AttributeError) as exc:
-            raise ValueError(f"{p}: exo actor or its normaliser is incomplete (missing {exc})") from exc
-        return cls(weights, mean, var, float(norm.get("clip", 10.0)), float(norm.get("epsilon", 1e-8)),
-                   stage=int(ckpt.get("stage", 0)), source=p.name)
-
-    def save(self, path: str | os.PathLike) -> None:
-        """Write the ``.npz`` form atomically (tmp file + rename)."""
-        arrays = {f"{n}{i}": a for i, (w, b) in enumerate(self.weights) for n, a in (("W", w), ("b", b))}
-        atomic_write(path, lambda f: np.savez(
-            f, format=np.array(EXO_POLICY_FORMAT), obs_mean=self.obs_mean, obs_var=self.obs_var,
-            obs_clip=np.array(self.obs_clip), obs_eps=np.array(self.obs_eps), stage=np.array(self.stage),
-            source=np.array(self.source), **arrays))
-
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> "ExoPolicy":
-        """Read an exported ``.npz`` (or a stage checkpoint ``.pt``, which needs torch)."""
-        p = Path(path)
-        if p.suffix == ".pt":
-            return cls.from_checkpoint(p)
-        if not p.exists():
-            raise FileNotFoundError(f"exo policy file not found: {p}")
-        try:
-            z = np.load(p, allow_pickle=False)
-        except Exception as exc:
-            raise ValueError(f"{p}: not a readable .npz exo policy ({exc})") from exc
-        with z:
-            fmt = str(z["format"]) if "format" in z.files else None
-            if fmt != EXO_POLICY_FORMAT:
-                raise ValueError(f"{p}: format {fmt!r}, expected {EXO_POLICY_FORMAT!r}")
-            missing = [k for k in ("W0", "b0", "W1", "b1", "W2", "b2", "obs_mean", "obs_var") if k not in z.files]
-            if missing:
-                raise ValueError(f"{p}: missing arrays {missing}")
-            return cls([(z[f"W{i}"], z[f"b{i}"]) for i in range(3)], z["obs_mean"], z["obs_var"],
-                       float(z["obs_clip"]), float(z["obs_eps"]), int(z["stage"]), str(z["source"]))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -871,8 +747,21 @@ HUMAN_OBS_LAYOUT = (
     ("muscle_force", 26), ("foot_force_bw", 4), ("phase_sin_cos", 2),
 )
 HUMAN_OBS_DIM = sum(n for _, n in HUMAN_OBS_LAYOUT)  # 145 (+2 exo torques in Stage 4)
+HUMAN_OBS_EXO_TORQUE_LAYOUT = (("exo_torque", 2),)  # Stage 4 appends the current normalized torques [u_r, u_l]
 CRITIC_EXTRA_LAYOUT = (("tau_max_frac", 1), ("exo_attached", 1), ("exo_abduction_q", 2), ("exo_abduction_dq", 2))
-CRITIC_OBS_DIM = HUMAN_OBS_DIM + EXO_OBS_DIM + sum(n for _, n in CRITIC_EXTRA_LAYOUT)  # 169 in every stage
+# The critic sees the human part (without the Stage 4 torques: its input is the same in every stage), the
+# exo observation and the extras.
+CRITIC_OBS_LAYOUT = (("human", HUMAN_OBS_DIM), ("exo", EXO_OBS_DIM)) + CRITIC_EXTRA_LAYOUT
+CRITIC_OBS_DIM = sum(n for _, n in CRITIC_OBS_LAYOUT)  # 169 in every stage
+
+
+def layout_slices(layout: tuple[tuple[str, int], ...]) -> dict[str, slice]:
+    """Name -> slice of each quantity in an observation laid out as ``layout`` ((name, size), ...)."""
+    out, start = {}, 0
+    for name, size in layout:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
 
 
 class SmatEnv(gym.Env):
@@ -963,10 +852,14 @@ class SmatEnv(gym.Env):
         high = np.ones(N_MUSCLES + self.n_exo, dtype=np.float32)
         self.action_space = spaces.Box(low, high, dtype=np.float32)
 
+        self.human_obs_layout = HUMAN_OBS_LAYOUT + (HUMAN_OBS_EXO_TORQUE_LAYOUT if config.human_obs_exo_torque else ())
+        self._human_slices = list(layout_slices(self.human_obs_layout).items())
+        self._critic_slices = list(layout_slices(CRITIC_OBS_LAYOUT).items())
         self._obs_h = np.zeros(hdim)
         self._obs_c = np.zeros(CRITIC_OBS_DIM)
-        self._obs_c[HUMAN_OBS_DIM + EXO_OBS_DIM] = config.tau_max_nm / TAU_MAX_PEAK_NM
-        self._obs_c[HUMAN_OBS_DIM + EXO_OBS_DIM + 1] = float(config.exo_attached)
+        self._critic_const = {"tau_max_frac": config.tau_max_nm / TAU_MAX_PEAK_NM,
+                              "exo_attached": float(config.exo_attached)}
+        self._no_abduction = np.zeros(2)
         self.exo_history = ExoObsHistory()
         self._u = np.zeros(2)
         self._u_prev = np.zeros(2)
@@ -1109,33 +1002,41 @@ class SmatEnv(gym.Env):
         return float(self._w @ np.asarray(terms))
 
     # ---- observations -------------------------------------------------------------------------------
-    def _observation(self) -> dict[str, np.ndarray]:
-        d, o = self.data, self._obs_h
-        qpos, qvel = d.qpos, d.qvel
-        o[0:12] = qpos[self.body_qadr]
-        o[12:24] = qvel[self.body_dadr]
-        o[24] = qpos[2]
-        o[25:29] = qpos[3:7]
-        o[29:35] = qvel[0:6]
-        o[35:61] = d.act[:N_MUSCLES]
-        o[61:87] = d.actuator_length[:N_MUSCLES]
-        o[87:113] = d.actuator_velocity[:N_MUSCLES]
-        o[113:139] = d.actuator_force[:N_MUSCLES] / self.muscle_peak_force
-        o[139:143] = d.sensordata[self.touch_adr] / self.body_weight_n
+    def _human_obs_parts(self) -> dict[str, Any]:
+        """Every quantity of ``HUMAN_OBS_LAYOUT`` (and the Stage 4 torques) by name: adding one to the
+        observation is one entry in the layout and one line here."""
+        d = self.data
         ph = 2.0 * math.pi * self.phase
-        o[143] = math.sin(ph)
-        o[144] = math.cos(ph)
-        if self.config.human_obs_exo_torque:
-            o[145:147] = self._u
-        c = self._obs_c
-        c[:HUMAN_OBS_DIM] = o[:HUMAN_OBS_DIM]
-        c[HUMAN_OBS_DIM:HUMAN_OBS_DIM + EXO_OBS_DIM] = self.exo_history._obs
-        if self.config.exo_attached:
-            k = HUMAN_OBS_DIM + EXO_OBS_DIM + 2
-            c[k:k + 2] = qpos[self.abd_qadr]
-            c[k + 2:k + 4] = qvel[self.abd_dadr]
-        return {"human": o.astype(np.float32), "exo": self.exo_history._obs.astype(np.float32),
-                "critic": c.astype(np.float32)}
+        return {
+            "joint_q": d.qpos[self.body_qadr],
+            "joint_dq": d.qvel[self.body_dadr],
+            "root_height": d.qpos[2],
+            "root_quat": d.qpos[3:7],
+            "root_lin_vel": d.qvel[0:3],
+            "root_ang_vel": d.qvel[3:6],
+            "muscle_act": d.act[:N_MUSCLES],
+            "muscle_length": d.actuator_length[:N_MUSCLES],
+            "muscle_velocity": d.actuator_velocity[:N_MUSCLES],
+            "muscle_force": d.actuator_force[:N_MUSCLES] / self.muscle_peak_force,
+            "foot_force_bw": d.sensordata[self.touch_adr] / self.body_weight_n,
+            "phase_sin_cos": (math.sin(ph), math.cos(ph)),
+            "exo_torque": self._u,
+        }
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        """The dict observation, each vector filled from its layout by name (``layout_slices``)."""
+        parts = self._human_obs_parts()
+        o, c = self._obs_h, self._obs_c
+        for name, sl in self._human_slices:
+            o[sl] = parts[name]
+        exo = self.exo_history._obs
+        attached = self.config.exo_attached
+        parts.update(self._critic_const, human=o[:HUMAN_OBS_DIM], exo=exo,
+                     exo_abduction_q=self.data.qpos[self.abd_qadr] if attached else self._no_abduction,
+                     exo_abduction_dq=self.data.qvel[self.abd_dadr] if attached else self._no_abduction)
+        for name, sl in self._critic_slices:
+            c[sl] = parts[name]
+        return {"human": o.astype(np.float32), "exo": exo.astype(np.float32), "critic": c.astype(np.float32)}
 
     # ---- rendering ----------------------------------------------------------------------------------
     def render(self) -> Optional[np.ndarray]:
@@ -1282,6 +1183,12 @@ def _buffers_nbytes(specs) -> int:
 
 
 def _worker(config: StageConfig, lo: int, hi: int, shm_name: str, specs, conn) -> None:
+    import signal
+
+    # Ctrl-C reaches the whole process group: the parent decides when to stop and closes the workers
+    # (a worker also ends when its pipe closes, e.g. if the parent is killed).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     shm = shared_memory.SharedMemory(name=shm_name)
     batch = None
     try:
@@ -1365,6 +1272,9 @@ class SmatVecEnv(VectorEnv):
             self._shm = shared_memory.SharedMemory(create=True, size=_buffers_nbytes(specs))
             self._bufs = _attach_buffers(self._shm, specs)
             ctx = mp.get_context("spawn")  # no fork: the parent may hold torch threads
+            # Close before multiprocessing's own exit hook (atexit runs last-registered first), which would
+            # otherwise wait forever on workers that ignore its SIGTERM when the parent ends on an exception.
+            atexit.register(_close_at_exit, weakref.ref(self))
             bounds = np.linspace(0, num_envs, num_workers + 1).round().astype(int)
             for w in range(num_workers):
                 parent, child = ctx.Pipe()
@@ -1459,8 +1369,9 @@ class SmatVecEnv(VectorEnv):
                 pass
         for p in self._procs:
             p.join(timeout=5)
-            if p.is_alive():
-                p.terminate()
+            if p.is_alive():  # the workers ignore SIGTERM (the parent decides when they stop): SIGKILL
+                p.kill()
+                p.join(timeout=5)
         for conn in self._conns:
             conn.close()
         self._procs, self._conns = [], []
@@ -1478,26 +1389,30 @@ class SmatVecEnv(VectorEnv):
             pass
 
 
+def _close_at_exit(ref) -> None:
+    env = ref()
+    if env is not None and not env.closed:
+        env.close()
+
+
 def make_vec_env(stage: int, num_envs: int, seed: Optional[int] = None, num_workers: Optional[int] = None,
                  backend: str = "cpu", device: Any = None, njmax: Optional[int] = None,
                  nconmax: Optional[int] = None, **overrides: Any):
-    """``num_envs`` stage-``stage`` envs (``overrides`` as in make_env) on one of two backends.
+    """A vector env of ``num_envs`` stage-``stage`` envs (``overrides`` as in make_env) on one of two backends.
 
-    ``backend="cpu"`` (default): a SmatVecEnv of SmatEnvs in ``num_workers`` processes, numpy in and out.
-    ``backend="warp"``: a ``smat_warp.WarpVecEnv`` stepping all worlds with MuJoCo Warp on ``device``
-    ('cuda', 'cuda:N' or 'cpu'; None = 'cuda' when available), torch tensors in and out; ``njmax`` /
-    ``nconmax`` size its constraint and contact buffers (see smat_warp). Needs requirements-gpu.txt.
+    ``backend="cpu"``: a SmatVecEnv of SmatEnvs in ``num_workers`` processes, NumPy in and out (``device`` is
+    ignored). ``backend="warp"``: ``smat_warp.WarpVecEnv``, all worlds stepped by MuJoCo Warp on ``device``
+    ('cuda', 'cuda:N' or 'cpu'; None = 'cuda' when available), torch tensors in and out (``num_workers`` is
+    ignored); ``njmax`` / ``nconmax`` size its constraint and contact buffers (see smat_warp). Needs
+    requirements-gpu.txt.
     """
     if backend == "cpu":
-        if device not in (None, "cpu"):
-            raise ValueError(f"device={device!r} needs backend='warp'; the CPU vector env runs on CPU processes")
         if njmax is not None or nconmax is not None:
             raise ValueError("njmax / nconmax size MuJoCo Warp's buffers and need backend='warp'")
         return SmatVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, num_workers=num_workers)
     if backend == "warp":
-        if num_workers is not None:
-            raise ValueError("num_workers is for backend='cpu'; the Warp backend steps all worlds in one process")
-        import smat_warp  # imported here: only the Warp backend needs warp, mujoco_warp and torch
+        import smat_warp  # imported here: only the Warp backend needs warp and mujoco_warp (a missing one is
+        # reported by WarpVecEnv as one line naming requirements-gpu.txt)
 
         return smat_warp.WarpVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, device=device,
                                     njmax=njmax, nconmax=nconmax)
@@ -1526,23 +1441,6 @@ def exit_on_checkpoint_error():
         raise SystemExit(2) from None
 
 
-def atomic_write(path: str | os.PathLike, write, mode: str = "wb") -> None:
-    """Write via ``write(fileobj)`` to a temporary file beside ``path``, fsync, then rename over it, so a
-    reader never sees a half-written file and a crash leaves the previous version. ``mode`` "w" for text."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def save_checkpoint(path: str | os.PathLike, ckpt: dict) -> None:
     """Atomically save a stage checkpoint (a dict of tensors and plain values with ``CHECKPOINT_KEYS``)."""
     import torch
@@ -1550,6 +1448,17 @@ def save_checkpoint(path: str | os.PathLike, ckpt: dict) -> None:
     missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
     if missing:
         raise ValueError(f"checkpoint lacks keys {missing}")
+
+    def to_cpu(x):  # a GPU run's checkpoint loads on any CPU-only machine
+        if isinstance(x, torch.Tensor):
+            return x.detach().cpu()
+        if isinstance(x, dict):
+            return {k: to_cpu(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return type(x)(to_cpu(v) for v in x)
+        return x
+
+    ckpt = to_cpu(ckpt)
     atomic_write(path, lambda f: torch.save(ckpt, f))
 
 
@@ -1569,8 +1478,10 @@ def load_checkpoint(path: str | os.PathLike, expected_stage: int | tuple[int, ..
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise CheckpointError(f"{p}: cannot read the checkpoint, the file is corrupted or not a torch checkpoint "
-                         f"({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from exc
+        first = (str(exc).splitlines() or [""])[0]
+        detail = first if len(first) <= 160 else first[:160].rsplit(" ", 1)[0] + " ..."
+        raise CheckpointError(f"{p}: cannot read the checkpoint: the file is truncated, corrupted or not a torch "
+                              f"checkpoint ({type(exc).__name__}: {detail})") from exc
     if not isinstance(ckpt, dict):
         raise CheckpointError(f"{p}: not a SMAT checkpoint (a {type(ckpt).__name__}, expected a dict)")
     missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
@@ -1611,11 +1522,197 @@ def episode_statistics(episodes: list[tuple[float, int, dict[str, float], dict[s
     return out
 
 
-class RunLogger:
-    """TensorBoard event files plus ``progress.csv`` (one row per PPO iteration) in ``run_dir``, flushed
-    and fsynced after every row, and a one-line progress report on stdout."""
+class EpisodeLog:
+    """Collects the episodes that finish during one PPO iteration from the vector env's ``infos``.
 
-    def __init__(self, run_dir: str | os.PathLike, hyperparameters: dict) -> None:
+    ``add(infos)`` is called after every step; it only keeps references (NumPy arrays from the CPU env, torch
+    tensors on the GPU from the Warp env), so nothing is copied to the host per step. ``pop_statistics()``
+    at the end of the iteration moves them to the host once and returns ``episode_statistics``.
+    """
+
+    def __init__(self) -> None:
+        self._steps: list[tuple[Any, Any, Any, dict, dict]] = []
+
+    def add(self, infos: dict) -> None:
+        if "episode" in infos:
+            e = infos["episode"]
+            self._steps.append((infos["_episode"], e["r"], e["l"], e["reward_terms"], e["metrics"]))
+
+    def pop_statistics(self) -> dict[str, float]:
+        host = lambda x: x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)  # noqa: E731
+        episodes = []
+        for mask, r, ln, terms, metrics in self._steps:
+            idx = np.flatnonzero(host(mask))
+            if idx.size == 0:
+                continue
+            r, ln = host(r)[idx], host(ln)[idx]
+            terms = {k: host(v)[idx] for k, v in terms.items()}
+            metrics = {k: host(v)[idx] for k, v in metrics.items()}
+            for j in range(idx.size):
+                episodes.append((float(r[j]), int(ln[j]), {k: float(v[j]) for k, v in terms.items()},
+                                 {k: float(v[j]) for k, v in metrics.items()}))
+        self._steps = []
+        return episode_statistics(episodes)
+
+
+class StopRequest:
+    """Ctrl-C (SIGINT) and SIGTERM as a request to stop at the next safe point, not an exception.
+
+    The stage scripts poll ``requested`` between environment steps and after each PPO update, drop a
+    half-collected rollout, save the checkpoint of the last finished iteration and exit with
+    ``exit_code`` (130 for SIGINT, 143 for SIGTERM). A second signal stops at once (SystemExit with the
+    same code, no traceback; the vector env's workers are still closed at exit).
+    """
+
+    def __init__(self) -> None:
+        import signal
+
+        self.signum: Optional[int] = None
+        self._previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            print(f"{signal_name(signum)} again: stopping now, without saving", file=sys.stderr, flush=True)
+            raise SystemExit(128 + signum)
+        self.signum = signum
+        print(f"{signal_name(signum)}: stopping after the current step (again to stop at once)", flush=True)
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def name(self) -> str:
+        return signal_name(self.signum) if self.signum else ""
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + (self.signum or 0)
+
+    def restore(self) -> None:
+        import signal
+
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def signal_name(signum: int) -> str:
+    import signal
+
+    return signal.Signals(signum).name
+
+
+def usage_error(message: str) -> "NoReturn":  # noqa: F821
+    """A bad command-line value: one line ``error: ...`` on stderr, exit status 2 (like tyro's own errors)."""
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    raise SystemExit(2)
+
+
+# (num_envs, num_steps) per backend: Table II's 32 x 2048 on the CPU; on a GPU the same 65,536 samples per
+# iteration as 4096 worlds x 16 steps (a shorter GAE horizon, bootstrapped from V at the rollout's end).
+BATCH_DEFAULTS = {"cpu": (32, 2048), "warp": (4096, 16)}
+
+ENV_OVERRIDE_FIELDS = tuple(f.name for f in dataclasses.fields(StageConfig)
+                            if f.type in ("float", "int", float, int) and f.name not in ("stage", "max_episode_steps"))
+
+
+def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]:
+    """Validate a stage script's arguments in one place, before any slow work, and derive the batch sizes.
+
+    Every problem is reported by ``usage_error`` naming the flag. ``num_envs`` / ``num_steps`` left None get
+    the backend's defaults (``BATCH_DEFAULTS``: the paper's 65,536-sample batch either way). Returns
+    ``batch_size`` (all processes), ``minibatch_size``, ``local_envs``, ``local_minibatch`` and
+    ``num_iterations``.
+    """
+    backend = getattr(args, "backend", "cpu")
+    if backend not in BATCH_DEFAULTS:
+        usage_error(f"--backend must be cpu or warp, got {backend!r}")
+    for name, default in zip(("num_envs", "num_steps"), BATCH_DEFAULTS[backend]):
+        if getattr(args, name, 0) is None:
+            setattr(args, name, default)
+    positive = ["num_envs", "num_steps", "total_timesteps", "minibatch_size", "update_epochs", "learning_rate",
+                "max_episode_steps", "save_every"]
+    for name in positive:
+        value = getattr(args, name, None)
+        if value is not None and not value > 0:
+            usage_error(f"--{name.replace('_', '-')} must be positive, got {value}")
+    for name in ("gamma", "gae_lambda"):
+        value = getattr(args, name)
+        if not 0.0 <= value <= 1.0:
+            usage_error(f"--{name.replace('_', '-')} must be in [0, 1], got {value}")
+    for name in ("clip_coef", "ent_coef", "vf_coef", "max_grad_norm", "obs_clip"):
+        value = getattr(args, name)
+        if not (value >= 0 and math.isfinite(value)):
+            usage_error(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value}")
+    if args.target_kl is not None and not args.target_kl > 0:
+        usage_error(f"--target-kl must be positive (or None), got {args.target_kl}")
+    unknown = sorted(set(args.weights) - set(REWARD_TERMS))
+    if unknown:
+        usage_error(f"--weights: unknown reward term(s) {', '.join(unknown)}; the terms are {', '.join(REWARD_TERMS)}")
+    bad = {k: v for k, v in args.weights.items() if not math.isfinite(v)}
+    if bad:
+        usage_error(f"--weights: weights must be finite, got {bad}")
+    env = getattr(args, "env", {})
+    unknown = sorted(set(env) - set(ENV_OVERRIDE_FIELDS))
+    if unknown:
+        usage_error(f"--env: unknown setting(s) {', '.join(unknown)}; numeric StageConfig fields are "
+                    f"{', '.join(ENV_OVERRIDE_FIELDS)}")
+    if args.reference is not None and not Path(args.reference).is_file():
+        usage_error(f"--reference: no such file {args.reference}")
+    settings = dict(env)
+    for name in ("tau_max_nm", "exo_reward"):  # Stage 3/4 flags that go straight into StageConfig
+        if hasattr(args, name):
+            settings[name] = getattr(args, name)
+    try:  # the environment settings themselves (e.g. tau_max above the motor's peak)
+        stage_config(stage, weights=args.weights, **settings)
+    except (ValueError, TypeError) as exc:
+        usage_error(f"{'--tau-max-nm' if 'tau_max' in str(exc) else '--env/--weights'}: {exc}")
+    if args.num_envs % world or args.minibatch_size % world:
+        usage_error(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must divide by the "
+                    f"{world} processes")
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = min(args.minibatch_size, batch_size)
+    if batch_size % minibatch_size:
+        usage_error(f"--minibatch-size {args.minibatch_size} must divide the batch {batch_size} "
+                    f"(= --num-envs {args.num_envs} x --num-steps {args.num_steps})")
+    num_iterations = args.total_timesteps // batch_size
+    if num_iterations < 1:
+        usage_error(f"--total-timesteps {args.total_timesteps} is less than one PPO batch ({batch_size} = "
+                    f"--num-envs {args.num_envs} x --num-steps {args.num_steps})")
+    return dict(batch_size=batch_size, minibatch_size=minibatch_size, local_envs=args.num_envs // world,
+                local_minibatch=minibatch_size // world, num_iterations=num_iterations)
+
+
+def resolve_device(backend: str, device: Optional[str], local_rank: int = 0) -> str:
+    """The torch device of a training run: ``device`` if given, else ``cuda`` for the Warp backend when a GPU
+    exists, else ``cpu``; under torchrun a bare ``cuda`` means this process's GPU, ``cuda:LOCAL_RANK``.
+    An unusable device is a usage error."""
+    import torch
+
+    if device is None:
+        device = "cuda" if backend == "warp" and torch.cuda.is_available() else "cpu"
+    if device == "cuda" and "LOCAL_RANK" in os.environ:
+        device = f"cuda:{local_rank}"
+    try:
+        dev = torch.device(device)
+    except RuntimeError as exc:
+        usage_error(f"--device {device!r}: {exc}")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        usage_error(f"--device {device}: this machine has no CUDA GPU (torch {torch.__version__}); use --device cpu")
+    if backend == "cpu" and dev.type != "cpu":
+        print(f"note: --backend cpu steps the environment on the CPU; the learner runs on {device}", flush=True)
+    return str(dev)
+
+
+class RunLogger:
+    """TensorBoard event files, ``progress.csv`` (one row per PPO iteration, flushed and fsynced) and a
+    learning-curve PNG (``learning_curve.png``, redrawn every ``plot_every_s`` and at close) in ``run_dir``,
+    and a one-line progress report per iteration on stdout (``iter i/N``, elapsed, ETA, episode seconds)."""
+
+    def __init__(self, run_dir: str | os.PathLike, hyperparameters: dict, num_iterations: int = 0,
+                 start_iteration: int = 1, plot_every_s: float = 60.0) -> None:
+        import time
+
         from torch.utils.tensorboard import SummaryWriter
 
         self.dir = Path(run_dir)
@@ -1623,11 +1720,19 @@ class RunLogger:
         self.writer = SummaryWriter(str(self.dir))
         table = "\n".join(f"|{k}|{v}|" for k, v in hyperparameters.items())
         self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
-        self._csv = open(self.dir / "progress.csv", "w", buffering=1)
+        self.csv_path = self.dir / "progress.csv"
+        self.png_path = self.dir / "learning_curve.png"
+        self._csv = open(self.csv_path, "w", buffering=1)
         self._columns: Optional[list[str]] = None
-        self._t0 = None
+        self.num_iterations, self.start_iteration = num_iterations, start_iteration
+        self._t0 = time.time()
+        self._last_plot = self._t0
+        self.plot_every_s = plot_every_s
+        self._title = str(hyperparameters.get("exp_name", ""))
 
     def log(self, global_step: int, iteration: int, stats: dict[str, float]) -> None:
+        import time
+
         for k, v in stats.items():
             self.writer.add_scalar(k, v, global_step)
         self.writer.flush()
@@ -1639,12 +1744,41 @@ class RunLogger:
         self._csv.flush()
         os.fsync(self._csv.fileno())
         g = lambda k: stats.get(k, float("nan"))  # noqa: E731
-        print(f"iter {iteration:4d} | step {global_step:>11,d} | SPS {g('charts/SPS'):6.0f} | "
-              f"episodes {g('charts/episodes'):4.0f} | return {g('charts/episodic_return'):8.3f} | "
-              f"length {g('charts/episodic_length'):7.1f} | approx_kl {g('losses/approx_kl'):.4f} | "
-              f"clipfrac {g('losses/clipfrac'):.3f} | explained_var {g('losses/explained_variance'):6.3f}",
+        elapsed = time.time() - self._t0
+        done = iteration - self.start_iteration + 1
+        eta = elapsed / done * (self.num_iterations - iteration) if done > 0 else float("nan")
+        total = f"/{self.num_iterations}" if self.num_iterations else ""
+        print(f"iter {iteration}{total} | step {global_step:,d} | {_clock(elapsed)} elapsed, ETA {_clock(eta)} | "
+              f"SPS {g('charts/SPS'):.0f} | episodes {g('charts/episodes'):.0f}: "
+              f"{g('charts/episodic_length_s'):.2f} s, return {g('charts/episodic_return'):.3f}, "
+              f"{g('episode/forward_speed_m_s'):.2f} m/s | approx_kl {g('losses/approx_kl'):.4f} | "
+              f"clipfrac {g('losses/clipfrac'):.3f} | explained_var {g('losses/explained_variance'):.3f}",
               flush=True)
+        if time.time() - self._last_plot >= self.plot_every_s:
+            self.plot()
+
+    def plot(self) -> None:
+        """Redraw ``learning_curve.png`` from ``progress.csv`` (a failure to plot never stops training)."""
+        import time
+
+        self._last_plot = time.time()
+        try:
+            import learning_curves
+
+            learning_curves.plot_run(self.csv_path, self.png_path, title=self._title)
+        except Exception as exc:  # matplotlib missing or a broken font cache: say so, keep training
+            print(f"warning: could not draw {self.png_path}: {type(exc).__name__}: {exc}", flush=True)
 
     def close(self) -> None:
         self.writer.close()
         self._csv.close()
+        if self._columns is not None:
+            self.plot()
+
+
+def _clock(seconds: float) -> str:
+    """``h:mm:ss`` (or ``?`` when unknown)."""
+    if not math.isfinite(seconds):
+        return "?"
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"

@@ -31,7 +31,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 import smat_env
-from smat_env import CONTROL_DT_S, EXO_OBS_DIM, FRAME_SKIP, METRICS, N_MUSCLES, REWARD_TERMS, TAU_MAX_PEAK_NM, StageConfig
+from smat_env import CONTROL_DT_S, EXO_OBS_DIM, FRAME_SKIP, METRICS, N_MUSCLES, REWARD_TERMS, StageConfig
 
 DEFAULT_NJMAX = 192
 """Constraint rows per world. CPU MuJoCo reaches 40-99 rows for this model; Warp's default (64) overflows."""
@@ -236,8 +236,9 @@ class WarpVecEnv(VectorEnv):
         self.body_weight_n = float(probe.body_weight_n)
         self._weights_out = {k: torch.full((n,), v, dtype=f32, device=dev) for k, v in self.reward_weights.items()}
         self._ones = torch.ones(n, dtype=torch.bool, device=dev)
-        self._critic_const = torch.tensor([config.tau_max_nm / TAU_MAX_PEAK_NM, float(config.exo_attached)],
-                                          dtype=f32, device=dev).expand(n, 2)
+        self._human_layout = probe.human_obs_layout  # HUMAN_OBS_LAYOUT (+ the Stage 4 torques)
+        self._critic_const = {k: torch.full((n, 1), float(v), dtype=f32, device=dev)
+                              for k, v in probe._critic_const.items()}  # tau_max_frac, exo_attached
 
         # Per-world episode state.
         self._phase0 = torch.zeros(n, dtype=f64, device=dev)
@@ -371,23 +372,33 @@ class WarpVecEnv(VectorEnv):
         return q, dq
 
     def _observe(self, phase) -> dict:
-        """SmatEnv._observation per world."""
+        """SmatEnv._observation per world: each vector filled from its smat_env layout by name."""
         torch = self._torch
-        qpos, qvel = self._qpos, self._qvel
+        qpos, qvel, n = self._qpos, self._qvel, self.num_envs
         ph = (2.0 * math.pi * phase).unsqueeze(1)
-        parts = [
-            qpos[:, self._body_qadr], qvel[:, self._body_dadr], qpos[:, 2:3], qpos[:, 3:7], qvel[:, 0:6],
-            self._act[:, :N_MUSCLES], self._alen[:, :N_MUSCLES], self._avel[:, :N_MUSCLES],
-            self._aforce[:, :N_MUSCLES] / self._peak_force, self._sens[:, self._touch_adr] / self.body_weight_n,
-            torch.sin(ph).float(), torch.cos(ph).float(),
-        ]
-        human_base = torch.cat(parts, 1)
-        human = torch.cat([human_base, self._u], 1) if self.config.human_obs_exo_torque else human_base
+        parts = {  # the batched twin of SmatEnv._human_obs_parts, (N, size) each
+            "joint_q": qpos[:, self._body_qadr],
+            "joint_dq": qvel[:, self._body_dadr],
+            "root_height": qpos[:, 2:3],
+            "root_quat": qpos[:, 3:7],
+            "root_lin_vel": qvel[:, 0:3],
+            "root_ang_vel": qvel[:, 3:6],
+            "muscle_act": self._act[:, :N_MUSCLES],
+            "muscle_length": self._alen[:, :N_MUSCLES],
+            "muscle_velocity": self._avel[:, :N_MUSCLES],
+            "muscle_force": self._aforce[:, :N_MUSCLES] / self._peak_force,
+            "foot_force_bw": self._sens[:, self._touch_adr] / self.body_weight_n,
+            "phase_sin_cos": torch.cat([torch.sin(ph), torch.cos(ph)], 1).float(),
+            "exo_torque": self._u,
+        }
+        human = torch.cat([parts[name] for name, _ in self._human_layout], 1)
         if self.n_exo:
-            abd = [qpos[:, self._abd_qadr], qvel[:, self._abd_dadr]]
+            abd_q, abd_dq = qpos[:, self._abd_qadr], qvel[:, self._abd_dadr]
         else:
-            abd = [torch.zeros(self.num_envs, 4, dtype=torch.float32, device=self._dev)]
-        critic = torch.cat([human_base, self._exo_obs, self._critic_const] + abd, 1)
+            abd_q = abd_dq = torch.zeros(n, 2, dtype=torch.float32, device=self._dev)
+        parts.update(self._critic_const, human=human[:, :smat_env.HUMAN_OBS_DIM], exo=self._exo_obs,
+                     exo_abduction_q=abd_q, exo_abduction_dq=abd_dq)
+        critic = torch.cat([parts[name] for name, _ in smat_env.CRITIC_OBS_LAYOUT], 1)
         return {"human": human, "exo": self._exo_obs.clone(), "critic": critic}
 
     def _reward_terms(self, q, dq, q_ref, dq_ref, act, act_prev, u, u_prev):

@@ -85,9 +85,7 @@ def test_unknown_backend_is_one_line():
     assert "\n" not in str(e.value)
 
 
-def test_cpu_backend_rejects_warp_options():
-    with pytest.raises(ValueError, match="needs backend='warp'"):
-        se.make_vec_env(1, 2, backend="cpu", device="cuda")
+def test_cpu_backend_rejects_warp_buffer_sizes():
     with pytest.raises(ValueError, match="need backend='warp'"):
         se.make_vec_env(1, 2, njmax=300)
 
