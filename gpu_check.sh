@@ -18,7 +18,8 @@
 #   run  command="bash gpu_check.sh run K"      carry=[".whl/bundleK"]  timeout_s=600
 # `bash gpu_check.sh run` (no K) installs what has been received already. On a machine that has the
 # project's requirements installed, GPU_CHECK_SKIP_INSTALL=1 skips the wheels. GPU_CHECK_DEVICE (default
-# cuda) and GPU_CHECK_SIZES (default "1024 4096 8192") exist to try the script's plumbing on a CPU.
+# cuda), GPU_CHECK_SIZES (default "1024 4096 8192") and GPU_CHECK_STAGE1_ARGS (extra stage1_gait.py flags,
+# e.g. "--num-envs 2 --num-steps 16") exist to try the script's plumbing on a CPU.
 set -uo pipefail
 cd "$(dirname "$0")"
 OUT=${OUT:-$PWD/gpu_out}
@@ -100,31 +101,13 @@ if has_flag stage1_gait.py --backend; then
   RUN=/tmp/smat_stage1_warp
   rm -rf "$RUN"
   step "stage1_gait --backend warp" $(( $(left) - 20 )) python3 stage1_gait.py --backend warp $(device_flag stage1_gait.py) --seed 1 \
-    --save "$OUT/stage1_warp.pt" --run-dir "$RUN"
+    --save "$OUT/stage1_warp.pt" --run-dir "$RUN" ${GPU_CHECK_STAGE1_ARGS:-}
   progress=$(ls "$RUN"/*/progress.csv 2>/dev/null | head -1)
   if [[ -n "$progress" ]]; then
     cp "$progress" "$OUT/progress.csv"
-    python3 - "$OUT/progress.csv" "$OUT/stage1_curve.png" <<'EOF' 2>&1 | tee -a "$LOG"
-import csv, sys
-import matplotlib
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-rows = list(csv.DictReader(open(sys.argv[1])))
-if not rows:
-    sys.exit("progress.csv has no rows")
-step = [float(r["global_step"]) for r in rows]
-panels = [("charts/episodic_length", "episode length (s)", 0.02), ("charts/episodic_return", "return", 1.0)]
-speed = [k for k in rows[0] if "forward_speed" in k]
-if speed:
-    panels.insert(1, (speed[0], "forward speed (m/s)", 1.0))
-fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.5))
-for ax, (key, label, scale) in zip(axes, panels):
-    ax.plot(step, [float(r.get(key, "nan")) * scale for r in rows])
-    ax.set_xlabel("environment steps"); ax.set_ylabel(label); ax.grid(alpha=0.3)
-fig.suptitle("Stage 1 on the Warp backend (gpu_check.sh)")
-fig.tight_layout(); fig.savefig(sys.argv[2], dpi=100)
-print(f"{len(rows)} iterations, last global_step {int(step[-1])}; curve in {sys.argv[2]}")
-EOF
+    python3 -c "import sys, learning_curves as lc; lc.plot_run(sys.argv[1], sys.argv[2], title='Stage 1, Warp backend (gpu_check.sh)')" \
+      "$OUT/progress.csv" "$OUT/stage1_curve.png" 2>&1 | tee -a "$LOG"
+    log "$(( $(wc -l < "$OUT/progress.csv") - 1 )) iterations in progress.csv; last row: $(tail -1 "$OUT/progress.csv" | cut -c1-200)"
   else
     log "no progress.csv was written"
   fi
