@@ -192,7 +192,8 @@ def main_warp(args: Args) -> None:
         print(f"{n:7d} worlds: {sps:9.0f} control steps/s = {sps * smat_env.FRAME_SKIP:10.0f} physics steps/s | "
               f"physics alone {n * args.warp_steps / t_phys:9.0f} control steps/s | outside physics "
               f"{max(0.0, 1 - t_phys / t_env):4.0%} of a step | {sps / cpu_sps:6.3g}x the CPU vector env | "
-              f"built in {build_s:.1f} s", flush=True)
+              f"built in {build_s:.1f} s" + (f", CUDA graphs {'on' if env.cuda_graph else 'OFF'}" if cuda else ""),
+              flush=True)
         if cuda and n == max(sizes):
             try:
                 profile_substep(env)

@@ -24,6 +24,7 @@ import os
 import re
 import sys
 import time
+import warnings
 from typing import Any, Optional
 
 import numpy as np
@@ -295,10 +296,15 @@ class WarpVecEnv(VectorEnv):
                 fn()
             wp.synchronize_device(self.device)
             if self.cuda_graph:
-                for name, fn in fns.items():
-                    with wp.ScopedCapture(device=self.device) as capture:
-                        fn()
-                    self._graphs[name] = capture.graph
+                try:
+                    for name, fn in fns.items():
+                        with wp.ScopedCapture(device=self.device) as capture:
+                            fn()
+                        self._graphs[name] = capture.graph
+                except Exception as exc:  # same results without graphs, only slower: say so and go on
+                    self._graphs, self.cuda_graph = {}, False
+                    warnings.warn(f"WarpVecEnv: CUDA graph capture failed ({type(exc).__name__}: {exc}); "
+                                  f"launching the kernels one by one instead", RuntimeWarning, stacklevel=3)
 
     def _launch(self, name: str) -> None:
         wp = self._wp
