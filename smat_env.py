@@ -1329,6 +1329,8 @@ class SmatVecEnv(VectorEnv):
         return self._obs("obs"), {}
 
     def step(self, actions: Any):
+        if hasattr(actions, "detach"):  # a torch tensor, possibly on a GPU (the learner's device)
+            actions = actions.detach().cpu().numpy()
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != self.action_space.shape:
             raise ValueError(f"actions have shape {a.shape}, expected {self.action_space.shape}")
