@@ -288,7 +288,8 @@ if __name__ == "__main__":
     update_threads = args.torch_threads or max(1, cores // local_world)
     env_workers = args.env_workers if args.env_workers is not None else max(1, cores // local_world)
     if rank == 0:
-        print(f"Stage {STAGE} (human adapts to the exo mass, tau_max 0 N m): pi_h + V_psi learn | {num_iterations * batch_size:,} steps = "
+        print(f"Stage {STAGE} (human adapts to the exo mass, tau_max 0 N m): pi_h + V_psi learn | "
+              f"{num_iterations * batch_size:,} steps = "
               f"{num_iterations} iterations of {args.num_envs} envs x {args.num_steps} steps | backend "
               f"{args.backend}" + (f" ({env_workers} env workers)" if args.backend == "cpu" else "")
               + f", learner on {device} | {world} process(es)", flush=True)

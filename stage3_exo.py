@@ -117,7 +117,8 @@ class Args:
     max_episode_steps: int = 1000
     """episode truncation (control steps, 50 Hz)"""
     tau_max_nm: float = 6.0
-    """exo torque limit tau_max (N m): torque = u * tau_max (Algorithm 1 line 15: 6 N m keeps the exploring exo from disturbing the frozen human)"""
+    """exo torque limit tau_max (N m): torque = u * tau_max (Algorithm 1 line 15: 6 N m keeps the exploring exo
+    from disturbing the frozen human)"""
     exo_reward: Literal["stage3", "stage4"] = "stage3"
     """which exo reward fills the r_exo slot: stage3 (Eq. 4) or stage4 (Eq. 5); this stage: Eq. 4, r_exo^(3)"""
     env: dict[str, float] = field(default_factory=dict)

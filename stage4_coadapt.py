@@ -426,9 +426,9 @@ if __name__ == "__main__":
             with torch.no_grad():
                 exo.log_std.fill_(args.exo_log_std)
         if rank == 0:
+            scale = f"from {args.load}" if args.reward_scale_from_load and ckpt["stage"] == 3 else "restarted"
             print(f"loaded {args.load}: pi_h input {body_dim} -> {human_dim}, {revived} critic inputs revived, "
-                  f"reward scale {'from ' + args.load if args.reward_scale_from_load and ckpt['stage'] == 3 else 'restarted'}"
-                  f", pi_e std {exo.log_std.exp().mean().item():.2f}", flush=True)
+                  f"reward scale {scale}, pi_e std {exo.log_std.exp().mean().item():.2f}", flush=True)
 
     learning = [m for m, frozen in ((human, args.freeze_human), (exo, args.freeze_exo)) if not frozen]
     for m, frozen in ((human, args.freeze_human), (exo, args.freeze_exo)):
