@@ -1708,11 +1708,12 @@ def resolve_device(backend: str, device: Optional[str], local_rank: int = 0) -> 
 
 class RunLogger:
     """TensorBoard event files, ``progress.csv`` (one row per PPO iteration, flushed and fsynced) and a
-    learning-curve PNG (``learning_curve.png``, redrawn every ``plot_every_s`` and at close) in ``run_dir``,
+    learning-curve PNG (``learning_curve.png``, redrawn every ``plot_every_s`` -- or 50x the last drawing's time
+    if that is longer, so drawing never takes more than ~2 % of a run -- and at close) in ``run_dir``,
     and a one-line progress report per iteration on stdout (``iter i/N``, elapsed, ETA, episode seconds)."""
 
     def __init__(self, run_dir: str | os.PathLike, hyperparameters: dict, num_iterations: int = 0,
-                 start_iteration: int = 1, plot_every_s: float = 60.0) -> None:
+                 start_iteration: int = 1, plot_every_s: float = 120.0) -> None:
         import time
 
         from torch.utils.tensorboard import SummaryWriter
@@ -1730,6 +1731,7 @@ class RunLogger:
         self._t0 = time.time()
         self._last_plot = self._t0
         self.plot_every_s = plot_every_s
+        self._plot_cost_s = 0.0
         self._title = str(hyperparameters.get("exp_name", ""))
 
     def log(self, global_step: int, iteration: int, stats: dict[str, float]) -> None:
@@ -1756,20 +1758,22 @@ class RunLogger:
               f"{g('episode/forward_speed_m_s'):.2f} m/s | approx_kl {g('losses/approx_kl'):.4f} | "
               f"clipfrac {g('losses/clipfrac'):.3f} | explained_var {g('losses/explained_variance'):.3f}",
               flush=True)
-        if time.time() - self._last_plot >= self.plot_every_s:
+        if time.time() - self._last_plot >= max(self.plot_every_s, 50.0 * self._plot_cost_s):
             self.plot()
 
     def plot(self) -> None:
         """Redraw ``learning_curve.png`` from ``progress.csv`` (a failure to plot never stops training)."""
         import time
 
-        self._last_plot = time.time()
+        t0 = time.time()
         try:
             import learning_curves
 
             learning_curves.plot_run(self.csv_path, self.png_path, title=self._title)
         except Exception as exc:  # matplotlib missing or a broken font cache: say so, keep training
             print(f"warning: could not draw {self.png_path}: {type(exc).__name__}: {exc}", flush=True)
+        self._last_plot = time.time()
+        self._plot_cost_s = self._last_plot - t0
 
     def close(self) -> None:
         self.writer.close()
