@@ -40,6 +40,10 @@ def test_chain_writes_versioned_checkpoints(chain):
                    "charts/episodic_return", "charts/episodic_length", "episode/r_qpos"):
         assert column in header
     assert list((chain / "runs").glob("*/events.out.tfevents.*"))
+    pngs = list((chain / "runs").glob("*/learning_curve.png"))  # every stage run draws its learning curve
+    assert len(pngs) == 6 and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+    for column in ("charts/episodic_length_s", "episode/forward_speed_m_s", "episode/imitation_rmse_rad"):
+        assert column in header
 
 
 def test_stage3_leaves_the_human_bitwise_unchanged(chain):
