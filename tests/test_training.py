@@ -136,6 +136,10 @@ def test_resume_continues_from_the_saved_step(tmp_path):
     assert load(tmp_path / "stage1.pt")["global_step"] == 128
     out = run_script("stage1_gait", *args, "--total-timesteps", "192", "--resume", cwd=tmp_path)
     assert "resuming" in out.stdout and "global step 128 (iteration 3)" in out.stdout
+    # the start line before any slow work, then per iteration: iter i/N, elapsed, ETA, episode seconds
+    assert out.stdout.splitlines()[0].startswith("Stage 1 (human baseline gait): pi_h + V_psi learn | 192 steps = 3 "
+                                                 "iterations of 2 envs x 32 steps | backend cpu")
+    assert re.search(r"iter 3/3 \| step 192 \| \d:\d\d:\d\d elapsed, ETA \d:\d\d:\d\d \| .* s, return", out.stdout)
     assert re.search(r"iter 3/3 \| step 192 ", out.stdout)
     assert "iter 1/" not in out.stdout
     assert load(tmp_path / "stage1.pt")["global_step"] == 192
