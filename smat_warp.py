@@ -9,8 +9,9 @@ stays the reference simulator: tests/test_warp_env.py checks this env against it
     envs = smat_env.make_vec_env(1, 4096, seed=0, backend="warp", device="cuda")
 
 Warp also runs on the CPU (``device="cpu"``): that is for the tests only (a few worlds; it is far slower
-than the CPU vector env, see README_warp.md for measured numbers). The first use compiles Warp's kernels (about 1-2 minutes on the CPU, cached afterwards in
-``~/.cache/warp``, or ``$WARP_CACHE_PATH``). ``python smat_warp.py compile`` fills the cache for both
+than the CPU vector env, see README.md, "GPU simulation", for measured numbers). The first use compiles
+Warp's kernels (about 1-2 minutes on the CPU, cached afterwards in ``~/.cache/warp``, or
+``$WARP_CACHE_PATH``). ``python smat_warp.py compile`` fills the cache for both
 models (with and without the exo).
 
 Install: ``pip install -r requirements-gpu.txt`` (exact pins of mujoco-warp and warp-lang; a CUDA build

@@ -104,7 +104,7 @@ def test_step_parity_first_control_steps(warp_envs, stage, overrides):
     cpus, _ = cpu_envs(stage, **(overrides or {}))
     rng = np.random.default_rng(stage)
     # With these overrides world 2 splits at step 3: one more float32 Newton iteration in Warp moves
-    # qacc of mtp_angle_l from -989 (CPU MuJoCo's value) to +928 rad/s^2 (README_warp.md); 2 steps suffice
+    # qacc of mtp_angle_l from -989 (CPU MuJoCo's value) to +928 rad/s^2 (README.md, "GPU simulation"); 2 steps suffice
     # to show that the overrides reach the physics and the rewards.
     for t in range(5 if overrides is None else 2):
         a = random_actions(rng, env.adim)
