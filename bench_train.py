@@ -3,6 +3,7 @@
     python bench_train.py throughput      # ~4 min on 2 cores
     python bench_train.py learning        # ~12 min on 2 cores (8 PPO iterations = 524,288 steps)
     python bench_train.py fidelity        # ~1 min: the numbers behind the README's fidelity choices
+    python bench_train.py learning --checkpoint stage1.pt   # evaluate a Stage 1 checkpoint instead of training
 
 throughput: stage1_gait.py with the paper's batch (65,536 samples, 4 minibatches of 16384, 20 epochs) for
   ``--iterations`` PPO iterations, its end-to-end steps/s after the first iteration (from progress.csv)
@@ -62,6 +63,8 @@ class Learning:
     """seed of the training run"""
     save: str = "bench_stage1.pt"
     """where the trained checkpoint is written (kept for inspection)"""
+    checkpoint: Optional[str] = None
+    """evaluate this Stage 1 checkpoint (e.g. of a long run) instead of training one"""
 
 
 @dataclass
@@ -138,10 +141,12 @@ def run_throughput(args: Throughput) -> None:
     print(f"ratio training / environment-only: {train_sps / env_ref:.2f} (target >= {target})")
 
 
-def evaluate_policy(policy, episodes: int) -> tuple[float, float, float]:
-    """Mean episode length (s), mean per-episode imitation return (r_qpos + r_qvel) and its SD."""
+def evaluate_policy(policy, episodes: int) -> dict[str, float]:
+    """Deterministic Stage 1 episodes from reference-state starts (seeds 0 .. episodes-1): mean episode length
+    (s), per-episode imitation return (r_qpos + r_qvel) and its SD, mean forward speed (m/s) and the RMS
+    error of the imitated angles (rad), both averaged over all steps."""
     env = smat_env.make_env(1)
-    lengths, imitation = [], []
+    lengths, imitation, speed, rmse = [], [], [], []
     for ep in range(episodes):
         obs, _ = env.reset(seed=ep)
         n, total = 0, 0.0
@@ -149,11 +154,14 @@ def evaluate_policy(policy, episodes: int) -> tuple[float, float, float]:
             obs, _, term, trunc, info = env.step(policy(obs))
             n += 1
             total += info["reward_terms"]["r_qpos"] + info["reward_terms"]["r_qvel"]
+            speed.append(info["metrics"]["forward_speed_m_s"])
+            rmse.append(info["metrics"]["imitation_rmse_rad"])
             if term or trunc:
                 break
         lengths.append(n * smat_env.CONTROL_DT_S)
         imitation.append(total)
-    return float(np.mean(lengths)), float(np.mean(imitation)), float(np.std(imitation))
+    return dict(length_s=float(np.mean(lengths)), imitation=float(np.mean(imitation)),
+                imitation_sd=float(np.std(imitation)), speed_m_s=float(np.mean(speed)), rmse_rad=float(np.mean(rmse)))
 
 
 def untrained_policy(seed: int):
@@ -164,6 +172,7 @@ def untrained_policy(seed: int):
 
     torch.manual_seed(seed)
     human = stage1_gait.HumanActor(smat_env.HUMAN_OBS_DIM)
+    torch.nn.init.constant_(human.mean_net[-1].bias, stage1_gait.Args().human_mean_init)  # as stage1_gait.py does
     rms = stage1_gait.RunningMeanStd((smat_env.HUMAN_OBS_DIM,))
 
     def act(obs):
@@ -175,25 +184,27 @@ def untrained_policy(seed: int):
 def run_learning(args: Learning) -> None:
     import evaluate
 
-    steps = args.iterations * 65536
-    with tempfile.TemporaryDirectory() as tmp:
-        rows = train_stage1(steps, args.seed, args.save, os.path.join(tmp, "runs"))
-    trained = evaluate.CheckpointPolicy(Path(args.save))
+    if args.checkpoint is None:
+        steps = args.iterations * 65536
+        with tempfile.TemporaryDirectory() as tmp:
+            rows = train_stage1(steps, args.seed, args.save, os.path.join(tmp, "runs"))
+        first, last = rows[0], rows[-1]
+        print(f"budget: {steps:,} steps of stage1_gait.py at the paper's settings ({args.iterations} PPO "
+              f"iterations) on {len(os.sched_getaffinity(0))} cores")
+        print(f"training episodes (stochastic policy): length {float(first['charts/episodic_length']) * 0.02:.2f} s "
+              f"in iteration 1 -> {float(last['charts/episodic_length']) * 0.02:.2f} s in iteration {last['iteration']}")
+    checkpoint = args.checkpoint or args.save
+    trained = evaluate.CheckpointPolicy(Path(checkpoint))
     rng = np.random.default_rng(0)
     random_policy = lambda obs: rng.uniform(0.0, 1.0, smat_env.N_MUSCLES)  # noqa: E731
-    t_len, t_imit, t_sd = evaluate_policy(trained, args.episodes)
-    r_len, r_imit, r_sd = evaluate_policy(random_policy, args.episodes)
-    i_len, i_imit, i_sd = evaluate_policy(untrained_policy(args.seed), args.episodes)
-    first, last = rows[0], rows[-1]
-    print(f"budget: {steps:,} steps of stage1_gait.py at the paper's settings ({args.iterations} PPO iterations) "
-          f"on {len(os.sched_getaffinity(0))} cores")
-    print(f"training episodes (stochastic policy): length {float(first['charts/episodic_length']) * 0.02:.2f} s "
-          f"in iteration 1 -> {float(last['charts/episodic_length']) * 0.02:.2f} s in iteration {last['iteration']}")
-    print(f"{args.episodes} evaluation episodes, same seeds | mean episode length | imitation return "
-          f"(r_qpos + r_qvel per episode)")
-    print(f"  trained (deterministic)  {t_len:6.2f} s | {t_imit:.3f} ± {t_sd:.3f}")
-    print(f"  random (uniform [0, 1])  {r_len:6.2f} s | {r_imit:.3f} ± {r_sd:.3f}")
-    print(f"  untrained pi_h (its mean) {i_len:5.2f} s | {i_imit:.3f} ± {i_sd:.3f}")
+    results = {f"trained {checkpoint} (deterministic)": evaluate_policy(trained, args.episodes),
+               "random (uniform [0, 1])": evaluate_policy(random_policy, args.episodes),
+               "untrained pi_h (its mean)": evaluate_policy(untrained_policy(args.seed), args.episodes)}
+    print(f"{args.episodes} evaluation episodes, same seeds | episode length | forward speed | joint RMSE vs the "
+          f"reference | imitation return (r_qpos + r_qvel per episode)")
+    for name, r in results.items():
+        print(f"  {name}: {r['length_s']:.2f} s | {r['speed_m_s']:.2f} m/s | {r['rmse_rad']:.3f} rad "
+              f"({np.degrees(r['rmse_rad']):.1f} deg) | {r['imitation']:.3f} ± {r['imitation_sd']:.3f}")
 
 
 def run_fidelity(args: Fidelity) -> None:
