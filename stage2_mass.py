@@ -282,6 +282,8 @@ if __name__ == "__main__":
     batch_size, local_envs, local_minibatch = sizes["batch_size"], sizes["local_envs"], sizes["local_minibatch"]
     num_iterations = sizes["num_iterations"]
     device = torch.device(smat_env.resolve_device(args.backend, args.device, local_rank))
+    if device.type == "cuda":
+        torch.cuda.set_device(device)  # nccl and CUDA graphs use the current device: this process's GPU
     if world > 1:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
