@@ -3,7 +3,7 @@
 # the Stage 4 exo policy exported for the device, a dry run of deploy_exo.py on simulated motors, and the
 # trial analysis of that run's log.
 #
-#   bash run_smat.sh                     # small budget, the quick PPO setting: about 10 min on 2 cores
+#   bash run_smat.sh                     # small budget, the quick PPO setting: about 11 min on 2 cores (635 s measured)
 #   bash run_smat.sh paper               # the paper's budgets and PPO settings (~320 M + 160 M + 1.1 M + 66 M)
 #   BACKEND=warp bash run_smat.sh paper  # the same on one GPU (MuJoCo Warp; pip install -r requirements-gpu.txt)
 #   OUT=myrun bash run_smat.sh           # where checkpoints, logs and the evaluation go (default: smat_run/)
