@@ -1583,6 +1583,23 @@ class StopRequest:
     def requested(self) -> bool:
         return self.signum is not None
 
+    def requested_by_any(self, world: int, device=None) -> bool:
+        """Whether any process asked to stop. Under torchrun (``world`` > 1) every process calls this at the
+        same point of each iteration and they agree (one tiny all_reduce), so none waits in a collective
+        for a process that has left; a process that got no signal of its own then exits with 143."""
+        if world == 1:
+            return self.requested
+        import signal
+
+        import torch
+        import torch.distributed as dist
+
+        flag = torch.tensor([1.0 if self.requested else 0.0], device=device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        if flag.item() > 0 and self.signum is None:
+            self.signum = int(signal.SIGTERM)
+        return self.signum is not None
+
     @property
     def name(self) -> str:
         return signal_name(self.signum) if self.signum else ""

@@ -380,7 +380,7 @@ if __name__ == "__main__":
         t_rollout = time.time()
         # Algorithm 1 line 5 (first half): roll out with pi_h
         for step in range(args.num_steps):
-            if stop.requested:
+            if stop.requested and world == 1:  # alone: stop now; under torchrun all stop together, below
                 break
             raw_human[step], raw_critic[step] = next_obs["human"], next_obs["critic"]
             obs_human[step] = human_rms.normalize(next_obs["human"])
@@ -405,7 +405,7 @@ if __name__ == "__main__":
                     v_final = critic(critic_rms.normalize(to_torch(infos["final_obs"]["critic"])))
                 final_values[step] = torch.where(truncated, v_final, 0.0)
             episode_log.add(infos)
-        if stop.requested:  # a half-collected rollout is dropped; the last finished iteration is kept
+        if stop.requested_by_any(world, device):  # a half rollout is dropped; the last finished iteration is kept
             break
         global_step += batch_size
         rollout_time = time.time() - t_rollout
@@ -487,10 +487,11 @@ if __name__ == "__main__":
             stats.update(episode_log.pop_statistics())
             logger.log(global_step, iteration, stats)
         # Algorithm 1 line 7: save pi_h^(1) (every --save-every iterations, at the end, and when stopped)
-        if rank == 0 and (iteration % args.save_every == 0 or iteration == num_iterations or stop.requested):
+        stopping = stop.requested and world == 1  # under torchrun: at the next rollout's end, all processes
+        if rank == 0 and (iteration % args.save_every == 0 or iteration == num_iterations or stopping):
             save_checkpoint(args.save)
             saved_step = global_step
-        if stop.requested:
+        if stopping:
             break
 
     envs.close()
@@ -503,6 +504,8 @@ if __name__ == "__main__":
             print(f"stopped by {stop.name}: " + (f"{args.save} holds the last finished iteration ({global_step:,} "
                   f"steps); continue with --resume" if global_step else "no iteration had finished, nothing saved"),
                   flush=True)
+        if world > 1:
+            dist.destroy_process_group()
         raise SystemExit(stop.exit_code)
     if rank == 0:
         print(f"saved {args.save} (stage {STAGE}, {global_step} steps)")
