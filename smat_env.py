@@ -1646,6 +1646,13 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
     backend = getattr(args, "backend", "cpu")
     if backend not in BATCH_DEFAULTS:
         usage_error(f"--backend must be cpu or warp, got {backend!r}")
+    if backend == "warp":  # its packages are optional (requirements-gpu.txt): say so before any work
+        import smat_warp
+
+        try:
+            smat_warp.import_warp()
+        except smat_warp.WarpUnavailableError as exc:
+            usage_error(f"--backend warp: {exc}")
     for name, default in zip(("num_envs", "num_steps"), BATCH_DEFAULTS[backend]):
         if getattr(args, name, 0) is None:
             setattr(args, name, default)

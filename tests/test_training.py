@@ -259,3 +259,20 @@ def test_interrupt_keeps_the_last_finished_iteration(tmp_path, sig, code):
     out = run_script("stage1_gait", *args[1:], "--resume", "--total-timesteps", str(step + 64), cwd=tmp_path)
     assert f"resuming {save} at global step {step}" in out.stdout
     assert load(save)["global_step"] == step + 64
+
+
+def test_warp_backend_without_its_packages_is_a_one_line_error(tmp_path):
+    """--backend warp where mujoco-warp / warp-lang are missing: status 2 and what to install, before any work."""
+    (tmp_path / "sitecustomize.py").write_text(
+        "import sys\n"
+        "class _Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] in ('warp', 'mujoco_warp'):\n"
+        "            raise ImportError(f'No module named {name!r}')\n"
+        "sys.meta_path.insert(0, _Block())\n")
+    out = run_script("stage1_gait", "--backend", "warp", "--device", "cpu", "--num-envs", "2", "--num-steps", "8",
+                     "--total-timesteps", "16", cwd=tmp_path, check=False,
+                     env_extra={"PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}"})
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --backend warp:") and "requirements-gpu.txt" in lines[0]
