@@ -4,7 +4,8 @@
     python bench_deploy.py --policy exo_policy.npz   # your exported policy
     python bench_deploy.py --controller dofc --duration 30 --realtime-priority 50
 
-Prints, for the dry-run loop (the same code as on the device, logging to a temporary CSV):
+Prints, for the dry-run loop (the same code as on the device, logging to a temporary CSV; the operator's state
+and status lines are made as on the device but not shown, so they cost what they cost there):
   * period error |t_k - t_{k-1} - 20 ms| (mean, p99) and overruns;
   * compute time per tick (controller + safety pipeline; mean, p99) and the whole tick's busy time
     (CAN polls and replies with the simulated motors, checks, control, log row);
@@ -17,6 +18,7 @@ its cost, so without --policy a random-weight network of the trained shape is ti
 
 from __future__ import annotations
 
+import io
 import math
 import tempfile
 import time
@@ -91,7 +93,7 @@ def main(bench: BenchArgs) -> int:
             policy_path = Path(tmp) / "random_exo_policy.npz"
             random_policy().save(policy_path)
         args = d.Args(limit_nm=bench.limit_nm, controller=bench.controller, policy=policy_path or Path("unused.npz"),
-                      dry_run=True, duration_s=bench.duration_s, zero_s=0.5, log=Path(tmp) / "bench.csv",
+                      dry_run=True, yes=True, duration_s=bench.duration_s, zero_s=0.5, log=Path(tmp) / "bench.csv",
                       realtime_priority=bench.realtime_priority, stale_ticks=bench.stale_ticks)
         try:
             d.validate(args)
@@ -100,7 +102,7 @@ def main(bench: BenchArgs) -> int:
             return 2
 
         base_mean, base_p50, base_p99 = bare_sleep_loop(bench.duration_s)
-        result = d.run_session(args, install_signals=False)
+        result = d.run_session(args, install_signals=False, out=io.StringIO())
         if result.exit_code != 0:
             print(f"bench_deploy: the dry run did not finish cleanly: {result.message}")
             return result.exit_code

@@ -30,9 +30,14 @@ The motors get 0x80 on every exit path (``MotorPair`` is a context manager).
 Exit status: 0 finished (``--duration`` or an operator stop), 2 bad arguments or set-up error, 3 a fault
 latched, 1 an internal error (a bug; the motors are off and the traceback is printed).
 
+While it runs the terminal shows a line on every state change (zeroing, standing, armed, ramp, assist, fade,
+off or fault) and a status line at most once a second: torque commanded and measured, hip angle and speed,
+period error (``OperatorDisplay``). The log records in every row whether it comes from the device or a dry run.
+
 ``--dry-run`` runs the same loop against simulated X8-25 motors (``SimulatedX8Motors``) answering on
-python-can's in-process ``virtual`` bus and moved by a walking hip trajectory; ``--inject FAULT`` makes
-one of the faults above happen ``--inject-at`` seconds after arming, for tests and operator rehearsal.
+python-can's in-process ``virtual`` bus and moved by a walking hip trajectory, with the device's arming
+dialogue (``--yes`` skips it on both); ``--inject FAULT`` makes one of the faults above happen ``--inject-at``
+seconds after arming, for tests and operator rehearsal.
 On the device this module needs numpy, python-can and tyro only (``requirements-device.txt``): it imports the
 NumPy contract it shares with the simulator (``exo_contract``), never ``smat_env``; only ``--export`` (and a
 ``.pt`` given as ``--policy``) imports torch and the training code, inside that code path.
@@ -48,6 +53,7 @@ import dataclasses
 import enum
 import gc
 import itertools
+import logging
 import math
 import os
 import queue
@@ -749,7 +755,11 @@ LOG_COLUMNS = (  # name, format, meaning (the README table is this list)
     ("period_ms", "{:.3f}", "time since the previous tick started (ms; 20 nominal)"),
     ("compute_ms", "{:.3f}", "controller + safety pipeline time this tick (ms)"),
     ("cause", "{}", "fault cause (state fault) or stop cause (SIGINT, SIGTERM, duration)"),
+    ("source", "{}", "device: the exoskeleton's motors; dry-run: simulated motors moved by a scripted wearer"),
 )
+# Where a log's numbers come from, in every row (``TickLog`` adds it): analyses must never take a rehearsal on
+# simulated motors for a measurement on a person (``evaluate.py trial`` labels dry-run logs as such).
+LOG_SOURCES = ("device", "dry-run")
 LOG_FSYNC_EVERY_S = 1.0
 
 
@@ -762,10 +772,15 @@ def _format_cell(fmt: str, value) -> str:
 
 
 class TickLog:
-    """CSV of every tick. Rows are queued by the loop; a writer thread flushes and fsyncs every second."""
+    """CSV of every tick. Rows are queued by the loop; a writer thread flushes and fsyncs every second.
 
-    def __init__(self, path: str | os.PathLike) -> None:
-        self.path = Path(path)
+    ``source`` (one of ``LOG_SOURCES``) is written as the last column of every row: ``write`` takes the other
+    columns of ``LOG_COLUMNS``, in order."""
+
+    def __init__(self, path: str | os.PathLike, *, source: str) -> None:
+        if source not in LOG_SOURCES:
+            raise ValueError(f"log source {source!r}: choose from {LOG_SOURCES}")
+        self.path, self.source = Path(path), source
         self.error: Optional[BaseException] = None
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread: Optional[threading.Thread] = None
@@ -782,7 +797,10 @@ class TickLog:
         return self
 
     def write(self, row: tuple) -> None:
-        self._queue.put(row)
+        if len(row) != len(LOG_COLUMNS) - 1:  # a row out of step with the header would shift every column
+            raise ValueError(f"log row has {len(row)} values, expected {len(LOG_COLUMNS) - 1} (LOG_COLUMNS "
+                             "without 'source')")
+        self._queue.put((*row, self.source))
 
     def _run(self) -> None:
         last_sync = time.monotonic()
@@ -864,9 +882,12 @@ class DeployLoop:
 
     def __init__(self, motors: MotorPair, controller, shaper: TorqueShaper, calibration: Calibration,
                  settings: LoopSettings, log: Optional[TickLog] = None,
-                 injector: Optional["FaultInjector"] = None) -> None:
+                 injector: Optional["FaultInjector"] = None, display: Optional["OperatorDisplay"] = None,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
         self.motors, self.controller, self.shaper = motors, controller, shaper
         self.calibration, self.settings, self.log, self.injector = calibration, settings, log, injector
+        self.display = display
+        self.clock = clock  # the tick start times (the log's t_s, the display's once-a-second status)
         self.stale = StaleReplies(settings.stale_ticks)
         self.frozen = FrozenEncoder(settings.frozen_ticks, settings.frozen_moving_ticks, settings.frozen_moving_dps)
         self.zeroing = StandingZero(settings.zero_ticks) if settings.zero_ticks > 0 else None
@@ -895,6 +916,10 @@ class DeployLoop:
         self._period_s = math.nan
         self._arming_check_due = True  # the standing-pose check before the first torque of each arming
         self._event = ""  # a note for this tick's log row (a stall)
+        self.t_s = math.nan  # this tick's start, s after the first tick's
+        # what happened this tick besides a state change, for the operator: ("standing", detail) when the
+        # standing zero is taken, ("armed", detail) when the standing-pose check passes
+        self.notes: list[tuple[str, str]] = []
 
     # ---- operator interface ----
     def request_stop(self, cause: str, immediate: bool = False) -> None:
@@ -920,15 +945,32 @@ class DeployLoop:
     def commanded_torque_nm(self) -> np.ndarray:
         return self.tau_nm.copy()
 
+    @property
+    def period_s(self) -> float:
+        """Time since the previous tick started, as given to this tick (nan on the first)."""
+        return self._period_s
+
+    @property
+    def stop_cause(self) -> Optional[str]:
+        """Why a stop was requested (SIGINT, SIGTERM, duration), or None."""
+        return self._stop_cause
+
+    @property
+    def event(self) -> str:
+        """This tick's note besides a fault or stop cause (a stall that restarted the soft start), or ''."""
+        return self._event
+
     # ---- the tick ----
     def tick(self, period_s: float = math.nan) -> bool:
         """Run one control step; False when the loop is over (off, or a fault with exit_on_fault)."""
         if self.state is LoopState.OFF:
             return False
-        now = time.perf_counter()
+        busy_from = time.perf_counter()
+        now = self.clock()
         self._t0 = now if self._t0 is None else self._t0
+        self.t_s = now - self._t0
         self.tick_index += 1
-        self._period_s, self._event = period_s, ""
+        self._period_s, self._event, self.notes = period_s, "", []
         self.u, self.compute_this_tick_s = np.full(2, np.nan), math.nan  # nan in the log: no controller ran
         self.fresh = [False, False]
         try:
@@ -937,8 +979,19 @@ class DeployLoop:
             self.internal_error_traceback = traceback.format_exc()
             keep_going = self._latch(Fault("internal_error", f"{type(exc).__name__}: {exc}"))
         self._log_row(now, period_s)
-        self.busy_s.append(time.perf_counter() - now)
+        self._show()
+        self.busy_s.append(time.perf_counter() - busy_from)
         return keep_going
+
+    def _show(self) -> None:
+        if self.display is None:
+            return
+        try:
+            self.display.after_tick(self)
+        except Exception as exc:  # what the operator reads must never stop the loop or its log
+            self.display = None
+            print(f"deploy_exo: the operator display failed ({type(exc).__name__}: {exc}); the loop and its log "
+                  "go on without it", file=sys.stderr, flush=True)
 
     def _step(self) -> bool:
         if self.injector is not None:
@@ -980,6 +1033,9 @@ class DeployLoop:
             if fault is not None:
                 return self._latch(fault)
             self._arming_check_due = False
+            q = np.degrees(self.hip[:2])
+            self.notes.append(("armed", f"both hips within +-{self.settings.arm_angle_max_deg:g} deg of the zero "
+                                        f"(right {q[0]:+.1f}, left {q[1]:+.1f} deg)"))
         if self._period_s > self.settings.motor_watchdog_s:
             # The loop stalled longer than the motors' watchdog: they may have cut out. Resuming at the old
             # torque would be a step from zero, so fade-outs end and assistance soft-starts again.
@@ -1066,6 +1122,8 @@ class DeployLoop:
                                  f"{self.settings.zero_tolerance_deg:g} deg): is the wearer upright, the cuff in place?")
         self.calibration.zero_deg = zero
         self.state, self.armed_ticks, self._needs_reset = LoopState.RAMP, 0, True
+        self.notes.append(("standing", f"zero right {zero[0]:.2f} deg, left {zero[1]:.2f} deg (motor angles); "
+                                       "checking the standing pose"))
         return None
 
     def _next_gain(self) -> float:
@@ -1115,6 +1173,104 @@ class DeployLoop:
     def _zeroing_speeds(self) -> list[float]:
         return [self.calibration.sign[s] * math.radians(self.last_samples[s].speed_dps) if self.last_samples[s]
                 else math.nan for s in (0, 1)]
+
+
+# --------------------------------------------------------------------------------------------------
+# What the operator sees while the loop runs
+# --------------------------------------------------------------------------------------------------
+STATUS_EVERY_S = 1.0  # the status line: at most this often, so a terminal can be read while the wearer walks
+
+
+def _fmt_pair(values: Sequence[float], fmt: str) -> str:
+    return " ".join(f"{side} {'--' if not math.isfinite(v) else format(v, fmt)}" for side, v in zip("RL", values))
+
+
+class OperatorDisplay:
+    """Terminal lines for the operator, on the device and in the dry run alike (the log is unchanged by it):
+
+    * a state line on every transition, ``zeroing`` -> ``standing`` (zero taken) -> ``armed`` (standing pose
+      checked) -> ``ramp`` -> ``assist`` -> ``fade`` -> ``off``, or ``FAULT`` with its cause, and a ``ramp``
+      line when a stall restarts the soft start;
+    * a status line at most every ``status_every_s`` seconds of loop time: commanded and measured torque (hip
+      frame, N·m), hip angle (deg), hip speed (deg/s) and the largest period error since the last one (ms).
+
+    Each line starts with the tick's time (s since the loop started, the log's ``t_s``). Inside ``with`` the lines
+    go through a queue to a printing thread: a terminal that blocks (a paused pager, a full pipe) must not stall
+    the 50 Hz loop. Outside ``with`` they are printed at once (tests, embedding programs)."""
+
+    def __init__(self, out=None, status_every_s: float = STATUS_EVERY_S) -> None:
+        self.out = out or sys.stdout
+        self.status_every_s = status_every_s
+        self._shown_state: Optional[LoopState] = None
+        self._last_status_t = 0.0  # the first status line comes a second after the start
+        self._period_error_max_ms = math.nan
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: Optional[threading.Thread] = None
+
+    def __enter__(self) -> "OperatorDisplay":
+        self._thread = threading.Thread(target=self._run, name="operator-display", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._queue.put(None)
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)  # a blocked terminal must not hold up the exit
+        self._thread = None
+
+    def _run(self) -> None:
+        while (line := self._queue.get()) is not None:
+            print(line, file=self.out, flush=True)
+
+    def _emit(self, t_s: float, text: str) -> None:
+        line = f"{t_s:8.2f} s  {text}"
+        if self._thread is None:
+            print(line, file=self.out, flush=True)
+        else:
+            self._queue.put(line)
+
+    def after_tick(self, loop: DeployLoop) -> None:
+        """Called by the loop at the end of every tick."""
+        t = loop.t_s
+        for name, detail in loop.notes:
+            self._emit(t, f"{name}: {detail}")
+        if loop.state is not self._shown_state or loop.event:
+            self._emit(t, self._state_line(loop))
+            self._shown_state = loop.state
+        err_ms = abs(loop.period_s - loop.settings.dt_s) * 1e3
+        if math.isfinite(err_ms) and not err_ms <= self._period_error_max_ms:  # (a nan maximum: none yet)
+            self._period_error_max_ms = err_ms
+        if t - self._last_status_t >= self.status_every_s - 1e-9:  # 1e-9: float sums of 20 ms ticks
+            self._emit(t, self._status_line(loop))
+            self._last_status_t, self._period_error_max_ms = t, math.nan
+
+    def _state_line(self, loop: DeployLoop) -> str:
+        st, s, limit = loop.state, loop.settings, loop.shaper.limit_nm
+        if st is LoopState.ZEROING:
+            return (f"zeroing: wearer standing still and upright, motors off ({s.zero_ticks * s.dt_s:g} s of "
+                    "standing zero)")
+        if st is LoopState.RAMP:
+            why = loop.event or ("re-armed by the operator" if self._shown_state is LoopState.FAULT else "")
+            return (f"ramp: torque soft-starts over {s.ramp_s:g} s, limit {limit:g} N·m per hip"
+                    + (f" ({why})" if why else ""))
+        if st is LoopState.ASSIST:
+            return f"assist: full gain, limit {limit:g} N·m per hip"
+        if st is LoopState.FADE:
+            return f"fade: stop ({loop.stop_cause}), torque fading out over {s.fade_s:g} s"
+        if st is LoopState.OFF:
+            return f"off: stopped ({loop.cause or 'done'}), both motors off (0x80)"
+        return f"FAULT: {loop.cause} - torque zero, both motors off (0x80)"
+
+    def _status_line(self, loop: DeployLoop) -> str:
+        cal = loop.calibration
+        measured = [cal.sign[s] * smp.iq_a * cal.kt_nm_per_a if smp else math.nan
+                    for s, smp in enumerate(loop.last_samples)]
+        speed = [float(cal.sign[s] * smp.speed_dps) if smp else math.nan for s, smp in enumerate(loop.last_samples)]
+        angle = np.degrees(loop.hip[:2])  # nan until the standing zero is taken
+        return (f"status {loop.state.value}: torque cmd {_fmt_pair(loop.tau_nm, '+.1f')} N·m, measured "
+                f"{_fmt_pair(measured, '+.1f')} N·m | angle {_fmt_pair(angle, '+.1f')} deg | speed "
+                f"{_fmt_pair(speed, '+.0f')} deg/s | period error max "
+                f"{'--' if not math.isfinite(self._period_error_max_ms) else f'{self._period_error_max_ms:.2f}'} ms")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1402,7 +1558,7 @@ class Args:
     calibrate: bool = False
     """Zero while the wearer stands, then print both hip angles so the signs can be checked; no torque."""
     yes: bool = False
-    """Skip the operator's 'arm' confirmation at the terminal (on the device)."""
+    """Skip the operator's 'arm' confirmation at the terminal (on the device and in the dry run)."""
 
     interface: str = "socketcan"
     """python-can interface of the device's bus."""
@@ -1620,22 +1776,45 @@ def open_bus(args: Args, channel: Optional[str] = None) -> tuple[can.BusABC, Opt
             walk = dict(walk_after="torque", stand_s=0.5)
         sim = SimulatedX8Motors(channel, ids, (args.sign_right, args.sign_left), zero, **walk)
         return can.Bus(interface="virtual", channel=channel, can_filters=filters), sim
+    if args.interface == "pcan":
+        _quiet_pcan_uptime_warning()
     try:
         bus = can.Bus(interface=args.interface, channel=args.channel, bitrate=args.bitrate, can_filters=filters)
     except (OSError, can.CanError, ValueError, ImportError) as exc:
         raise SetupError(f"cannot open {args.interface} channel {args.channel}: {exc} (for SocketCAN: "
-                         f"'sudo ip link set {args.channel} up type can bitrate {args.bitrate}')") from None
+                         f"'sudo ip link set {args.channel} up type can bitrate {args.bitrate}'; without the "
+                         "device, --dry-run runs the same loop on simulated motors)") from None
     return bus, None
 
 
-def confirm_operator(args: Args) -> bool:
-    """On the device, an operator at the terminal arms the loop."""
-    if args.dry_run or args.yes:
+class _NotPcanUptimeWarning(logging.Filter):
+    """Drops python-can's import-time PCAN warning that, without the optional ``uptime`` package, frame
+    timestamps count from boot rather than from the epoch. This program never reads frame timestamps (it times
+    replies on its own clock), so the warning says nothing about this run and only alarms the operator."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "uptime library not available" not in record.getMessage()
+
+
+def _quiet_pcan_uptime_warning() -> None:
+    logger = logging.getLogger("can.pcan")
+    if not any(isinstance(f, _NotPcanUptimeWarning) for f in logger.filters):
+        logger.addFilter(_NotPcanUptimeWarning())
+
+
+def confirm_operator(args: Args, out=None) -> bool:
+    """An operator at the terminal arms the loop: on the device, and in the dry run so it rehearses the same
+    dialogue (``--yes`` skips it in both)."""
+    if args.yes:
         return True
+    out = out or sys.stdout
     if not sys.stdin.isatty():
         raise SetupError("no operator terminal to confirm arming: run from a terminal, or pass --yes")
+    if args.dry_run:
+        print("Dry run: simulated motors and a scripted wearer; nobody wears the device. The dialogue is the "
+              "device's:", file=out)
     print("Before arming: e-stop in reach, device fitted, wearer standing still and upright.\n"
-          f"Limit {args.limit_nm:g} N·m per hip, controller {args.controller}.")
+          f"Limit {args.limit_nm:g} N·m per hip, controller {args.controller}.", file=out, flush=True)
     try:
         answer = input("Type 'arm' and Enter to zero the angles and start (anything else aborts): ")
     except EOFError:
@@ -1676,11 +1855,12 @@ def run_session(args: Args, *, channel: Optional[str] = None, install_signals: b
                                      f"({describe_error_flags(st.error_flags)}) before start")
                 if st.temp_c > args.temp_max_c:
                     raise SetupError(f"{describe_motor(s, motors.ids)} is already at {st.temp_c} deg C")
-            log = stack.enter_context(TickLog(args.log)) if args.log else None
+            log = stack.enter_context(TickLog(args.log, source="dry-run" if sim else "device")) if args.log else None
+            display = stack.enter_context(OperatorDisplay(out))
             stack.enter_context(realtime_priority(args.realtime_priority))  # this thread only: after the others
-            # unwinding runs last-in first: motors off before the log thread's join or a hung SD card
+            # unwinding runs last-in first: motors off before the log's and the display's threads are joined
             stack.callback(motors.motors_off)
-            if not confirm_operator(args):
+            if not confirm_operator(args, out):
                 return RunResult(2, message="not armed: the operator did not confirm", sim=sim)
         except SendFailed as exc:
             return RunResult(2, message=f"set-up failed: {exc}", sim=sim)
@@ -1691,7 +1871,7 @@ def run_session(args: Args, *, channel: Optional[str] = None, install_signals: b
             side = SIDES.index(args.inject_side)
             injector = FaultInjector(args.inject, round(args.inject_at_s / dt), side, sim,
                                      controller if isinstance(controller, NonFiniteOutput) else None)
-        loop = DeployLoop(motors, controller, shaper, calibration, args.loop_settings(), log, injector)
+        loop = DeployLoop(motors, controller, shaper, calibration, args.loop_settings(), log, injector, display)
         timing = RealTimeLoop(dt)
         result.loop, result.timing, result.injector = loop, timing, injector
         print(f"deploy_exo: {'dry run, simulated motors' if sim else args.interface + ' ' + args.channel}, "

@@ -67,7 +67,7 @@ def test_dry_run_of_every_controller_without_the_training_stack(device_env, tmp_
     policy = ExoPolicy([(rng.normal(0, 1 / math.sqrt(i), (o, i)), np.zeros(o)) for o, i in shapes],
                        np.zeros(EXO_OBS_DIM), np.ones(EXO_OBS_DIM))
     policy.save(tmp_path / "exo_policy.npz")
-    common = ["--dry-run", "--limit", "5", "--duration", "0.5", "--zero-s", "0.3", "--ramp-s", "0.3",
+    common = ["--dry-run", "--yes", "--limit", "5", "--duration", "0.5", "--zero-s", "0.3", "--ramp-s", "0.3",
               "--stale-ticks", "10"]
     procs = {c: run(device_env, str(ROOT / "deploy_exo.py"), *common, "--controller", c, "--log", f"{c}.csv",
                     cwd=tmp_path) for c in ("policy", "dofc", "zero")}

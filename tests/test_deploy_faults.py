@@ -28,9 +28,10 @@ _channels = itertools.count()
 
 
 def dry_args(tmp_path, **overrides) -> d.Args:
-    # stale_ticks 10 outside the stale test: this CI VM sometimes stalls a thread for ~0.1 s
+    # stale_ticks 10 outside the stale test: this CI VM sometimes stalls a thread for ~0.1 s; yes: no operator
+    # at a terminal confirms the arming (tests/test_deploy_operator.py has the dialogue)
     base = dict(limit_nm=10.0, dry_run=True, controller="dofc", zero_s=0.3, ramp_s=0.3, duration_s=2.5,
-                frozen_s=0.3, stale_ticks=10, reply_timeout_ms=8.0, log=tmp_path / "run.csv")
+                frozen_s=0.3, stale_ticks=10, reply_timeout_ms=8.0, log=tmp_path / "run.csv", yes=True)
     args = d.Args(**{**base, **overrides})
     d.validate(args)
     return args
@@ -166,7 +167,7 @@ def test_injected_fault_latches_zero_torque_and_motors_off(fault, tmp_path, caps
 
 
 def test_cli_reports_a_fault_with_a_message_and_exit_status_3(tmp_path, capsys):
-    code = d.main(["--dry-run", "--limit", "8", "--controller", "dofc", "--zero-s", "0.3", "--ramp-s", "0.3",
+    code = d.main(["--dry-run", "--yes", "--limit", "8", "--controller", "dofc", "--zero-s", "0.3", "--ramp-s", "0.3",
                    "--inject", "motor_error", "--inject-at", "0.2", "--log", str(tmp_path / "f.csv"),
                    "--stale-ticks", "10"])
     captured = capsys.readouterr()
@@ -396,7 +397,7 @@ def test_signal_to_the_command_line_process(sig, tmp_path):
     log = tmp_path / "run.csv"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "deploy_exo.py"), "--dry-run", "--limit", "5", "--controller", "dofc",
+        [sys.executable, str(ROOT / "deploy_exo.py"), "--dry-run", "--yes", "--limit", "5", "--controller", "dofc",
          "--zero-s", "0.3", "--ramp-s", "0.3", "--log", str(log), "--stale-ticks", "10"],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -329,13 +329,22 @@ def test_limit_at_the_peak_and_zero_are_accepted():
 # ---- the log ----
 def test_log_is_on_disk_within_a_second_while_running(tmp_path):
     path = tmp_path / "ticks.csv"
-    with d.TickLog(path) as log:
+    with d.TickLog(path, source="device") as log:
         for k in range(5):
             log.write((0.02 * k, k, "assist", "RL") + (0.0,) * 16 + ("",))
             assert log.error is None
         time.sleep(d.LOG_FSYNC_EVERY_S + 0.4)
         lines = path.read_text().splitlines()  # read while the log is still open, as after a crash
         assert lines[0].split(",") == [name for name, _, _ in d.LOG_COLUMNS] and len(lines) == 6
+        assert all(line.split(",")[-1] == "device" for line in lines[1:])  # every row names its source
+
+
+def test_log_rows_must_match_the_header_and_name_a_known_source(tmp_path):
+    with pytest.raises(ValueError, match="log source 'simulation'"):
+        d.TickLog(tmp_path / "x.csv", source="simulation")
+    with d.TickLog(tmp_path / "ticks.csv", source="dry-run") as log:
+        with pytest.raises(ValueError, match="expected 21"):
+            log.write((0.0, 0, "assist"))
 
 
 # ---- export ----

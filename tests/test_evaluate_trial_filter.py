@@ -33,11 +33,11 @@ def _default_cell(fmt):
 def write_deploy_log(path, seconds=40.0, noise_rad_s=0.0, seed=0):
     """The log deploy_exo.py would write for this motion: 1 s ramp, assist, last 0.5 s fade."""
     rng = np.random.default_rng(seed)
-    names = [name for name, _, _ in deploy_exo.LOG_COLUMNS]
+    names = [name for name, _, _ in deploy_exo.LOG_COLUMNS if name != "source"]  # TickLog adds the source
     formats = {name: fmt for name, fmt, _ in deploy_exo.LOG_COLUMNS}
     w = 2 * math.pi * FREQ_HZ
     path.parent.mkdir(parents=True, exist_ok=True)
-    with deploy_exo.TickLog(path) as log:
+    with deploy_exo.TickLog(path, source="device") as log:
         for k in range(int(round(seconds / deploy_exo.CONTROL_DT_S))):
             t = k * deploy_exo.CONTROL_DT_S
             state = "ramp" if t < 1.0 else ("fade" if t > seconds - 0.5 else "assist")
