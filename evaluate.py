@@ -142,6 +142,13 @@ LOG_COLUMNS: dict[str, str] = {
 }
 # deploy_exo.LoopState: only full-gain ticks count (not the soft-start ramp, the fade-out, faults).
 LOG_ACTIVE_STATES: frozenset[str] = frozenset({"assist"})
+# Where a log's numbers come from (deploy_exo.LOG_SOURCES, in every row): "device" or "dry-run", a rehearsal on
+# simulated motors moved by a scripted wearer, which `trial` labels as such everywhere and never sets beside
+# the paper's Table IV. Logs written before deploy_exo.py recorded it have no such column.
+LOG_SOURCE_COLUMN = "source"
+LOG_SOURCE_DRY_RUN = "dry-run"
+LOG_SOURCE_UNRECORDED = "not recorded"
+DRY_RUN_LABEL = "dry run (simulated motors, scripted wearer)"
 LOG_RATE_HZ = 1.0 / CONTROL_DT_S  # 50 Hz
 LOG_GAP_PERIODS = 3.0  # a tick more than 3 periods after the previous one breaks the log (>= 2 ticks lost)
 # `--logs-dir` file names: <limit>Nm[_anything].csv, e.g. 10Nm.csv, 7.5Nm.csv, 15Nm_part2.csv
@@ -659,13 +666,14 @@ def write_outputs(out_dir: Path, job: str, numbers: dict, markdown: str,
 
 
 def read_csv_columns(path: Path, columns: Mapping[str, str], *, text: Collection[str] = (),
-                     what: str = "") -> dict[str, np.ndarray]:
+                     what: str = "", optional: Collection[str] = ()) -> dict[str, np.ndarray]:
     """Read the named columns of a CSV file with a header row.
 
     ``columns`` maps our key -> header name (matched case-insensitively, surrounding spaces ignored);
     keys in ``text`` stay strings, the others become float64 (empty cell -> NaN). Blank lines and lines
     starting with ``#`` are skipped. Missing columns or a non-numeric cell raise EvaluationError naming
-    the file, the column and (``what``) what kind of file was expected.
+    the file, the column and (``what``) what kind of file was expected; keys in ``optional`` may be missing
+    (they are then left out of the result).
     """
     path = Path(path)
     if not path.is_file():
@@ -680,6 +688,7 @@ def read_csv_columns(path: Path, columns: Mapping[str, str], *, text: Collection
     rows = list(csv.reader(ln for _, ln in numbered))
     header = [h.strip().lower() for h in rows[0]]
     index = {h: i for i, h in enumerate(header)}
+    columns = {k: v for k, v in columns.items() if not (k in optional and v.lower() not in index)}
     missing = [name for name in columns.values() if name.lower() not in index]
     if missing:
         kind = f" for {what}" if what else ""
@@ -874,7 +883,13 @@ def analyse_log(path: Path, limit_nm: float, args: TrialArgs) -> dict[str, Any]:
     each contiguous run (the filter restarts after a gap) and cycles never span a break.
     """
     path = Path(path)
-    cols = read_csv_columns(path, LOG_COLUMNS, text={"state"}, what="a deploy_exo.py log")
+    cols = read_csv_columns(path, {**LOG_COLUMNS, "source": LOG_SOURCE_COLUMN}, text={"state", "source"},
+                            what="a deploy_exo.py log", optional={"source"})
+    sources = sorted({str(v).strip() for v in cols.pop("source", [])} - {""})
+    if len(sources) > 1:
+        raise EvaluationError(f"{path}: column {LOG_SOURCE_COLUMN!r} names more than one source ({', '.join(sources)}): "
+                              "one log is one run, on the device or a dry run")
+    source = sources[0] if sources else LOG_SOURCE_UNRECORDED
     t = cols["t_s"]
     n = t.size
     state = np.array([str(s).strip().lower() for s in cols["state"]])
@@ -906,7 +921,7 @@ def analyse_log(path: Path, limit_nm: float, args: TrialArgs) -> dict[str, Any]:
     if tau_peak > max(1.05 * limit_nm, limit_nm + 0.5):
         warnings.append(f"{path}: commanded torque reaches {tau_peak:.2f} N·m, above this condition's limit "
                         f"{limit_nm:g} N·m - is the file named for the right condition?")
-    out: dict[str, Any] = dict(file=str(path), limit_nm=limit_nm, fs_hz=fs, n_ticks=n,
+    out: dict[str, Any] = dict(file=str(path), source=source, limit_nm=limit_nm, fs_hz=fs, n_ticks=n,
                                active_s=float(np.sum(ok)) * dt_nom, n_runs=len(runs), warnings=warnings)
     for side in ("r", "l"):
         q, dq, tau = cols[f"q_{side}"], cols[f"dq_{side}"], cols[f"tau_{side}"]
@@ -957,6 +972,12 @@ def analyse_trials(entries: Sequence[tuple[str, float, Path]], args: TrialArgs) 
     for i, (subject, limit, path) in enumerate(entries, start=1):
         print(f"trial: [{i}/{len(entries)}] {subject} {limit:g} N·m: {path}", flush=True)
         by_key.setdefault((subject, limit), []).append(analyse_log(path, limit, args))
+    every_log = [lg for logs in by_key.values() for lg in logs]
+    dry = [lg["file"] for lg in every_log if lg["source"] == LOG_SOURCE_DRY_RUN]
+    other = [lg["file"] for lg in every_log if lg["source"] != LOG_SOURCE_DRY_RUN]
+    if dry and other:
+        raise EvaluationError(f"{dry[0]} is a {DRY_RUN_LABEL} and {other[0]} is not: analyse dry runs and "
+                              "hardware trials separately, their numbers must not be pooled")
     subjects: dict[str, dict] = {}
     curves: dict[float, dict[str, dict[str, dict]]] = {}  # limit -> leg -> subject -> curves
     warnings: list[str] = []
@@ -984,49 +1005,88 @@ def analyse_trials(entries: Sequence[tuple[str, float, Path]], args: TrialArgs) 
             cond[f"profiles_{leg}"] = _profiles([curves[limit][leg][s] for s in names],
                                                 ["hip_angle_deg", "torque_nm", "power_w", "velocity_rad_s"])
         conditions[key] = cond
-    paper = dict(table_iv={_limit_key(k): v for k, v in PAPER_TABLE_IV.items()},
-                 table_iv_mean={_limit_key(k): v for k, v in PAPER_TABLE_IV_MEAN.items()}, lim2019_dofc=LIM2019_DOFC)
+    # a dry run's numbers come from a scripted wearer: the paper's measurements on people are not set beside them
+    paper = None if dry else dict(
+        table_iv={_limit_key(k): v for k, v in PAPER_TABLE_IV.items()},
+        table_iv_mean={_limit_key(k): v for k, v in PAPER_TABLE_IV_MEAN.items()}, lim2019_dofc=LIM2019_DOFC)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(args).items()}
-    return dict(job="trial", settings=settings, velocity_filter=velocity_filter_text(settings),
+    return dict(job="trial", source=LOG_SOURCE_DRY_RUN if dry else "device",
+                source_not_recorded=[lg["file"] for lg in every_log if lg["source"] == LOG_SOURCE_UNRECORDED],
+                settings=settings, velocity_filter=velocity_filter_text(settings),
                 log_columns=LOG_COLUMNS, active_states=sorted(LOG_ACTIVE_STATES),
                 subjects=subjects, conditions=conditions, warnings=warnings, paper=paper)
 
 
+def _is_dry_run(result: dict[str, Any]) -> bool:
+    return result.get("source") == LOG_SOURCE_DRY_RUN
+
+
 def trial_markdown(result: dict[str, Any], side: str = "r") -> str:
-    """Table IV layout, one table per condition, each metric with the paper's value beside it."""
+    """Table IV layout, one table per condition, each metric with the paper's value beside it; for dry-run
+    logs the same tables without the paper's columns, labelled as a dry run in the title, every table's heading
+    and the summary line."""
     leg = "right" if side == "r" else "left"
     metrics, cfg = TRIAL_METRICS, result["settings"]
-    headers = ["Subject", "cycles"] + [h for m in metrics for h in (METRIC_LABELS[m], "paper")]
-    md = [f"# Hardware trials: exo torque and power ({leg} leg; paper Table IV)\n",
-          f"Velocity filter before P = τ·q̇: **{velocity_filter_text(cfg)}**. "
-          "Cycles segmented at peak hip flexion; per cycle τ_RMS, τ_MAX = peak |τ|, "
-          "MPP/MNP = (1/n) Σ of positive/negative τ·q̇; averaged over cycles per subject; "
-          "group mean ± SD (sample SD) over subjects. Paper values are the right leg.\n"]
+    dry = _is_dry_run(result)
+    method = (f"Velocity filter before P = τ·q̇: **{velocity_filter_text(cfg)}**. "
+              "Cycles segmented at peak hip flexion; per cycle τ_RMS, τ_MAX = peak |τ|, "
+              "MPP/MNP = (1/n) Σ of positive/negative τ·q̇; averaged over cycles per subject; "
+              "group mean ± SD (sample SD) over subjects.")
+    if dry:
+        headers = ["Subject (scripted)", "cycles"] + [METRIC_LABELS[m] for m in metrics]
+        md = [f"# Dry run, not a hardware trial: exo torque and power ({leg} leg)\n\n",
+              "**Every log here is a `deploy_exo.py --dry-run`** (its `source` column): two simulated X8-25 motors "
+              "moved by a scripted walking hip trajectory, nobody wearing the device. These numbers check the "
+              "chain policy → safety pipeline → log → analysis; they are not assistance measured on a person, so "
+              "the paper's Table IV and Lim et al. 2019 are not set beside them.\n\n",
+              method + "\n"]
+    else:
+        headers = ["Subject", "cycles"] + [h for m in metrics for h in (METRIC_LABELS[m], "paper")]
+        md = [f"# Hardware trials: exo torque and power ({leg} leg; paper Table IV)\n",
+              method + " Paper values are the right leg.\n"]
+        unrecorded = result.get("source_not_recorded") or []
+        if unrecorded:
+            md.append(f"\n{len(unrecorded)} log(s) do not record their source (written before deploy_exo.py "
+                      "did): taken as logs of the device.\n")
     for key, cond in result["conditions"].items():
         limit = cond["limit_nm"]
-        paper_rows = PAPER_TABLE_IV.get(limit, {})
-        paper_mean = PAPER_TABLE_IV_MEAN.get(limit)
+        paper_rows = {} if dry else PAPER_TABLE_IV.get(limit, {})
+        paper_mean = None if dry else PAPER_TABLE_IV_MEAN.get(limit)
         rows = []
         for s in cond["subjects"]:
             rec = result["subjects"][s][key][leg]
             pr = paper_rows.get(s) if side == "r" else None
-            rows.append([s, rec["n_cycles"]] + [v for m in metrics for v in (
-                fmt_num(rec[m]), fmt_num(pr[m]) if pr else "—")])
+            cells = []
+            for m in metrics:
+                cells += [fmt_num(rec[m])] + ([] if dry else [fmt_num(pr[m]) if pr else "—"])
+            rows.append([s, rec["n_cycles"]] + cells)
         g = cond[leg]
-        rows.append(["**Mean ± SD**", g["n_cycles"]] + [v for m in metrics for v in (
-            fmt_mean_sd(g[m]["mean"], g[m]["sd"]),
-            fmt_mean_sd(*paper_mean[m], nd=1) if (paper_mean and side == "r") else "—")])
-        md.append(f"\n## {limit:g} N·m torque limit ({cond['n_subjects']} subject(s))\n\n")
+        cells = []
+        for m in metrics:
+            cells += [fmt_mean_sd(g[m]["mean"], g[m]["sd"])] + ([] if dry else [
+                fmt_mean_sd(*paper_mean[m], nd=1) if (paper_mean and side == "r") else "—"])
+        rows.append(["**Mean ± SD**", g["n_cycles"]] + cells)
+        if dry:
+            md.append(f"\n## Dry run: {limit:g} N·m torque limit ({cond['n_subjects']} scripted wearer(s), "
+                      "simulated motors)\n\n")
+        else:
+            md.append(f"\n## {limit:g} N·m torque limit ({cond['n_subjects']} subject(s))\n\n")
         md.append(markdown_table(headers, rows))
-        if limit not in PAPER_TABLE_IV:
+        if not dry and limit not in PAPER_TABLE_IV:
             md.append(f"\n(The paper's Table IV has no {limit:g} N·m condition.)\n")
-    md.append(f"\nLim et al. 2019 (delayed output feedback, 4 km/h): MPP {fmt_range(LIM2019_DOFC['mpp_w'])} W at "
-              f"τ_RMS ≈ {LIM2019_DOFC['tau_rms_nm']:g} N·m; the paper: 13.6 W at 6.0 N·m (10 N·m limit).")
     ten = result["conditions"].get("10")
-    if ten:
-        md.append(f" Here (10 N·m): MPP {fmt_num(ten[leg]['mpp']['mean'])} W at τ_RMS "
-                  f"{fmt_num(ten[leg]['tau_rms']['mean'])} N·m.")
-    md.append("\n")
+    if dry:
+        for key, cond in result["conditions"].items():
+            md.append(f"\n**{DRY_RUN_LABEL.capitalize()}, {cond['limit_nm']:g} N·m: MPP "
+                      f"{fmt_num(cond[leg]['mpp']['mean'])} W at τ_RMS {fmt_num(cond[leg]['tau_rms']['mean'])} N·m "
+                      "- a check of the pipeline, not a hardware result.**\n")
+    else:
+        md.append(f"\nLim et al. 2019 (delayed output feedback, 4 km/h): MPP {fmt_range(LIM2019_DOFC['mpp_w'])} W "
+                  f"at τ_RMS ≈ {LIM2019_DOFC['tau_rms_nm']:g} N·m; the paper: 13.6 W at 6.0 N·m (10 N·m limit).")
+        if ten:
+            md.append(f" Here (10 N·m): MPP {fmt_num(ten[leg]['mpp']['mean'])} W at τ_RMS "
+                      f"{fmt_num(ten[leg]['tau_rms']['mean'])} N·m.")
+        md.append("\n")
     if result["warnings"]:
         md.append("\n**Warnings**\n\n" + "".join(f"- {w}\n" for w in result["warnings"]))
     return "".join(md)
@@ -1036,9 +1096,12 @@ def trial_figure(result: dict[str, Any], side: str = "r") -> Figure:
     """Fig. 7: group-mean hip angle, exo torque and power over the cycle per condition, ±1 SD bands."""
     leg = "right" if side == "r" else "left"
     n_sub = len(result["subjects"])
-    fig, axes = new_figure(3, 1, FIG7_SIZE_IN, title=(
-        f"Hardware trials, {n_sub} subject(s): {leg} hip angle, exo torque and power\n"
-        "over the gait cycle per torque limit (mean ± 1 SD; thin: subject means)"))
+    dry = _is_dry_run(result)
+    title = (f"{DRY_RUN_LABEL.capitalize()}: not a hardware trial\n{leg} hip angle, exo torque and power over "
+             "the gait cycle per torque limit\n(mean ± 1 SD; thin: subject means)" if dry else
+             f"Hardware trials, {n_sub} subject(s): {leg} hip angle, exo torque and power\n"
+             "over the gait cycle per torque limit (mean ± 1 SD; thin: subject means)")
+    fig, axes = new_figure(3, 1, FIG7_SIZE_IN, title=title)
     panels = (("hip_angle_deg", f"{leg.capitalize()} hip angle (deg)", "Hip flexion angle (flexion +)"),
               ("torque_nm", "Exo torque (N·m)", "Commanded exo torque (flexion +)"),
               ("power_w", "Power (W)", f"Assistance power τ·q̇ (q̇ filter: {result['settings']['velocity_filter']})"))
@@ -1051,7 +1114,7 @@ def trial_figure(result: dict[str, Any], side: str = "r") -> Figure:
             for curve in p["subjects"]:
                 ax.plot(pct, curve, color=color, linewidth=0.6, alpha=0.5)
             plot_mean_band(ax, pct, np.asarray(p["mean"]), np.asarray(p["sd"]), color,
-                           f"{cond['limit_nm']:g} N·m (n = {cond['n_subjects']})")
+                           f"{cond['limit_nm']:g} N·m{' dry run' if dry else ''} (n = {cond['n_subjects']})")
     for j, (ax, (_, ylabel, title)) in enumerate(zip(axes[:, 0], panels)):
         style_cycle_axis(ax, ylabel, title, xlabel=(j == len(panels) - 1))
     axes[0, 0].legend(fontsize=8, loc="best")
@@ -1069,6 +1132,8 @@ def run_trial(args: TrialArgs) -> dict[str, Any]:
         print(f"warning: {w}", file=sys.stderr)
     print(md)
     print("wrote " + ", ".join(str(p) for p in paths.values()))
+    if _is_dry_run(result):
+        print(f"trial: these logs are a {DRY_RUN_LABEL}: a check of the pipeline, not hardware results")
     return result
 
 

@@ -30,14 +30,15 @@ def _default_cell(fmt):
     return 0 if fmt == "{:d}" else ("" if fmt == "{}" else math.nan)
 
 
-def write_deploy_log(path, seconds=40.0, noise_rad_s=0.0, seed=0):
-    """The log deploy_exo.py would write for this motion: 1 s ramp, assist, last 0.5 s fade."""
+def write_deploy_log(path, seconds=40.0, noise_rad_s=0.0, seed=0, source="device"):
+    """The log deploy_exo.py would write for this motion: 1 s ramp, assist, last 0.5 s fade (``source``: the
+    device, or a dry run)."""
     rng = np.random.default_rng(seed)
     names = [name for name, _, _ in deploy_exo.LOG_COLUMNS if name != "source"]  # TickLog adds the source
     formats = {name: fmt for name, fmt, _ in deploy_exo.LOG_COLUMNS}
     w = 2 * math.pi * FREQ_HZ
     path.parent.mkdir(parents=True, exist_ok=True)
-    with deploy_exo.TickLog(path, source="device") as log:
+    with deploy_exo.TickLog(path, source=source) as log:
         for k in range(int(round(seconds / deploy_exo.CONTROL_DT_S))):
             t = k * deploy_exo.CONTROL_DT_S
             state = "ramp" if t < 1.0 else ("fade" if t > seconds - 0.5 else "assist")
