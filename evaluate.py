@@ -69,6 +69,7 @@ import math
 import os
 import re
 import sys
+import textwrap
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Callable, Collection, Literal, Mapping, Optional, Sequence
@@ -1804,14 +1805,33 @@ def _xlabel(ax: Any, runs: dict[str, dict]) -> None:
                   f"Time (s), first {shown:g} s — too few complete gait cycles for a cycle average")
 
 
+SIM_TITLE_WIDTH_CHARS = 70  # a 10 pt title line wider than this is cut at both edges of a 6.4 in figure
+
+
 def _fig_title(base: str, runs: dict[str, dict], reference: bool = False) -> str:
-    """Figure title saying what is drawn: cycle averages or time series, and the line styles."""
+    """Figure title saying what is drawn: cycle averages or time series, and the line styles; the key to the
+    line styles is wrapped to lines that fit the figure's width."""
     if _cycle_based(runs):
         ref = "; black: reference gait" if reference else ""
-        return f"{base} over the gait cycle\n(mean ± SD; right solid, left dashed; dotted: right toe-off{ref})"
-    ref = "; thin: reference at the env's phase" if reference else ""
-    return (f"{base}, time series (too few gait cycles)\n(right solid, left dashed{ref}; "
-            "dotted verticals: resets after falls)")
+        head, key = f"{base} over the gait cycle", f"(mean ± SD; right solid, left dashed; dotted: right toe-off{ref})"
+    else:
+        ref = "; thin: reference at the env's phase" if reference else ""
+        head = f"{base}, time series (too few gait cycles)"
+        key = f"(right solid, left dashed{ref}; dotted verticals: resets after falls)"
+    return head + "\n" + textwrap.fill(key, SIM_TITLE_WIDTH_CHARS)
+
+
+def _legend_below(fig: Figure, axes: np.ndarray, ncol: int) -> None:
+    """One legend for the whole figure, below its panels (the constrained layout makes room for it), so it
+    never covers a curve; each label once, from whichever panel drew it; ``ncol`` columns (one per run: the
+    entries are filled column by column in the order the runs drew them)."""
+    entries: dict[str, Any] = {}
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            entries.setdefault(label, handle)
+    if entries:
+        fig.legend(list(entries.values()), list(entries), loc="outside lower center",
+                   ncol=max(1, min(ncol, len(entries))), fontsize=7)
 
 
 def sim_figures(runs: dict[str, dict]) -> dict[str, Figure]:
@@ -1825,7 +1845,7 @@ def sim_figures(runs: dict[str, dict]) -> dict[str, Figure]:
     for ax, (j, ylabel, title) in zip(axes[:, 0], panels):
         _gait_axes_plot(ax, kin, j, ylabel, title, reference=True)
     _xlabel(axes[-1, 0], kin)
-    axes[0, 0].legend(fontsize=6, ncol=2)
+    _legend_below(fig, axes, len(kin))
     figs["fig2_kinematics"] = fig
     if "Stage 4" in runs:
         s4 = {"Stage 4": runs["Stage 4"]}
@@ -1834,7 +1854,7 @@ def sim_figures(runs: dict[str, dict]) -> dict[str, Figure]:
         _gait_axes_plot(axes[1, 0], s4, "u", "Normalized torque û (–)", "(b) normalized exo torque")
         _gait_axes_plot(axes[2, 0], s4, "power", "Exo power (W)", "(c) exo mechanical power τω")
         _xlabel(axes[-1, 0], s4)
-        axes[0, 0].legend(fontsize=6, ncol=2)
+        _legend_below(fig, axes, 2)
         figs["fig3_stage4_profiles"] = fig
     act = {k: v for k, v in runs.items() if k in ("Stage 2", "Stage 4")}
     if act:
@@ -1842,14 +1862,39 @@ def sim_figures(runs: dict[str, dict]) -> dict[str, Figure]:
         for ax, (letter, mus) in zip(axes[:, 0], zip("abcd", SIM_HIP_MUSCLES)):
             _gait_axes_plot(ax, act, mus, "Activation (–)", f"({letter}) {mus}")
         _xlabel(axes[-1, 0], act)
-        axes[0, 0].legend(fontsize=6, ncol=2)
+        _legend_below(fig, axes, len(act))
         figs["fig4_hip_muscles"] = fig
     return figs
 
 
+def sim_verdict(result: dict[str, Any]) -> str:
+    """One line saying whether the human walks in the rollouts (at least ``min_cycles`` complete gait cycles per
+    leg), with each run's cycles and mean episode: what a training budget bought, before any table."""
+    runs, need = result["runs"], result["min_cycles"]
+
+    def facts(label: str) -> str:
+        s = runs[label]["summary"]
+        return (f"{label} {s['n_cycles']['r']}/{s['n_cycles']['l']} gait cycles r/l, mean episode "
+                f"{s['mean_episode_s']:.1f} s")
+
+    walking = [k for k in runs if runs[k]["summary"]["walking"]]
+    falling = [k for k in runs if k not in walking]
+    seconds = f"in {result['seconds']:g} s of simulated time per checkpoint"
+    if not falling:
+        return f"Verdict: the human walks in every rollout ({'; '.join(map(facts, walking))}; {seconds})."
+    train = (f"fewer than {need} complete gait cycles per leg: train longer (the paper: ~320 M + 160 M + 1.1 M "
+             "+ 66 M steps)")
+    if not walking:
+        return (f"Verdict: the human does not walk yet at this training budget ({'; '.join(map(facts, falling))}; "
+                f"{seconds}): {train}.")
+    return (f"Verdict: {' and '.join(walking)} walk{'s' if len(walking) == 1 else ''} "
+            f"({'; '.join(map(facts, walking))}); {' and '.join(falling)} not yet "
+            f"({'; '.join(map(facts, falling))}; {seconds}): {train}.")
+
+
 def sim_markdown(result: dict[str, Any]) -> str:
     runs = result["runs"]
-    lines = ["# SMAT simulation evaluation\n\n",
+    lines = ["# SMAT simulation evaluation\n\n", sim_verdict(result) + "\n\n",
              f"Deterministic rollouts, {result['seconds']:.0f} s of simulated walking per checkpoint "
              f"(falls restart from the reference). Paper values: Sec. III-A/B.\n"]
     rows = []
@@ -1952,12 +1997,14 @@ def run_sim(args: SimArgs) -> dict[str, Any]:
                 f"cycle-based measures need {args.min_cycles} per leg: train longer (the paper: ~320 M + 160 M "
                 f"+ 1.1 M + 66 M steps).")
     figures = sim_figures(runs)
+    result["verdict"] = sim_verdict(result)
     md = sim_markdown(result)
     numbers = {k: v for k, v in result.items() if k != "runs"}
     numbers["runs"] = {k: {"checkpoint": v["checkpoint"], "summary": v["summary"]} for k, v in runs.items()}
     paths = write_outputs(args.out_dir, "sim", numbers, md, figures)
     print(md)
     print("wrote " + ", ".join(str(p) for p in paths.values()))
+    print(result["verdict"])
     result["outputs"] = {k: str(v) for k, v in paths.items()}
     return result
 

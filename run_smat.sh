@@ -51,4 +51,6 @@ mkdir -p "$out/trial_logs/sim"
 python deploy_exo.py --limit 10 --dry-run --yes --policy "$out/exo_policy.npz" --duration 20 \
   --log "$out/trial_logs/sim/10Nm.csv"
 python evaluate.py trial --logs-dir "$out/trial_logs" --out-dir "$out/eval/trial" --min-cycles 1
+# end on the simulation's verdict (does the human walk at this budget?), not on the dry run's table above
+grep -m1 '^Verdict:' "$out/eval/sim_table.md"
 echo "done: checkpoints, exo_policy.npz and runs/ in $out/, evaluation in $out/eval/"

@@ -1,0 +1,58 @@
+"""The simulation's verdict (does the human walk at this budget?): one line, first in sim_table.md, last in what
+`evaluate.py sim` prints, and repeated by run_smat.sh after the dry run's trial table so the job ends on it."""
+
+import re
+import subprocess
+from pathlib import Path
+
+import evaluate
+from test_evaluate_sim import _figure_runs, falling_run, synthetic_run
+
+ROOT = Path(evaluate.__file__).resolve().parent
+
+
+def result(**runs):
+    out = {"seconds": 20.0, "min_cycles": 3, "notes": []}
+    out["runs"] = {label: {"checkpoint": f"{label}.pt", **_figure_runs(run, (label,))[label]}
+                   for label, run in runs.items()}
+    return out
+
+
+def test_verdict_when_nothing_walks_says_so_with_the_numbers():
+    r = result(**{"Stage 1": falling_run(), "Stage 4": falling_run((5, 7))})
+    v = evaluate.sim_verdict(r)
+    assert v.startswith("Verdict: the human does not walk yet at this training budget")
+    assert "Stage 1 0/0 gait cycles r/l, mean episode 0.4 s" in v  # 4 episodes, 71 steps of 20 ms
+    assert "Stage 4 0/0 gait cycles r/l, mean episode 0.1 s" in v and "train longer" in v
+
+
+def test_verdict_when_all_or_some_walk():
+    walk = synthetic_run(cycles=8)
+    n = evaluate.sim_summary(walk, 3)["n_cycles"]
+    v = evaluate.sim_verdict(result(**{"Stage 1": walk, "Stage 2": walk}))
+    assert v == (f"Verdict: the human walks in every rollout (Stage 1 {n['r']}/{n['l']} gait cycles r/l, mean "
+                 f"episode {len(walk['episode']) * 0.02:.1f} s; Stage 2 {n['r']}/{n['l']} gait cycles r/l, mean "
+                 f"episode {len(walk['episode']) * 0.02:.1f} s; in 20 s of simulated time per checkpoint).")
+    v = evaluate.sim_verdict(result(**{"Stage 2": walk, "Stage 4": falling_run()}))
+    assert v.startswith("Verdict: Stage 2 walks (Stage 2 ") and "; Stage 4 not yet (Stage 4 0/0" in v
+    assert "train longer" in v
+
+
+def test_the_table_opens_with_the_verdict_line_run_smat_repeats():
+    r = result(**{"Stage 1": falling_run()})
+    md = evaluate.sim_markdown(r)
+    verdicts = [ln for ln in md.splitlines() if re.match(r"^Verdict:", ln)]
+    assert verdicts == [evaluate.sim_verdict(r)] and md.splitlines()[2] == verdicts[0]
+
+
+def test_run_smat_ends_on_the_verdict_after_the_trial_analysis(tmp_path):
+    lines = [ln for ln in (ROOT / "run_smat.sh").read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    trial = next(i for i, ln in enumerate(lines) if ln.startswith("python evaluate.py trial"))
+    grep = next(i for i, ln in enumerate(lines) if "'^Verdict:'" in ln)
+    assert trial < grep == len(lines) - 2 and lines[-1].startswith('echo "done:')
+    assert '"$out/eval/sim_table.md"' in lines[grep]
+    # the pattern run_smat.sh greps finds the line sim_markdown writes (grep itself, as the script runs it)
+    table = tmp_path / "sim_table.md"
+    table.write_text(evaluate.sim_markdown(result(**{"Stage 1": falling_run()})))
+    out = subprocess.run(["grep", "-m1", "^Verdict:", str(table)], capture_output=True, text=True, check=True)
+    assert out.stdout.startswith("Verdict: the human does not walk yet")
