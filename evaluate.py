@@ -44,7 +44,8 @@ Subcommands
 ``video``   a checkpoint's deterministic rollout seen from the side, the exo torques drawn over it -> an
             MP4 (H.264, imageio-ffmpeg) and a PNG strip of frames. Offscreen rendering: MUJOCO_GL=egl
             (or osmesa on a machine without GPU/EGL).
-``curves``  run folders / progress.csv files of stage runs -> one PNG of their learning curves overlaid
+``curves``  run folders / progress.csv files of stage runs -> one PNG of their learning curves, the stages
+            one after another and runs of one stage overlaid, reward terms as weighted per-step means
             (``learning_curves.plot_runs``), and the first -> last numbers of each run printed.
 
 Analysis library (importable; every function documents its units and definition):
@@ -888,8 +889,8 @@ def analyse_log(path: Path, limit_nm: float, args: TrialArgs) -> dict[str, Any]:
                             what="a deploy_exo.py log", optional={"source"})
     sources = sorted({str(v).strip() for v in cols.pop("source", [])} - {""})
     if len(sources) > 1:
-        raise EvaluationError(f"{path}: column {LOG_SOURCE_COLUMN!r} names more than one source ({', '.join(sources)}): "
-                              "one log is one run, on the device or a dry run")
+        raise EvaluationError(f"{path}: column {LOG_SOURCE_COLUMN!r} names more than one source "
+                              f"({', '.join(sources)}): one log is one run, on the device or a dry run")
     source = sources[0] if sources else LOG_SOURCE_UNRECORDED
     t = cols["t_s"]
     n = t.size
@@ -2263,13 +2264,18 @@ def run_video(args: VideoArgs) -> dict[str, Any]:
 # ==================================================================================================
 @dataclass
 class CurvesArgs:
-    """Learning curves of several stage runs overlaid (ablations, seeds, backends): episode length (s), return,
-    forward speed, imitation error and every reward term's per-episode sum against environment steps."""
+    """Learning curves of stage runs (the stages of a job one after another; ablations, seeds, backends
+    overlaid): episode length (s), return, forward speed, imitation error and every reward term's weighted
+    per-step mean against environment steps (learning_curves.py says how)."""
 
     runs: tyro.conf.Positional[list[Path]] = field(default_factory=list)
     """run folders (each holding the progress.csv a stage script writes) or progress.csv files"""
     labels: list[str] = field(default_factory=list)
-    """one legend label per run, in order (default: each run's folder name)"""
+    """one legend label per run, in order (default: its stage and the recorded settings in which runs of the
+    same stage differ, e.g. 'Stage 4, load stage2.pt')"""
+    layout: Literal["auto", "chained", "overlaid"] = "auto"
+    """chained: each stage from the last step of the stage before; overlaid: every run from step 0; auto:
+    chained when the runs are of more than one stage"""
     out: Path = Path("runs/eval/curves.png")
     """PNG to write (atomically)"""
     title: Optional[str] = None
@@ -2290,11 +2296,9 @@ def run_curves(args: CurvesArgs) -> dict[str, Any]:
         raise EvaluationError(f"curves: --out {args.out} must name a .png file")
     try:
         paths = [lc.resolve_progress(r) for r in args.runs]
-        labels = list(args.labels) or [p.parent.name for p in paths]
-        if len(set(labels)) < len(labels):  # same folder names (e.g. seeds in parallel trees): use the paths
-            labels = [str(p.parent) for p in paths]
+        labels = list(args.labels) or lc.run_labels([lc.run_info(p) for p in paths])
         summaries = {lbl: lc.run_summary(lc.read_progress(p)) for lbl, p in zip(labels, paths)}
-        lc.plot_runs(list(zip(labels, paths)), args.out, title=args.title)
+        lc.plot_runs(list(zip(labels, paths)), args.out, title=args.title, layout=args.layout)
     except lc.LearningCurveError as exc:
         raise EvaluationError(str(exc)) from None
     g = lambda v, nd: "—" if v is None else f"{v:.{nd}f}"  # noqa: E731
