@@ -32,7 +32,8 @@ Subcommands
               ``--logs-dir LOGS`` with ``LOGS/<subject>/<limit>Nm.csv`` (e.g. ``LOGS/S1/10Nm.csv``,
               ``LOGS/S1/0Nm.csv``; ``10Nm_part2.csv`` adds cycles to the same condition);
               ``--log S1:10:path/to/log.csv`` (SUBJECT:LIMIT_NM:PATH, repeatable).
-            The columns it reads are named once, in ``LOG_COLUMNS``.
+            The columns it reads are named once, in ``LOG_COLUMNS``. Logs of a dry run (their ``source``
+            column) are reported as a dry run in every output and never set beside the paper's numbers.
 ``dataset`` a folder in the Georgia Tech 2024 layout (Molinaro et al., Nature 2024; never shipped here)
             -> the exo policy's torque at ``--limit`` N m from each trial's measured hip kinematics, per
             speed: peak torque, peak power and the lag behind the biological hip moment (paper Fig. 6).
