@@ -2,7 +2,7 @@
 
     python bench_deploy.py                           # 10 s, the policy controller, random weights
     python bench_deploy.py --policy exo_policy.npz   # your exported policy
-    python bench_deploy.py --controller dofc --duration 30 --realtime-priority 50
+    python bench_deploy.py --controller dofc --duration-s 30 --realtime-priority 50
 
 Prints, for the dry-run loop (the same code as on the device, logging to a temporary CSV; the operator's state
 and status lines are made as on the device but not shown, so they cost what they cost there):
