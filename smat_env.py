@@ -144,10 +144,11 @@ def r_qpos(q: np.ndarray, q_ref: np.ndarray, w: np.ndarray, dt: float) -> float:
     return dt * float(w @ np.exp(-8.0 * e * e))
 
 
-def r_qvel(dq: np.ndarray, dq_ref: np.ndarray, rho: float, w: np.ndarray, dt: float) -> float:
-    """Eq. 2d: dt * sum_i w_i exp(-8 (dq_i - rho dq_i_ref)^2), rho = v* / reference pelvis speed."""
+def r_qvel(dq: np.ndarray, dq_ref: np.ndarray, rho: float, w: np.ndarray, dt: float, k: float = 8.0) -> float:
+    """Eq. 2d: dt * sum_i w_i exp(-k (dq_i - rho dq_i_ref)^2), rho = v* / reference pelvis speed; the paper's
+    kernel k = 8 (s^2/rad^2) is ~0 beyond 0.75 rad/s of error (StageConfig.qvel_kernel widens it)."""
     e = dq - rho * dq_ref
-    return dt * float(w @ np.exp(-8.0 * e * e))
+    return dt * float(w @ np.exp(-k * e * e))
 
 
 def r_delta_a(act: np.ndarray, act_prev: np.ndarray, dt: float) -> float:
@@ -212,10 +213,10 @@ def r_qpos_batch(q, q_ref, w, dt: float):
     return dt * (w * (-8.0 * e * e).exp()).sum(-1)
 
 
-def r_qvel_batch(dq, dq_ref, rho: float, w, dt: float):
+def r_qvel_batch(dq, dq_ref, rho: float, w, dt: float, k: float = 8.0):
     """r_qvel per world: dq, dq_ref (N, 8), w (8,) -> (N,)."""
     e = dq - rho * dq_ref
-    return dt * (w * (-8.0 * e * e).exp()).sum(-1)
+    return dt * (w * (-k * e * e).exp()).sum(-1)
 
 
 def r_delta_a_batch(act, act_prev, dt: float):
@@ -331,6 +332,13 @@ class StageConfig:
     the best per-step reward, and without this rule PPO buys survival by slowing down (README, fidelity)."""
     speed_window_s: float = 1.0
     """Window of the slow-walking termination (s); checked from the first full window after a reset."""
+    qvel_kernel: float = 8.0
+    """k of r_qvel's kernel exp(-k e^2), e the joint-rate error (rad/s): the paper's 8 is ~0 beyond 0.75 rad/s,
+    flat where early policies' errors are (1.5-4 rad/s); 1 keeps a gradient out to ~2 rad/s."""
+    leg_self_collision: int = 1
+    """1: the model's leg-against-leg contacts (25 mesh-mesh pairs femur/tibia/talus/calcaneus, right against
+    left, and their dynamic twins); 0: none, the legs pass through each other (mj_step ~15 % faster; feet,
+    pelvis and trunk still touch the floor). Not in the paper; myolegs26 ships them."""
 
     def __post_init__(self) -> None:
         if self.exo_reward not in ("none", "stage3", "stage4"):
@@ -342,6 +350,10 @@ class StageConfig:
             raise ValueError(f"tau_max_nm={self.tau_max_nm} outside [0, {TAU_MAX_PEAK_NM}] N m (X8-25 peak)")
         if not self.exo_attached and (self.tau_max_nm != 0 or self.human_obs_exo_torque):
             raise ValueError("tau_max_nm and human_obs_exo_torque need exo_attached=True")
+        if not self.qvel_kernel > 0:
+            raise ValueError(f"qvel_kernel must be positive, got {self.qvel_kernel}")
+        if self.leg_self_collision not in (0, 1):
+            raise ValueError(f"leg_self_collision must be 0 or 1, got {self.leg_self_collision}")
         if self.min_mean_speed_m_s < 0 or self.speed_window_s < CONTROL_DT_S:
             raise ValueError(f"min_mean_speed_m_s must be >= 0 and speed_window_s >= {CONTROL_DT_S} s, got "
                              f"{self.min_mean_speed_m_s} and {self.speed_window_s}")
@@ -607,15 +619,24 @@ def _load_human_spec() -> mujoco.MjSpec:
         return myo_sim.load_spec("myolegs26")
 
 
-def build_model(exo_attached: bool) -> mujoco.MjModel:
+def build_model(exo_attached: bool, leg_self_collision: bool = True) -> mujoco.MjModel:
     """Compile myolegs26 with a walkable scene and, if ``exo_attached``, the hip exoskeleton.
 
     Scene fix (SPEC Sec. 2): the shipped floor plane sits at z = -0.4 and the model stands on an invisible
     collision cylinder; both visual backdrop meshes and the cylinder are removed and the floor moved to z = 0.
     The exo actuators ``exo_hip_flexion_r/l`` are joint motors on ``hip_flexion_r/l`` with ctrl in [-1, 1]
     and gear 1; ``SmatEnv`` sets the gear to the stage's ``tau_max``.
+    ``leg_self_collision=False`` removes every leg-against-leg contact (StageConfig.leg_self_collision).
     """
     spec = _load_human_spec()
+    if not leg_self_collision:
+        # the explicit right-against-left pairs, and the dynamic twins that contype/conaffinity 1/1 would
+        # generate: leg geoms get contype 2, which meets the floor's conaffinity 1 but not each other's.
+        for pair in list(spec.pairs):
+            spec.delete(pair)
+        for geom in spec.geoms:
+            if geom.name != "floor" and geom.contype == 1 and geom.conaffinity == 1:
+                geom.contype = 2
     for geom in list(spec.worldbody.geoms):
         if geom.name != "floor":
             spec.delete(geom)
@@ -652,20 +673,20 @@ def build_model(exo_attached: bool) -> mujoco.MjModel:
         return spec.compile()
 
 
-_MODEL_CACHE: dict[tuple[bool, float], mujoco.MjModel] = {}
+_MODEL_CACHE: dict[tuple[bool, float, bool], mujoco.MjModel] = {}
 
 
-def cached_model(exo_attached: bool, tau_max_nm: float = 0.0) -> mujoco.MjModel:
+def cached_model(exo_attached: bool, tau_max_nm: float = 0.0, leg_self_collision: bool = True) -> mujoco.MjModel:
     """The compiled model with the exo gear set to ``tau_max_nm``, compiled once per process (~1 s).
 
     Envs of one process with the same (exo_attached, tau_max_nm) share this object: stepping many envs
     against one model keeps its arrays in cache (a private copy per env measured ~20 % slower with 16
     envs per core). Treat it as read-only.
     """
-    key = (bool(exo_attached), float(tau_max_nm))
+    key = (bool(exo_attached), float(tau_max_nm), bool(leg_self_collision))
     if key not in _MODEL_CACHE:
-        base = next((m for (exo, _), m in _MODEL_CACHE.items() if exo == key[0]), None)
-        model = copy.deepcopy(base) if base is not None else build_model(key[0])
+        base = next((m for (exo, _, legs), m in _MODEL_CACHE.items() if (exo, legs) == (key[0], key[2])), None)
+        model = copy.deepcopy(base) if base is not None else build_model(key[0], key[2])
         if key[0]:
             for name in EXO_ACTUATORS:
                 model.actuator_gear[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name), 0] = key[1]
@@ -755,6 +776,50 @@ CRITIC_OBS_LAYOUT = (("human", HUMAN_OBS_DIM), ("exo", EXO_OBS_DIM)) + CRITIC_EX
 CRITIC_OBS_DIM = sum(n for _, n in CRITIC_OBS_LAYOUT)  # 169 in every stage
 
 
+# π_h's action -> the 26 muscle excitations the env receives. One map for every consumer of π_h (the stage
+# scripts' rollouts, the frozen human of Stages 3-4, evaluate.py's deterministic policy), recorded in each
+# checkpoint's args as ``human_excitation``:
+#   "clip":    the Gaussian sample itself; the env clips it into [0, 1] (the paper is silent; PPO's
+#              log-probability is of the unclipped sample). At the initial std 0.37, 27 % of the samples clip.
+#   "sigmoid": 1 / (1 + exp(-5 (a - 0.5))), MyoSuite's map: nothing clips, the log-probability of the
+#              Gaussian sample a is exact for PPO's ratio (the map's Jacobian does not depend on the policy),
+#              and a quiet muscle receives little noise (slope 5 e (1 - e) at excitation e).
+HUMAN_EXCITATION_MAPS = ("clip", "sigmoid")
+
+# The pelvis assist of a training curriculum (``SmatEnv.set_assist``; stage1_gait.py --assist-start): a
+# spring-damper on the pelvis towards the reference (height and tilt of the current phase, upright, facing
+# forward, moving at v*), applied as an external force and torque held over each control step. At level 1:
+# stiffness per axis (N/m) and damping (N s/m) of the position, stiffness (N m/rad) and damping (N m s/rad) of
+# the orientation. Not in the paper: the "virtual assistant" of Yu, Turk & Liu (2018, Learning symmetric and
+# low-energy locomotion), which a curriculum lowers to 0 so that the policy takes over balance gradually.
+ASSIST_POS_GAIN_N_PER_M = (1000.0, 1000.0, 3000.0)  # world x (lateral), y (backward), z (up)
+ASSIST_POS_DAMPING_N_S_PER_M = (250.0, 250.0, 450.0)
+ASSIST_ROT_GAIN_NM_PER_RAD = 300.0
+ASSIST_ROT_DAMPING_NM_S_PER_RAD = 30.0
+ASSIST_MAX_LEVEL = 1.0  # held over a 20 ms control step, stiffer springs go unstable (level 3 did)
+_SIGMOID_SLOPE, _SIGMOID_CENTRE = 5.0, 0.5
+
+
+def muscle_excitation(action, human_excitation: str):
+    """π_h's action (a torch tensor, last axis the 26 muscles) -> excitations in [0, 1]."""
+    if human_excitation == "clip":
+        return action.clamp(0.0, 1.0)  # what the env's own clipping would do: trajectories bitwise the same
+    if human_excitation == "sigmoid":
+        return (_SIGMOID_SLOPE * (action - _SIGMOID_CENTRE)).sigmoid()
+    raise ValueError(f"human_excitation must be one of {HUMAN_EXCITATION_MAPS}, got {human_excitation!r}")
+
+
+def action_for_excitation(excitation: float, human_excitation: str) -> float:
+    """The action that ``muscle_excitation`` maps to ``excitation`` (in (0, 1)): π_h's initial output bias."""
+    if human_excitation == "clip":
+        return float(excitation)
+    if human_excitation == "sigmoid":
+        if not 0.0 < excitation < 1.0:
+            raise ValueError(f"a sigmoid excitation is in (0, 1), got {excitation}")
+        return _SIGMOID_CENTRE + math.log(excitation / (1.0 - excitation)) / _SIGMOID_SLOPE
+    raise ValueError(f"human_excitation must be one of {HUMAN_EXCITATION_MAPS}, got {human_excitation!r}")
+
+
 def layout_slices(layout: tuple[tuple[str, int], ...]) -> dict[str, slice]:
     """Name -> slice of each quantity in an observation laid out as ``layout`` ((name, size), ...)."""
     out, start = {}, 0
@@ -795,7 +860,7 @@ class SmatEnv(gym.Env):
         self.render_mode = render_mode
         self._render_size = render_size
         self._renderer: Optional[mujoco.Renderer] = None
-        self.model = cached_model(config.exo_attached, config.tau_max_nm)
+        self.model = cached_model(config.exo_attached, config.tau_max_nm, bool(config.leg_self_collision))
         # ``data`` lets the vector env's sub-envs of one process share one MjData (see _EnvBatch).
         self.data = data if data is not None else mujoco.MjData(self.model)
         m = self.model
@@ -868,6 +933,10 @@ class SmatEnv(gym.Env):
         self._act_prev = np.zeros(m.na)
         self._phase0 = 0.0
         self._t = 0
+        self._pelvis = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "pelvis")
+        self.assist_level = 0.0  # the pelvis assist (set_assist); 0: none, as in the paper
+        self._assist_clear = False
+        self._x0 = np.zeros(2)  # start of the assist's forward target (world x, y)
         # forward root position (world -y, m) over the last speed window, for the slow-walking termination
         self._speed_window = max(1, int(round(config.speed_window_s / CONTROL_DT_S)))
         self._fwd_pos = np.zeros(self._speed_window + 1)
@@ -905,7 +974,40 @@ class SmatEnv(gym.Env):
         self._act_prev[:] = d.act
         self.exo_history.reset(*d.qpos[self.hip_qadr], *d.qvel[self.hip_dadr])
         self._fwd_pos[:] = -d.qpos[1]
+        self._x0[:] = d.qpos[0:2]
         return self._observation(), {"phase": phase}
+
+    def set_assist(self, level: float) -> None:
+        """The pelvis assist's strength from the next step on (a multiple of the ``ASSIST_*`` gains); 0 = off."""
+        if not 0 <= level <= ASSIST_MAX_LEVEL:
+            raise ValueError(f"assist level must be in [0, {ASSIST_MAX_LEVEL}], got {level}")
+        # cleared at this env's next step: the vector env's sub-envs share one MjData and swap their states
+        # (xfrc_applied included) in and out, so only the env's own step sees its own state
+        self._assist_clear = self.assist_level > 0 and level == 0
+        self.assist_level = float(level)
+
+    def _apply_assist(self) -> None:
+        """Write the pelvis assist's force and torque (world frame) for the coming control step."""
+        d, k, cfg = self.data, self.assist_level, self.config
+        q_ref, dq_ref = self.reference.lookup(self.phase)
+        t = self._t * CONTROL_DT_S
+        target = np.array([self._x0[0], self._x0[1] - cfg.target_speed_m_s * t, q_ref[0]])
+        target_vel = np.array([0.0, -cfg.target_speed_m_s, self.rho * dq_ref[0]])
+        force = (np.asarray(ASSIST_POS_GAIN_N_PER_M) * (target - d.qpos[0:3])
+                 + np.asarray(ASSIST_POS_DAMPING_N_S_PER_M) * (target_vel - d.qvel[0:3]))
+        # orientation error: the rotation from the pelvis to the upright pose at the reference tilt
+        tilt = q_ref[1]
+        q_target = np.array([math.cos(tilt / 2), -math.sin(tilt / 2), 0.0, 0.0])
+        q_err = np.empty(4)
+        q_neg = np.empty(4)
+        mujoco.mju_negQuat(q_neg, d.qpos[3:7])
+        mujoco.mju_mulQuat(q_err, q_target, q_neg)
+        rot = np.empty(3)
+        mujoco.mju_quat2Vel(rot, q_err, 1.0)  # axis * angle, world frame
+        omega_world = d.xmat[self._pelvis].reshape(3, 3) @ d.qvel[3:6]  # the free joint's rate is local
+        torque = ASSIST_ROT_GAIN_NM_PER_RAD * rot - ASSIST_ROT_DAMPING_NM_S_PER_RAD * omega_world
+        d.xfrc_applied[self._pelvis, :3] = k * force
+        d.xfrc_applied[self._pelvis, 3:] = k * torque
 
     def _check_action(self, action: Any) -> np.ndarray:
         a = np.asarray(action, dtype=np.float64)
@@ -929,6 +1031,11 @@ class SmatEnv(gym.Env):
             self._u[:] = ctrl[N_MUSCLES:]
         d.ctrl[:] = ctrl
         self._act_prev[:] = d.act
+        if self.assist_level > 0:
+            self._apply_assist()
+        elif self._assist_clear:
+            d.xfrc_applied[self._pelvis] = 0.0
+            self._assist_clear = False
         mujoco.mj_step(m, d, nstep=FRAME_SKIP)
         self._t += 1
 
@@ -989,7 +1096,7 @@ class SmatEnv(gym.Env):
             r_muscle(act, dt),
             r_delta_a(act, self._act_prev[:N_MUSCLES], dt),
             r_qpos(q, q_ref, self.w_qpos, dt),
-            r_qvel(dq, dq_ref, self.rho, self.w_qvel, dt),
+            r_qvel(dq, dq_ref, self.rho, self.w_qvel, dt, cfg.qvel_kernel),
             r_hip_act(act[self.hip_muscle_idx], dt),
             exo,
             r_delta_tau(u, u_prev, dt),
@@ -1083,9 +1190,11 @@ class _EnvBatch:
 
     def __init__(self, config: StageConfig, lo: int, hi: int, bufs: dict[str, np.ndarray]) -> None:
         self.lo, self.hi = lo, hi
-        model = cached_model(config.exo_attached, config.tau_max_nm)
+        model = cached_model(config.exo_attached, config.tau_max_nm, bool(config.leg_self_collision))
         self.data = mujoco.MjData(model)
         self.envs = [SmatEnv(config, data=self.data) for _ in range(lo, hi)]
+        if any(env.model is not model for env in self.envs):  # one MjData is shared: it must fit their model
+            raise RuntimeError("_EnvBatch: the sub-envs' model differs from the shared MjData's")
         self.model = model
         self.states = np.zeros((hi - lo, mujoco.mj_stateSize(model, self._STATE)))
         self.b = bufs
@@ -1141,6 +1250,10 @@ class _EnvBatch:
                 obs, _ = env.reset()
             self._swap_out(k)
             self._write_obs("obs", i, obs)
+
+    def set_assist(self, level: float) -> None:
+        for env in self.envs:
+            env.set_assist(level)
 
     def close(self) -> None:
         for env in self.envs:
@@ -1200,6 +1313,8 @@ def _worker(config: StageConfig, lo: int, hi: int, shm_name: str, specs, conn) -
                 batch.step()
             elif cmd == "reset":
                 batch.reset(arg)
+            elif cmd == "set_assist":
+                batch.set_assist(arg)
             elif cmd == "close":
                 break
             conn.send(("ok", None))
@@ -1309,6 +1424,10 @@ class SmatVecEnv(VectorEnv):
 
     def _obs(self, kind: str) -> dict[str, np.ndarray]:
         return {k: self._bufs[f"{kind}_{k}"].copy() for k in ("human", "exo", "critic")}
+
+    def set_assist(self, level: float) -> None:
+        """Every sub-env's pelvis assist (``SmatEnv.set_assist``) from the next step on."""
+        self._broadcast("set_assist", lambda w: float(level))
 
     def reset(self, *, seed: Optional[int | list] = None, options: Optional[dict] = None):
         if options:
@@ -1426,6 +1545,9 @@ def make_vec_env(stage: int, num_envs: int, seed: Optional[int] = None, num_work
 # --------------------------------------------------------------------------------------------------
 CHECKPOINT_VERSION = 1
 CHECKPOINT_KEYS = ("version", "stage", "human", "exo", "critic", "normalizer", "args", "global_step", "optimizer")
+# Written by the stage scripts, not required of a checkpoint (older ones lack it): "rng", the torch RNG state,
+# so that --resume samples actions and minibatches where the run left off.
+CHECKPOINT_OPTIONAL_KEYS = ("rng",)
 STAGE_SCRIPTS = {1: "stage1_gait.py", 2: "stage2_mass.py", 3: "stage3_exo.py", 4: "stage4_coadapt.py"}
 
 
@@ -1494,6 +1616,31 @@ def load_checkpoint(path: str | os.PathLike, expected_stage: int | tuple[int, ..
     if ckpt["stage"] not in expected:
         raise CheckpointError(f"{p}: this is a Stage {ckpt['stage']} checkpoint; expected a {want} checkpoint")
     return ckpt
+
+
+def human_excitation_of(ckpt: dict, requested: Optional[str], path: str | os.PathLike) -> str:
+    """The action-to-excitation map pi_h was trained with (``muscle_excitation``), as the checkpoint records it
+    (checkpoints from before the switch: "clip"). An explicit ``--human-excitation`` that differs is a usage
+    error: the loaded pi_h would drive the muscles through a map it never learned."""
+    recorded = (ckpt.get("args") or {}).get("human_excitation") or "clip"
+    if requested is not None and requested != recorded:
+        usage_error(f"--human-excitation {requested}: {path} holds a pi_h trained with --human-excitation "
+                    f"{recorded}; leave the flag out to use that")
+    return recorded
+
+
+RESUME_MUST_MATCH = ("preset", "human_excitation")
+
+
+def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
+    """--resume continues the run in the checkpoint: a setting that defines it (``RESUME_MUST_MATCH``) given
+    differently now is a CheckpointError naming both values."""
+    recorded = ckpt.get("args") or {}
+    for name in RESUME_MUST_MATCH:
+        if name in recorded and hasattr(args, name) and getattr(args, name) is not None \
+                and recorded[name] != getattr(args, name):
+            raise CheckpointError(f"{path} was trained with --{name.replace('_', '-')} {recorded[name]}; this run "
+                                  f"has {getattr(args, name)}: give the same to --resume it")
 
 
 def load_weights(module, state_dict: dict, what: str, path: str | os.PathLike) -> None:
@@ -1566,17 +1713,28 @@ class StopRequest:
     same code, no traceback; the vector env's workers are still closed at exit).
     """
 
+    # ``timeout -s INT`` (and a terminal's Ctrl-C under some shells) signals the process and then its whole
+    # group, so one request can arrive twice within microseconds: a repeat this soon counts once.
+    REPEAT_WINDOW_S = 0.5
+
     def __init__(self) -> None:
         import signal
 
         self.signum: Optional[int] = None
+        self._first_at = 0.0
+        self.resume_hint = ""  # set by the stage script once a loadable checkpoint exists
         self._previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _handle(self, signum, frame) -> None:
+        import time
+
         if self.signum is not None:
-            print(f"{signal_name(signum)} again: stopping now, without saving", file=sys.stderr, flush=True)
+            if signum == self.signum and time.monotonic() - self._first_at < self.REPEAT_WINDOW_S:
+                return  # the same request delivered to the process group as well
+            print(f"{signal_name(signum)} again: stopping now, without saving the current iteration"
+                  + (f"; {self.resume_hint}" if self.resume_hint else ""), file=sys.stderr, flush=True)
             raise SystemExit(128 + signum)
-        self.signum = signum
+        self.signum, self._first_at = signum, time.monotonic()
         print(f"{signal_name(signum)}: stopping after the current step (again to stop at once)", flush=True)
 
     @property
@@ -1631,6 +1789,55 @@ def usage_error(message: str) -> "NoReturn":  # noqa: F821
 # iteration as 4096 worlds x 16 steps (a shorter GAE horizon, bootstrapped from V at the rollout's end).
 BATCH_DEFAULTS = {"cpu": (32, 2048), "warp": (4096, 16)}
 
+# Named settings of the stage scripts' Args (``--preset``). "paper" is every script's own defaults (Tables I
+# and II). "fast" bundles the choices measured side by side to learn more per sample on a CPU (README, "The
+# fast preset"): small rollouts with many small PPO steps held near a KL by an adaptive learning rate,
+# squashed excitations with a bounded std, effort that costs something, a wider
+# r_qvel kernel and no leg-against-leg contacts. A preset sets the fields a script has; explicit flags
+# override its values; ``--env`` / ``--weights`` entries merge into the preset's (key by key).
+_FAST_PPO = dict(num_steps=32, minibatch_size=256, update_epochs=5, clip_coef=0.2, target_kl=None,
+                 lr_schedule="adaptive", desired_kl=0.01, learning_rate=3e-4)
+_FAST_ENV = dict(qvel_kernel=1.0, leg_self_collision=0)
+_FAST_HUMAN_STD = dict(human_log_std_min=math.log(0.05), human_log_std_max=0.0)
+PRESETS: dict[str, dict[int, dict[str, Any]]] = {
+    "paper": {1: {}, 2: {}, 3: {}, 4: {}},
+    "fast": {
+        1: dict(_FAST_PPO, **_FAST_HUMAN_STD, human_excitation="sigmoid", human_log_std_init=-1.4,
+                env=dict(_FAST_ENV), weights=dict(r_muscle=0.5)),
+        2: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=2e-4, env=dict(_FAST_ENV), weights=dict(r_muscle=0.5)),
+        3: dict(_FAST_PPO, learning_rate=2e-4, env=dict(_FAST_ENV)),
+        4: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=2e-4, env=dict(_FAST_ENV)),
+    },
+}
+
+
+def preset_args(args_class: type, stage: int, argv: list[str]):
+    """The default ``args_class()`` of a stage script with the preset named by ``--preset`` in ``argv``
+    applied (the paper's when none is given): tyro then parses the flags over these defaults, so explicit
+    flags win. An unknown preset is one ``error:`` line listing the presets."""
+    name = "paper"
+    for i, arg in enumerate(argv):
+        if arg == "--preset" and i + 1 < len(argv):
+            name = argv[i + 1]
+        elif arg.startswith("--preset="):
+            name = arg.split("=", 1)[1]
+    if name not in PRESETS:
+        usage_error(f"--preset: unknown preset {name!r}; the presets are {', '.join(PRESETS)}")
+    fields = {f.name for f in dataclasses.fields(args_class)}
+    # --env / --weights stay empty here (a non-empty dict default would make tyro take fixed keys instead of
+    # KEY VALUE pairs): check_training_args merges the preset's entries under the flags' own
+    values = {k: v for k, v in PRESETS[name][stage].items() if k in fields and not isinstance(v, dict)}
+    return dataclasses.replace(args_class(), preset=name, **values)
+
+
+def preset_summary(args: Any, args_class: type) -> str:
+    """``preset <name>`` and every resolved value that differs from the script's (paper) defaults."""
+    paper = dataclasses.asdict(args_class())
+    diff = [f"{k}={v}" for k, v in dataclasses.asdict(args).items()
+            if k not in ("preset", "save", "load", "run_dir", "run_name", "resume", "overwrite") and v != paper.get(k)]
+    return f"preset {args.preset}" + (f" ({', '.join(diff)})" if diff else "")
+
+
 ENV_OVERRIDE_FIELDS = tuple(f.name for f in dataclasses.fields(StageConfig)
                             if f.type in ("float", "int", float, int) and f.name not in ("stage", "max_episode_steps"))
 
@@ -1643,6 +1850,36 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
     ``batch_size`` (all processes), ``minibatch_size``, ``local_envs``, ``local_minibatch`` and
     ``num_iterations``.
     """
+    preset = getattr(args, "preset", "paper")
+    if preset not in PRESETS:
+        usage_error(f"--preset: unknown preset {preset!r}; the presets are {', '.join(PRESETS)}")
+    for name in ("env", "weights"):  # explicit --env / --weights entries merge into the preset's
+        if hasattr(args, name):
+            setattr(args, name, {**PRESETS[preset][stage].get(name, {}), **getattr(args, name)})
+    save = getattr(args, "save", None)
+    if (save and os.path.exists(save) and not getattr(args, "resume", False) and not getattr(args, "overwrite", False)
+            and int(os.environ.get("RANK", "0")) == 0):
+        usage_error(f"--save {save} exists: continue it with --resume, or replace it with --overwrite")
+    excitation = getattr(args, "human_excitation", "clip")
+    if excitation is not None and excitation not in HUMAN_EXCITATION_MAPS:
+        usage_error(f"--human-excitation must be one of {', '.join(HUMAN_EXCITATION_MAPS)}, got {excitation!r}")
+    if getattr(args, "lr_schedule", "constant") not in ("constant", "adaptive"):
+        usage_error(f"--lr-schedule must be constant or adaptive, got {args.lr_schedule!r}")
+    if getattr(args, "lr_schedule", "constant") == "adaptive":
+        if getattr(args, "anneal_lr", False):
+            usage_error("--anneal-lr and --lr-schedule adaptive both set the learning rate: choose one")
+        if not getattr(args, "desired_kl", 0) > 0:
+            usage_error(f"--desired-kl must be positive, got {args.desired_kl}")
+    assist = getattr(args, "assist_start", 0.0)
+    if not 0 <= assist <= ASSIST_MAX_LEVEL:
+        usage_error(f"--assist-start must be in [0, {ASSIST_MAX_LEVEL}], got {assist}")
+    if assist > 0 and getattr(args, "backend", "cpu") == "warp":
+        usage_error("--assist-start: the pelvis assist runs on the CPU backend only (not in smat_warp yet)")
+    if assist > 0 and not getattr(args, "assist_decay_steps", 0) > 0:
+        usage_error(f"--assist-decay-steps must be positive, got {args.assist_decay_steps}")
+    lo, hi = getattr(args, "human_log_std_min", None), getattr(args, "human_log_std_max", None)
+    if lo is not None and hi is not None and not lo < hi:
+        usage_error(f"--human-log-std-min {lo} must be below --human-log-std-max {hi}")
     backend = getattr(args, "backend", "cpu")
     if backend not in BATCH_DEFAULTS:
         usage_error(f"--backend must be cpu or warp, got {backend!r}")
@@ -1737,7 +1974,7 @@ class RunLogger:
     and a one-line progress report per iteration on stdout (``iter i/N``, elapsed, ETA, episode seconds)."""
 
     def __init__(self, run_dir: str | os.PathLike, hyperparameters: dict, num_iterations: int = 0,
-                 start_iteration: int = 1, plot_every_s: float = 120.0) -> None:
+                 start_iteration: int = 1, plot_every_s: float = 120.0, continue_at_step: Optional[int] = None) -> None:
         import time
 
         from torch.utils.tensorboard import SummaryWriter
@@ -1749,14 +1986,26 @@ class RunLogger:
         self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
         self.csv_path = self.dir / "progress.csv"
         self.png_path = self.dir / "learning_curve.png"
-        self._csv = open(self.csv_path, "w", buffering=1)
         self._columns: Optional[list[str]] = None
+        if continue_at_step is not None and self.csv_path.exists():
+            self._continue_csv(continue_at_step)
+        else:
+            self._csv = open(self.csv_path, "w", buffering=1)
         self.num_iterations, self.start_iteration = num_iterations, start_iteration
         self._t0 = time.time()
         self._last_plot = self._t0
         self.plot_every_s = plot_every_s
         self._plot_cost_s = 0.0
         self._title = str(hyperparameters.get("exp_name", ""))
+
+    def _continue_csv(self, step: int) -> None:
+        """A resumed run continues the same progress.csv: the rows up to the checkpoint's ``step`` are kept
+        (rows written after it, by iterations the checkpoint does not hold, are dropped), then appended to."""
+        lines = self.csv_path.read_text().splitlines()
+        kept = lines[:1] + [ln for ln in lines[1:] if ln.split(",", 1)[0].isdigit() and int(ln.split(",", 1)[0]) <= step]
+        atomic_write(self.csv_path, lambda f: f.write(("\n".join(kept) + "\n").encode()))
+        self._columns = lines[0].split(",")[2:] if lines else None
+        self._csv = open(self.csv_path, "a", buffering=1)
 
     def log(self, global_step: int, iteration: int, stats: dict[str, float]) -> None:
         import time

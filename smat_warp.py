@@ -426,7 +426,7 @@ class WarpVecEnv(VectorEnv):
             se.r_muscle_batch(act, dt),
             se.r_delta_a_batch(act, act_prev, dt),
             se.r_qpos_batch(q, q_ref, self._w_qpos, dt),
-            se.r_qvel_batch(dq, dq_ref, self.rho, self._w_qvel, dt),
+            se.r_qvel_batch(dq, dq_ref, self.rho, self._w_qvel, dt, cfg.qvel_kernel),
             se.r_hip_act_batch(act[:, self._hip_muscle_idx], dt),
             exo,
             se.r_delta_tau_batch(u, u_prev, dt),
