@@ -12,6 +12,7 @@ r_qvel 1.0 (imitation of pelvis height/tilt, hip, knee, ankle). All other terms 
 Run:
     python stage1_gait.py                                   # the paper's budget (320 M steps)
     python stage1_gait.py --total-timesteps 131072          # two PPO iterations: a smoke run
+    python stage1_gait.py --preset fast --total-timesteps 2000000   # the CPU setting (README: the fast preset)
     python stage1_gait.py --backend warp                    # MuJoCo Warp on the GPU, learner on the GPU too
     torchrun --nproc-per-node 2 stage1_gait.py ...          # data-parallel over processes (gloo; nccl on GPUs)
     python stage1_gait.py --resume                          # continue an interrupted run from --save
@@ -25,13 +26,17 @@ learning_curve.png (episode length, return, speed, imitation error and every rew
 PPO here follows cleanRL's ppo_continuous_action.py: a Gaussian policy with a state-independent log
 std, observation normalisation (running mean/var), reward scaling by the running std of the discounted
 return, GAE, clipped surrogate, early stop at the target KL. Sampled excitations outside [0, 1] are
-clipped by the environment; log-probabilities are of the unclipped sample.
+clipped by the environment; log-probabilities are of the unclipped sample (--human-excitation clip, the
+paper's setting). --human-excitation sigmoid squashes the sample through MyoSuite's sigmoid instead, so nothing
+clips and the log-probability is exact. --lr-schedule adaptive holds each minibatch's KL near --desired-kl
+(x1.5 / /1.5 steps of the learning rate, as rsl_rl does). --preset fast bundles the CPU setting.
 """
 
 import dataclasses
 import hashlib
 import os
 import random
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Literal, Optional
@@ -50,6 +55,9 @@ STAGE = 1
 
 @dataclass
 class Args:
+    preset: str = "paper"
+    """named setting (smat_env.PRESETS): paper = Tables I-II (every default below), fast = the CPU setting;
+    explicit flags override the preset's values"""
     exp_name: str = "stage1_gait"
     """name of this experiment (prefix of the run directory)"""
     seed: int = 1
@@ -67,6 +75,11 @@ class Args:
     way the paper's 65,536 samples per iteration)"""
     anneal_lr: bool = False
     """linearly anneal the learning rate to 0 (the paper does not say; off)"""
+    lr_schedule: Literal["constant", "adaptive"] = "constant"
+    """constant: --learning-rate throughout; adaptive: after every minibatch x1.5 when approx_kl < desired_kl / 2,
+    /1.5 when > 2 desired_kl, within [1e-5, 1e-2] (rsl_rl's rule; the rate is kept in the optimizer state)"""
+    desired_kl: float = 0.01
+    """the approximate KL per minibatch that --lr-schedule adaptive aims at"""
     gamma: float = 0.99
     """discount factor gamma"""
     gae_lambda: float = 0.95
@@ -89,13 +102,25 @@ class Args:
     """gradient clipping norm"""
     target_kl: Optional[float] = 0.01
     """stop the epochs of an iteration once the approximate KL exceeds this (None: never)"""
+    human_excitation: Literal["clip", "sigmoid"] = "clip"
+    """how pi_h's Gaussian action becomes the 26 excitations (smat_env.muscle_excitation): clip into [0, 1] (the
+    paper is silent), or MyoSuite's sigmoid 1/(1+exp(-5(a-0.5))); recorded in the checkpoint for Stages 2-4"""
     human_log_std_init: float = -1.0
-    """initial log std of the muscle-excitation Gaussian (std 0.37 on [0, 1]; the paper does not say)"""
+    """initial log std of the muscle-action Gaussian (std 0.37 on [0, 1]; the paper does not say)"""
+    human_log_std_min: Optional[float] = None
+    """lower bound of pi_h's log std, applied after every optimizer step (None: unbounded)"""
+    human_log_std_max: Optional[float] = None
+    """upper bound of pi_h's log std (None: unbounded)"""
     human_mean_init: float = 0.25
-    """initial mean excitation of pi_h (output bias; the paper does not say). 0 clips half the sampled
-    excitations to 0 and falls in 0.20 s; 0.25 clips 27 % and stands 0.56 s (README, fidelity choices)"""
+    """initial mean excitation of pi_h (the output bias maps to it; the paper does not say). 0 clips half the
+    sampled excitations to 0 and falls in 0.20 s; 0.25 clips 27 % and stands 0.56 s (README, fidelity choices)"""
     obs_clip: float = 10.0
     """normalised observations are clipped to +-obs_clip"""
+    assist_start: float = 0.0
+    """curriculum: initial strength (0-1) of the pelvis assist, a spring-damper towards the reference pelvis
+    (smat_env.ASSIST_*; Yu et al. 2018), lowered linearly to 0 over --assist-decay-steps (0: off, the paper)"""
+    assist_decay_steps: int = 4_000_000
+    """global steps over which the pelvis assist falls from --assist-start to 0"""
     weights: dict[str, float] = field(default_factory=dict)
     """reward activation: Table I weight overrides, e.g. --weights r_qvel 0.5"""
     reference: Optional[str] = None
@@ -109,13 +134,18 @@ class Args:
     device: Optional[str] = None
     """torch device of the learner and, with warp, of the simulation (None: cuda for warp if a GPU exists)"""
     save: str = "stage1.pt"
-    """checkpoint path written by this stage"""
+    """checkpoint path written by this stage (an existing one needs --resume or --overwrite)"""
+    overwrite: bool = False
+    """replace an existing --save with a fresh run"""
     save_every: int = 1
     """write the checkpoint every this many PPO iterations (and at the end)"""
     resume: bool = False
     """continue an interrupted run from the checkpoint at --save"""
     run_dir: str = "runs"
     """directory for TensorBoard event files and progress.csv"""
+    run_name: Optional[str] = None
+    """this run's folder under --run-dir (None: exp_name__seed__unix-time; with --resume, the checkpoint's, so
+    its progress.csv continues)"""
     env_workers: Optional[int] = None
     """environment worker processes per training process (None: CPU cores / local processes; 0: in-process)"""
     torch_threads: Optional[int] = None
@@ -262,7 +292,8 @@ def broadcast_parameters(modules: list[nn.Module], world: int) -> None:
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    # --preset fills the defaults, then the flags given override them
+    args = tyro.cli(Args, default=smat_env.preset_args(Args, STAGE, sys.argv[1:]), description=__doc__)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -283,7 +314,7 @@ if __name__ == "__main__":
         print(f"Stage {STAGE} (human baseline gait): pi_h + V_psi learn | {num_iterations * batch_size:,} steps = "
               f"{num_iterations} iterations of {args.num_envs} envs x {args.num_steps} steps | backend "
               f"{args.backend}" + (f" ({env_workers} env workers)" if args.backend == "cpu" else "")
-              + f", learner on {device} | {world} process(es)", flush=True)
+              + f", learner on {device} | {world} process(es) | {smat_env.preset_summary(args, Args)}", flush=True)
 
     # seeding: identical networks on every process, different environments
     random.seed(args.seed)
@@ -294,7 +325,8 @@ if __name__ == "__main__":
     # Algorithm 1 line 2: initialise pi_h and the shared critic V_psi
     human_dim = smat_env.HUMAN_OBS_DIM
     human = HumanActor(human_dim, args.human_log_std_init)
-    nn.init.constant_(human.mean_net[-1].bias, args.human_mean_init)
+    nn.init.constant_(human.mean_net[-1].bias, smat_env.action_for_excitation(args.human_mean_init,
+                                                                               args.human_excitation))
     critic = Critic()
     human.to(device)
     critic.to(device)
@@ -312,13 +344,17 @@ if __name__ == "__main__":
                 print(f"--resume: no checkpoint at --save {args.save}; starting a fresh run", flush=True)
         elif args.resume:
             ckpt = smat_env.load_checkpoint(args.save, expected_stage=STAGE)
+            smat_env.check_resume_args(args, ckpt, args.save)
             smat_env.load_weights(human, ckpt["human"], "human actor", args.save)
             smat_env.load_weights(critic, ckpt["critic"], "critic", args.save)
             human_rms.load_state_dict(ckpt["normalizer"]["human"])
             critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
             return_rms.load_state_dict(ckpt["normalizer"]["reward"])
             optimizer.load_state_dict(ckpt["optimizer"])
+            if ckpt.get("rng") is not None:  # sampling and minibatch order continue where they were
+                torch.set_rng_state(ckpt["rng"]["torch"])
             global_step = int(ckpt["global_step"])
+            args.run_name = args.run_name or ckpt["args"].get("run_name")
             start_iteration = global_step // batch_size + 1
             if rank == 0:
                 print(f"resuming {args.save} at global step {global_step} (iteration {start_iteration})")
@@ -331,9 +367,10 @@ if __name__ == "__main__":
     action_dim = envs.single_action_space.shape[0]
     broadcast_parameters([human, critic], world)
 
-    run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"
-    logger = smat_env.RunLogger(os.path.join(args.run_dir, run_name), vars(args), num_iterations,
-                                start_iteration) if rank == 0 else None
+    args.run_name = args.run_name or f"{args.exp_name}__{args.seed}__{int(time.time())}"
+    logger = smat_env.RunLogger(os.path.join(args.run_dir, args.run_name), vars(args), num_iterations,
+                                start_iteration, continue_at_step=global_step if args.resume else None
+                                ) if rank == 0 else None
 
     def save_checkpoint(path: str) -> None:
         smat_env.save_checkpoint(path, {
@@ -342,7 +379,9 @@ if __name__ == "__main__":
             "normalizer": {"human": human_rms.state_dict(), "human_exo_torque": None, "exo": None,
                            "critic": critic_rms.state_dict(), "reward": return_rms.state_dict()},
             "args": dataclasses.asdict(args), "global_step": global_step, "optimizer": optimizer.state_dict(),
+            "rng": {"torch": torch.get_rng_state()},
         })
+        stop.resume_hint = f"{path} holds {global_step:,} steps; continue with --resume"
 
     def to_torch(x) -> torch.Tensor:
         """An env output (NumPy from the CPU backend, already a tensor from Warp) on the learner's device."""
@@ -376,6 +415,9 @@ if __name__ == "__main__":
         torch.set_num_threads(1)  # small inference batches; idle OpenMP threads would steal the env workers' CPU
         episode_log = smat_env.EpisodeLog()
         reward_scale = 1.0 / torch.sqrt(return_rms.var + return_rms.epsilon).float()
+        assist = args.assist_start * max(0.0, 1.0 - global_step / args.assist_decay_steps)
+        if args.assist_start > 0:  # the curriculum's pelvis assist for this iteration's rollout
+            envs.set_assist(assist)
         final_values.zero_()
         t_rollout = time.time()
         # Algorithm 1 line 5 (first half): roll out with pi_h
@@ -392,7 +434,7 @@ if __name__ == "__main__":
                 values[step] = critic(obs_critic[step])
             actions[step] = action
             env_action = torch.zeros((N, action_dim), device=device)
-            env_action[:, :smat_env.N_MUSCLES] = action
+            env_action[:, :smat_env.N_MUSCLES] = smat_env.muscle_excitation(action, args.human_excitation)
             next_obs, reward, terminated, truncated, infos = envs.step(env_action)
             next_obs = {k: to_torch(v) for k, v in next_obs.items()}
             reward, terminated, truncated = to_torch(reward), to_torch(terminated), to_torch(truncated)
@@ -466,6 +508,14 @@ if __name__ == "__main__":
                 average_gradients(params, world)
                 nn.utils.clip_grad_norm_(params, args.max_grad_norm)
                 optimizer.step()
+                if args.human_log_std_min is not None or args.human_log_std_max is not None:
+                    human.log_std.data.clamp_(args.human_log_std_min, args.human_log_std_max)
+                if args.lr_schedule == "adaptive":  # the same KL (global mean) on every process: same rate
+                    lr, kl = optimizer.param_groups[0]["lr"], approx_kl.item()
+                    if kl > 2.0 * args.desired_kl:
+                        optimizer.param_groups[0]["lr"] = max(lr / 1.5, 1e-5)
+                    elif kl < args.desired_kl / 2.0:
+                        optimizer.param_groups[0]["lr"] = min(lr * 1.5, 1e-2)
             epochs_done = epoch + 1
             if args.target_kl is not None and approx_kl.item() > args.target_kl:
                 break
@@ -483,6 +533,7 @@ if __name__ == "__main__":
                 "losses/entropy": entropy_loss.item(), "losses/old_approx_kl": old_approx_kl.item(),
                 "losses/approx_kl": approx_kl.item(), "losses/clipfrac": torch.stack(clipfracs).mean().item(),
                 "losses/explained_variance": explained_var, "losses/epochs": epochs_done,
+                "charts/assist_level": assist,
             }
             stats.update(episode_log.pop_statistics())
             logger.log(global_step, iteration, stats)

@@ -30,6 +30,7 @@ import dataclasses
 import hashlib
 import os
 import random
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Literal, Optional
@@ -48,6 +49,9 @@ STAGE = 2
 
 @dataclass
 class Args:
+    preset: str = "paper"
+    """named setting (smat_env.PRESETS): paper = Tables I-II (every default below), fast = the CPU setting;
+    explicit flags override the preset's values"""
     exp_name: str = "stage2_mass"
     """name of this experiment (prefix of the run directory)"""
     seed: int = 1
@@ -67,6 +71,11 @@ class Args:
     way the paper's 65,536 samples per iteration)"""
     anneal_lr: bool = False
     """linearly anneal the learning rate to 0 (the paper does not say; off)"""
+    lr_schedule: Literal["constant", "adaptive"] = "constant"
+    """constant: --learning-rate throughout; adaptive: after every minibatch x1.5 when approx_kl < desired_kl / 2,
+    /1.5 when > 2 desired_kl, within [1e-5, 1e-2] (rsl_rl's rule; the rate is kept in the optimizer state)"""
+    desired_kl: float = 0.01
+    """the approximate KL per minibatch that --lr-schedule adaptive aims at"""
     gamma: float = 0.99
     """discount factor gamma"""
     gae_lambda: float = 0.95
@@ -103,14 +112,26 @@ class Args:
     """simulator: cpu (MuJoCo, worker processes; the reference) or warp (MuJoCo Warp, all worlds on --device)"""
     device: Optional[str] = None
     """torch device of the learner and, with warp, of the simulation (None: cuda for warp if a GPU exists)"""
+    human_excitation: Optional[str] = None
+    """pi_h's action-to-excitation map (clip or sigmoid, smat_env.muscle_excitation); None: the loaded
+    checkpoint's, which is the only valid choice (a different one is refused)"""
+    human_log_std_min: Optional[float] = None
+    """lower bound of pi_h's log std, applied after every optimizer step (None: unbounded)"""
+    human_log_std_max: Optional[float] = None
+    """upper bound of pi_h's log std (None: unbounded)"""
     save: str = "stage2.pt"
     """checkpoint path written by this stage"""
+    overwrite: bool = False
+    """replace an existing --save with a fresh run (otherwise an existing one needs --resume)"""
     save_every: int = 1
     """write the checkpoint every this many PPO iterations (and at the end)"""
     resume: bool = False
     """continue an interrupted run from the checkpoint at --save"""
     run_dir: str = "runs"
     """directory for TensorBoard event files and progress.csv"""
+    run_name: Optional[str] = None
+    """this run's folder under --run-dir (None: exp_name__seed__unix-time; with --resume, the checkpoint's, so
+    its progress.csv continues)"""
     env_workers: Optional[int] = None
     """environment worker processes per training process (None: CPU cores / local processes; 0: in-process)"""
     torch_threads: Optional[int] = None
@@ -272,7 +293,8 @@ def revive_constant_critic_inputs(critic: Critic, critic_rms: RunningMeanStd, th
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    # --preset fills the defaults, then the flags given override them
+    args = tyro.cli(Args, default=smat_env.preset_args(Args, STAGE, sys.argv[1:]), description=__doc__)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -294,7 +316,7 @@ if __name__ == "__main__":
               f"{num_iterations * batch_size:,} steps = "
               f"{num_iterations} iterations of {args.num_envs} envs x {args.num_steps} steps | backend "
               f"{args.backend}" + (f" ({env_workers} env workers)" if args.backend == "cpu" else "")
-              + f", learner on {device} | {world} process(es)", flush=True)
+              + f", learner on {device} | {world} process(es) | {smat_env.preset_summary(args, Args)}", flush=True)
 
     # seeding: identical networks on every process, different environments
     random.seed(args.seed)
@@ -312,6 +334,9 @@ if __name__ == "__main__":
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
         ckpt = smat_env.load_checkpoint(args.save if resuming else args.load, expected_stage=(2,) if resuming else (1,))
         source = args.save if resuming else args.load
+        if resuming:
+            smat_env.check_resume_args(args, ckpt, source)
+        args.human_excitation = smat_env.human_excitation_of(ckpt, args.human_excitation, source)
         human = HumanActor(human_dim)
         smat_env.load_weights(human, ckpt["human"], "human actor", source)
         human_rms = RunningMeanStd((human_dim,), clip=args.obs_clip, device=device)
@@ -329,6 +354,9 @@ if __name__ == "__main__":
     if resuming:
         return_rms.load_state_dict(ckpt["normalizer"]["reward"])
         optimizer.load_state_dict(ckpt["optimizer"])
+        if ckpt.get("rng") is not None:  # sampling and minibatch order continue where they were
+            torch.set_rng_state(ckpt["rng"]["torch"])
+        args.run_name = args.run_name or ckpt["args"].get("run_name")
         global_step = int(ckpt["global_step"])
         start_iteration = global_step // batch_size + 1
         if rank == 0:
@@ -346,9 +374,10 @@ if __name__ == "__main__":
     action_dim = envs.single_action_space.shape[0]
     broadcast_parameters([human, critic], world)
 
-    run_name = f"{args.exp_name}__{args.seed}__{int(time.time())}"
-    logger = smat_env.RunLogger(os.path.join(args.run_dir, run_name), vars(args), num_iterations,
-                                start_iteration) if rank == 0 else None
+    args.run_name = args.run_name or f"{args.exp_name}__{args.seed}__{int(time.time())}"
+    logger = smat_env.RunLogger(os.path.join(args.run_dir, args.run_name), vars(args), num_iterations,
+                                start_iteration, continue_at_step=global_step if resuming else None
+                                ) if rank == 0 else None
 
     def save_checkpoint(path: str) -> None:
         smat_env.save_checkpoint(path, {
@@ -357,7 +386,9 @@ if __name__ == "__main__":
             "normalizer": {"human": human_rms.state_dict(), "human_exo_torque": None, "exo": None,
                            "critic": critic_rms.state_dict(), "reward": return_rms.state_dict()},
             "args": dataclasses.asdict(args), "global_step": global_step, "optimizer": optimizer.state_dict(),
+            "rng": {"torch": torch.get_rng_state()},
         })
+        stop.resume_hint = f"{path} holds {global_step:,} steps; continue with --resume"
 
     def to_torch(x) -> torch.Tensor:
         """An env output (NumPy from the CPU backend, already a tensor from Warp) on the learner's device."""
@@ -407,7 +438,7 @@ if __name__ == "__main__":
                 values[step] = critic(obs_critic[step])
             actions[step] = action
             env_action = torch.zeros((N, action_dim), device=device)
-            env_action[:, :smat_env.N_MUSCLES] = action
+            env_action[:, :smat_env.N_MUSCLES] = smat_env.muscle_excitation(action, args.human_excitation)
             next_obs, reward, terminated, truncated, infos = envs.step(env_action)
             next_obs = {k: to_torch(v) for k, v in next_obs.items()}
             reward, terminated, truncated = to_torch(reward), to_torch(terminated), to_torch(truncated)
@@ -481,6 +512,14 @@ if __name__ == "__main__":
                 average_gradients(params, world)
                 nn.utils.clip_grad_norm_(params, args.max_grad_norm)
                 optimizer.step()
+                if args.human_log_std_min is not None or args.human_log_std_max is not None:
+                    human.log_std.data.clamp_(args.human_log_std_min, args.human_log_std_max)
+                if args.lr_schedule == "adaptive":  # the same KL (global mean) on every process: same rate
+                    lr, kl = optimizer.param_groups[0]["lr"], approx_kl.item()
+                    if kl > 2.0 * args.desired_kl:
+                        optimizer.param_groups[0]["lr"] = max(lr / 1.5, 1e-5)
+                    elif kl < args.desired_kl / 2.0:
+                        optimizer.param_groups[0]["lr"] = min(lr * 1.5, 1e-2)
             epochs_done = epoch + 1
             if args.target_kl is not None and approx_kl.item() > args.target_kl:
                 break
