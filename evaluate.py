@@ -1493,8 +1493,14 @@ class CheckpointPolicy:
             raise EvaluationError(f"{path}: the checkpoint has no human actor")
         human_dim = self.human.mean_net[0].in_features
         self.body_dim = self.human_rms.mean.shape[0]
-        # the env this checkpoint was trained in: its stage, reward weights, reference, input widening
-        self.env_overrides = dict(weights=self.args.get("weights") or {}, reference_path=self.args.get("reference"))
+        # the env this checkpoint was trained in: its stage, reward weights, --env settings, reference, input
+        # widening; and the map from pi_h's action to excitations it was trained with
+        self.env_overrides = dict(weights=self.args.get("weights") or {}, reference_path=self.args.get("reference"),
+                                  **(self.args.get("env") or {}))
+        self.human_excitation = self.args.get("human_excitation") or "clip"
+        import smat_env
+
+        self._excitation = smat_env.muscle_excitation
         if self.stage == 4:
             self.env_overrides["human_obs_exo_torque"] = human_dim > self.body_dim
 
@@ -1505,7 +1511,7 @@ class CheckpointPolicy:
             h = self.human_rms.normalize(x[:, :self.body_dim])
             if self.torque_rms is not None:
                 h = torch.cat([h, self.torque_rms.normalize(x[:, self.body_dim:])], -1)
-            action = [self.human.mean_net(h)[0].clamp(0.0, 1.0).numpy()]
+            action = [self._excitation(self.human.mean_net(h)[0], self.human_excitation).numpy()]
             if self.stage >= 2:
                 if self.exo is not None:
                     e = self.exo_rms.normalize(torch.as_tensor(obs["exo"][None], dtype=torch.float32))
