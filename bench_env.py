@@ -8,6 +8,8 @@
    2 cores.
 3. For the record of the design choice: physics-only throughput of ``mujoco.rollout`` with 1 and 2
    threads on 32 states (batched native stepping; the obs/reward Python work would still run serially).
+4. The physics switches of ``--preset fast`` side by side: ``SmatEnv`` steps/s with the model's
+   leg-against-leg contacts (``leg_self_collision`` 1, the default) and without (0), same actions and seeds.
 
 Each comparison alternates its two sides ``--repeats`` times and reports the median ratio.
 
@@ -271,6 +273,17 @@ def main(args: Args) -> None:
             out[nthread] = calls * args.num_envs / (time.perf_counter() - t0)
     print(f"[3] mujoco.rollout physics only: 1 thread {out[1]:8.0f} | 2 threads {out[2]:8.0f} control steps/s "
           f"({out[2] / out[1]:.2f}x; obs/reward work would remain serial in Python)")
+
+    # [4] the physics switch of --preset fast: no leg-against-leg contacts
+    envs = {legs: smat_env.make_env(args.stage, leg_self_collision=legs) for legs in (1, 0)}
+    sps = {legs: [] for legs in envs}
+    for r in range(args.repeats):
+        for legs, e in envs.items():
+            t, _ = run_env(e, actions, args.seed + r)
+            sps[legs].append(args.steps / t)
+    ratio = statistics.median([b / a for a, b in zip(sps[1], sps[0])])
+    print(f"[4] SmatEnv with leg-against-leg contacts {statistics.median(sps[1]):8.0f} steps/s | without "
+          f"(leg_self_collision 0) {statistics.median(sps[0]):8.0f} steps/s | ratio {ratio:.2f}x")
 
 
 if __name__ == "__main__":

@@ -4,6 +4,8 @@
     python bench_train.py learning        # ~12 min on 2 cores (8 PPO iterations = 524,288 steps)
     python bench_train.py fidelity        # ~1 min: the numbers behind the README's fidelity choices
     python bench_train.py learning --checkpoint stage1.pt   # evaluate a Stage 1 checkpoint instead of training
+    python bench_train.py walks --checkpoint checkpoints/stage1.pt   # does its deterministic policy walk?
+    python bench_train.py compare --run quick=a.pt fast=b.pt           # side-by-side runs as one table
 
 throughput: stage1_gait.py with the paper's batch (65,536 samples, 4 minibatches of 16384, 20 epochs) for
   ``--iterations`` PPO iterations, its end-to-end steps/s after the first iteration (from progress.csv)
@@ -16,6 +18,15 @@ fidelity: the measured numbers that decide the environment and training choices 
   how long constant mean excitations stand, r_delta_tau's price of the exo's sampling noise against the best
   r_exo^(4), and (with --checkpoint) how much pi_e's output moves when its history holds sampled commands
   instead of the mean ones the device feeds it.
+walks: the deterministic policy of each checkpoint (1-4), ``--episodes`` episodes from reference-state starts
+  (seeds 0 ..), the env's terminations off: an episode ends at a fall (pelvis below ``--fall-height-m``) or
+  after ``--seconds``. Per checkpoint: how many walk the whole time, mean time to a fall, forward speed, heel
+  strikes per leg and how often they alternate, mean muscle activation, joint RMSE; then the walking goal
+  (README: a walking human) checked line by line.
+compare: runs trained side by side (same seed, one core each) as one markdown table at the checkpoints'
+  step: the training episodes (mean of the last ``--window`` iterations of the run's progress.csv, found from
+  the checkpoint's --run-dir/--run-name), the deterministic policy as ``walks`` measures it, the clip
+  fraction and steps/s.
 learning: stage1_gait.py for a fixed budget, then the trained deterministic policy against a random policy
   (uniform excitations in [0, 1]) in the Stage 1 env, same seeds: mean episode length (s) and the mean
   per-episode imitation return (sum of r_qpos + r_qvel, unweighted, as defined in Table I).
@@ -73,6 +84,34 @@ class Fidelity:
     """episodes per constant-excitation level (seeds 0 .. episodes-1)"""
     checkpoint: Optional[str] = None
     """a Stage 3 or 4 checkpoint for the history measurement (obstacle 5); skipped when None"""
+
+
+@dataclass
+class Walks:
+    checkpoint: tuple[str, ...]
+    """one or more stage checkpoints, evaluated on the same seeds side by side"""
+    episodes: int = 10
+    """episodes per checkpoint (reference-state starts, seeds 0 .. episodes-1)"""
+    seconds: float = 10.0
+    """length of an episode that does not fall (s)"""
+    fall_height_m: float = 0.70
+    """a fall: the pelvis (root) below this height (m); standing height 0.915 m"""
+    strike_bw: float = 0.10
+    """a heel strike: the foot's ground force (calcaneus + toes) rises through this (body weights) after
+    being below half of it"""
+
+
+@dataclass
+class Compare:
+    run: tuple[str, ...]
+    """LABEL=CHECKPOINT per run, or LABEL=CHECKPOINT:PROGRESS_CSV (default: the progress.csv in the run folder
+    the checkpoint records)"""
+    episodes: int = 10
+    """deterministic episodes per checkpoint (as ``walks``)"""
+    seconds: float = 10.0
+    """length of an episode that does not fall (s)"""
+    window: int = 10
+    """PPO iterations averaged for the training columns"""
 
 
 def train_stage1(total_steps: int, seed: int, save: str, run_dir: str, extra: tuple[str, ...] = ()) -> list[dict[str, str]]:
@@ -207,6 +246,102 @@ def run_learning(args: Learning) -> None:
               f"({np.degrees(r['rmse_rad']):.1f} deg) | {r['imitation']:.3f} ± {r['imitation_sd']:.3f}")
 
 
+def walk_episodes(policy, stage: int, env_overrides: dict, args: Walks) -> dict[str, float]:
+    """``args.episodes`` deterministic episodes of ``policy`` with the env's terminations off (see ``Walks``)."""
+    overrides = dict(env_overrides, fall_height_m=0.0, max_joint_error_rad=1e9, min_mean_speed_m_s=0.0,
+                     max_episode_steps=int(round(args.seconds / smat_env.CONTROL_DT_S)) + 1)
+    env = smat_env.SmatEnv(smat_env.stage_config(stage, **overrides))
+    touch = {"r": [0, 1], "l": [2, 3]}  # FOOT_TOUCH_SENSORS: r_foot, r_toes, l_foot, l_toes
+    n_steps = int(round(args.seconds / smat_env.CONTROL_DT_S))
+    survived, walked, speed, act, rmse, strikes, alternation = [], 0, [], [], [], {"r": [], "l": []}, []
+    for ep in range(args.episodes):
+        obs, _ = env.reset(seed=ep)
+        down = {side: True for side in touch}  # a start on the ground is not a strike
+        sequence, count, t = [], {"r": 0, "l": 0}, 0
+        while t < n_steps:
+            obs, _, _, _, info = env.step(policy(obs))
+            t += 1
+            if env.data.qpos[2] < args.fall_height_m:
+                break
+            force = obs["human"][smat_env.layout_slices(env.human_obs_layout)["foot_force_bw"]]
+            for side, idx in touch.items():
+                f = float(force[idx].sum())
+                if not down[side] and f >= args.strike_bw:
+                    down[side] = True
+                    count[side] += 1
+                    sequence.append(side)
+                elif down[side] and f < 0.5 * args.strike_bw:
+                    down[side] = False
+            speed.append(info["metrics"]["forward_speed_m_s"])
+            rmse.append(info["metrics"]["imitation_rmse_rad"])
+            act.append(float(env.data.act[:smat_env.N_MUSCLES].mean()))
+        survived.append(t * smat_env.CONTROL_DT_S)
+        for side in touch:
+            strikes[side].append(count[side])
+        if len(sequence) > 1:
+            alternation.append(np.mean([a != b for a, b in zip(sequence, sequence[1:])]))
+        walked += int(t >= n_steps and min(count.values()) >= 7)
+    mean = lambda x: float(np.mean(x)) if len(x) else float("nan")  # noqa: E731
+    return dict(walked=walked, survived_s=mean(survived), speed_m_s=mean(speed), activation=mean(act),
+                rmse_rad=mean(rmse), strikes_r=mean(strikes["r"]), strikes_l=mean(strikes["l"]),
+                min_strikes=float(min(min(strikes["r"]), min(strikes["l"]))), alternation=mean(alternation))
+
+
+def run_walks(args: Walks) -> None:
+    import evaluate
+
+    print(f"{args.episodes} deterministic episodes of {args.seconds:g} s per checkpoint, same seeds, the env's "
+          f"terminations off (a fall: pelvis below {args.fall_height_m} m)")
+    for path in args.checkpoint:
+        policy = evaluate.CheckpointPolicy(Path(path))
+        overrides = dict(policy.env_overrides)
+        for name in ("tau_max_nm", "exo_reward"):
+            if policy.args.get(name) is not None:
+                overrides[name] = policy.args[name]
+        r = walk_episodes(policy, policy.stage, overrides, args)
+        steps = int(smat_env.load_checkpoint(path, (1, 2, 3, 4))["global_step"])
+        print(f"{path} (Stage {policy.stage}, {steps:,} steps"
+              f"{', preset ' + str(policy.args.get('preset')) if policy.args.get('preset') else ''}):")
+        print(f"  walk {args.seconds:g} s without falling: {r['walked']}/{args.episodes} | time to a fall "
+              f"{r['survived_s']:.2f} s (mean) | forward speed {r['speed_m_s']:.2f} m/s | heel strikes r "
+              f"{r['strikes_r']:.1f}, l {r['strikes_l']:.1f} (fewest {r['min_strikes']:.0f}), alternating "
+              f"{r['alternation']:.0%} | mean activation {r['activation']:.3f} | joint RMSE {r['rmse_rad']:.3f} rad")
+        goal = [("episodes walking the whole time >= 90 %", r["walked"] >= 0.9 * args.episodes),
+                ("forward speed 1.25 +- 0.15 m/s", abs(r["speed_m_s"] - 1.25) <= 0.15),
+                ("each leg >= 7 heel strikes in every episode", r["min_strikes"] >= 7),
+                ("mean muscle activation <= 0.25", r["activation"] <= 0.25),
+                ("joint RMSE <= 0.15 rad", r["rmse_rad"] <= 0.15)]
+        print("  goal: " + "; ".join(f"{name} {'MET' if ok else 'not met'}" for name, ok in goal))
+
+
+def run_compare(args: Compare) -> None:
+    import evaluate
+
+    walks = Walks(checkpoint=(), episodes=args.episodes, seconds=args.seconds)
+    print(f"| run | steps | training episode (s) | clip fraction | steps/s | deterministic: time to a fall (s) | "
+          f"walks {args.seconds:g} s | speed (m/s) | joint RMSE (rad) | mean activation |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for item in args.run:
+        label, _, path = item.partition("=")
+        path, _, progress = path.partition(":")
+        if not path:
+            raise SystemExit(f"error: --run takes LABEL=CHECKPOINT[:PROGRESS_CSV], got {item!r}")
+        ckpt = smat_env.load_checkpoint(path, (1, 2, 3, 4))
+        a = ckpt["args"]
+        progress = Path(progress) if progress else Path(a.get("run_dir") or "runs") / str(a.get("run_name")) / "progress.csv"
+        if not progress.is_file():
+            raise SystemExit(f"error: {path}: its progress.csv is not at {progress}")
+        with open(progress) as f:
+            rows = [r for r in csv.DictReader(f) if int(r["global_step"]) <= ckpt["global_step"]][-args.window:]
+        mean = lambda k: float(np.nanmean([float(r[k]) for r in rows]))  # noqa: E731
+        policy = evaluate.CheckpointPolicy(Path(path))
+        overrides = dict(policy.env_overrides)
+        r = walk_episodes(policy, policy.stage, overrides, walks)
+        print(f"| {label} | {ckpt['global_step']:,} | {mean('charts/episodic_length_s'):.2f} | "
+              f"{mean('losses/clipfrac'):.2f} | {mean('charts/SPS'):.0f} | {r['survived_s']:.2f} | "
+              f"{r['walked']}/{args.episodes} | {r['speed_m_s']:.2f} | {r['rmse_rad']:.3f} | {r['activation']:.3f} |")
+
+
 def run_fidelity(args: Fidelity) -> None:
     import math
 
@@ -309,6 +444,7 @@ def run_fidelity(args: Fidelity) -> None:
 
 
 if __name__ == "__main__":
-    job: Union[Throughput, Learning, Fidelity] = tyro.extras.subcommand_cli_from_dict(
-        {"throughput": Throughput, "learning": Learning, "fidelity": Fidelity})
-    {Throughput: run_throughput, Learning: run_learning, Fidelity: run_fidelity}[type(job)](job)
+    job: Union[Throughput, Learning, Fidelity, Walks, Compare] = tyro.extras.subcommand_cli_from_dict(
+        {"throughput": Throughput, "learning": Learning, "fidelity": Fidelity, "walks": Walks, "compare": Compare})
+    {Throughput: run_throughput, Learning: run_learning, Fidelity: run_fidelity, Walks: run_walks,
+     Compare: run_compare}[type(job)](job)
