@@ -23,7 +23,7 @@ SCRIPTS = ["stage1_gait", "stage2_mass", "stage3_exo", "stage4_coadapt"]
 def test_chain_writes_versioned_checkpoints(chain):
     for stage in (1, 2, 3, 4):
         ckpt = load(chain / f"stage{stage}.pt")
-        assert set(ckpt) == set(smat_env.CHECKPOINT_KEYS)
+        assert set(ckpt) == set(smat_env.CHECKPOINT_KEYS + smat_env.CHECKPOINT_OPTIONAL_KEYS)
         assert ckpt["version"] == smat_env.CHECKPOINT_VERSION and ckpt["stage"] == stage
         assert (ckpt["exo"] is None) == (stage < 3)
         assert ckpt["global_step"] == 64 and ckpt["args"]["num_envs"] == 2

@@ -32,7 +32,7 @@ def warp_chain(tmp_path_factory):
 def test_warp_chain_hands_off(warp_chain):
     for stage in (1, 2, 3, 4):
         ckpt = load(warp_chain / f"stage{stage}.pt")
-        assert set(ckpt) == set(smat_env.CHECKPOINT_KEYS) and ckpt["stage"] == stage
+        assert set(ckpt) == set(smat_env.CHECKPOINT_KEYS + smat_env.CHECKPOINT_OPTIONAL_KEYS) and ckpt["stage"] == stage
         assert ckpt["args"]["backend"] == "warp" and ckpt["global_step"] == 16
         # a GPU run's checkpoint holds CPU tensors: loadable with weights_only on any machine
         assert all(v.device.type == "cpu" for v in ckpt["human"].values())
