@@ -3,16 +3,17 @@
 # the Stage 4 exo policy exported for the device, a dry run of deploy_exo.py on simulated motors, and the
 # trial analysis of that run's log.
 #
-#   bash run_smat.sh                     # small budget, the quick PPO setting: about 11 min on 2 cores (635 s measured)
+#   bash run_smat.sh                     # small budget with --preset fast (the CPU setting)
 #   bash run_smat.sh paper               # the paper's budgets and PPO settings (~320 M + 160 M + 1.1 M + 66 M)
 #   BACKEND=warp bash run_smat.sh paper  # the same on one GPU (MuJoCo Warp; pip install -r requirements-gpu.txt)
 #   OUT=myrun bash run_smat.sh           # where checkpoints, logs and the evaluation go (default: smat_run/)
 #
-# The quick setting (small budget only) is ordinary flags: lr 3e-4 (Stage 1) / 2e-4 (Stages 2-4), 32 envs x
-# 128 steps, minibatch 1024, 10 epochs, target KL 0.03 -- many small PPO updates, so a few hundred thousand
-# steps already show learning. The paper's settings (32 x 2048, minibatch 16384, 20 epochs, KL 0.01, lr 5e-5 /
-# 3e-5) stay every script's defaults and are what `paper` uses. With BACKEND=warp the batch stays the
+# The small budget uses `--preset fast` on every stage (smat_env.PRESETS; README "The fast preset"): 32 envs x
+# 32 steps, 4 minibatches, 5 epochs, a learning rate held near a KL, squashed muscle excitations, a wider
+# r_qvel kernel, effort that costs, no leg-against-leg contacts. `paper` keeps every script's defaults
+# (32 x 2048, minibatch 16384, 20 epochs, KL 0.01, lr 5e-5 / 3e-5). With BACKEND=warp the batch stays the
 # paper's 65,536 samples, spread as 4096 worlds x 16 steps (README: "Training on a GPU").
+# The pipeline writes its outputs afresh: each stage replaces its checkpoint in $OUT (--overwrite).
 set -euo pipefail
 cd "$(dirname "$0")"
 budget="${1:-small}"
@@ -21,11 +22,10 @@ backend="${BACKEND:-cpu}"
 case "$budget" in
   small)
     s1=614400; s2=61440; s3=61440; s4=122880
-    quick=(--num-steps 128 --minibatch-size 1024 --update-epochs 10 --target-kl 0.03)
-    lr1=(--learning-rate 3e-4); lr=(--learning-rate 2e-4) ;;
+    preset=(--preset fast) ;;
   paper)
     s1=320000000; s2=160000000; s3=1100000; s4=66000000
-    quick=(); lr1=(); lr=() ;;
+    preset=() ;;
   *) echo "usage: bash run_smat.sh [small|paper]  (env: OUT=dir, BACKEND=cpu|warp)" >&2; exit 2 ;;
 esac
 case "$backend" in
@@ -37,11 +37,11 @@ if [ "$backend" = warp ] && [ "$budget" = small ]; then
   sizes=(--num-envs 1024 --num-steps 8)  # 8,192 samples per iteration, minibatch 1024
 fi
 mkdir -p "$out"
-common=(--run-dir "$out/runs" --backend "$backend" "${quick[@]}" "${sizes[@]}")
-python stage1_gait.py     --total-timesteps "$s1" --save "$out/stage1.pt" "${common[@]}" "${lr1[@]}"
-python stage2_mass.py     --total-timesteps "$s2" --load "$out/stage1.pt" --save "$out/stage2.pt" "${common[@]}" "${lr[@]}"
-python stage3_exo.py      --total-timesteps "$s3" --load "$out/stage2.pt" --save "$out/stage3.pt" "${common[@]}" "${lr[@]}"
-python stage4_coadapt.py  --total-timesteps "$s4" --load "$out/stage3.pt" --save "$out/stage4.pt" "${common[@]}" "${lr[@]}"
+common=(--run-dir "$out/runs" --backend "$backend" "${preset[@]}" "${sizes[@]}" --overwrite)
+python stage1_gait.py     --total-timesteps "$s1" --save "$out/stage1.pt" "${common[@]}"
+python stage2_mass.py     --total-timesteps "$s2" --load "$out/stage1.pt" --save "$out/stage2.pt" "${common[@]}"
+python stage3_exo.py      --total-timesteps "$s3" --load "$out/stage2.pt" --save "$out/stage3.pt" "${common[@]}"
+python stage4_coadapt.py  --total-timesteps "$s4" --load "$out/stage3.pt" --save "$out/stage4.pt" "${common[@]}"
 python evaluate.py curves "$out"/runs/stage1_gait__* "$out"/runs/stage2_mass__* "$out"/runs/stage3_exo__* \
   "$out"/runs/stage4_coadapt__* --out "$out/eval/learning_curves.png"
 python evaluate.py sim --stage2 "$out/stage2.pt" --stage4 "$out/stage4.pt" --stage1 "$out/stage1.pt" --out-dir "$out/eval"
