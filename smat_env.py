@@ -1004,7 +1004,8 @@ class SmatEnv(gym.Env):
         mujoco.mju_mulQuat(q_err, q_target, q_neg)
         rot = np.empty(3)
         mujoco.mju_quat2Vel(rot, q_err, 1.0)  # axis * angle, world frame
-        omega_world = d.xmat[self._pelvis].reshape(3, 3) @ d.qvel[3:6]  # the free joint's rate is local
+        omega_world = np.empty(3)  # the free joint's rate is in the pelvis frame; from qpos, not xmat: the
+        mujoco.mju_rotVecQuat(omega_world, d.qvel[3:6], d.qpos[3:7])  # vector env's swapped state has no xmat
         torque = ASSIST_ROT_GAIN_NM_PER_RAD * rot - ASSIST_ROT_DAMPING_NM_S_PER_RAD * omega_world
         d.xfrc_applied[self._pelvis, :3] = k * force
         d.xfrc_applied[self._pelvis, 3:] = k * torque

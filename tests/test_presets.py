@@ -273,3 +273,60 @@ def test_signal_to_the_process_group_stops_once_with_the_resume_hint(tmp_path):
     assert "again" not in stderr and "Traceback" not in stderr, stderr
     assert "continue with --resume" in stdout
     assert load(save)["global_step"] > 0
+
+
+# ---- the pelvis assist (a curriculum switch of stage1_gait.py) --------------------------------------------
+NO_TERMINATION = dict(max_joint_error_rad=1e9, fall_height_m=0.0, min_mean_speed_m_s=0.0)
+
+
+def test_pelvis_assist_holds_the_pelvis_and_clears():
+    a = np.full(smat_env.N_MUSCLES, 0.25)
+    heights = {}
+    for level in (0.0, 1.0):
+        env = smat_env.make_env(1, **NO_TERMINATION)
+        env.reset(seed=0, options={"phase": 0.3})
+        env.set_assist(level)
+        for _ in range(40):
+            env.step(a)
+        heights[level] = env.data.qpos[2]
+        applied = env.data.xfrc_applied[env._pelvis]
+        assert (np.abs(applied).sum() > 0) == (level > 0)
+        env.set_assist(0.0)
+        env.step(a)
+        assert not env.data.xfrc_applied.any()  # off again from the next step
+    assert heights[1.0] > heights[0.0] + 0.2  # standing on constant excitations it collapses; assisted it does not
+    with pytest.raises(ValueError, match="assist level must be in"):
+        env.set_assist(smat_env.ASSIST_MAX_LEVEL + 0.5)
+
+
+def test_vector_env_switches_match_single_envs():
+    """The worker process builds the same model (no leg contacts here) and carries the assist and its
+    clearing per sub-env, although its sub-envs share one MjData."""
+    cfg = smat_env.stage_config(1, leg_self_collision=0, **NO_TERMINATION)
+    vec = smat_env.SmatVecEnv(cfg, 2, seed=0, num_workers=1)
+    singles = [smat_env.SmatEnv(cfg) for _ in range(2)]
+    try:
+        obs, _ = vec.reset(seed=0)
+        for i, env in enumerate(singles):
+            o, _ = env.reset(seed=i)
+            assert np.array_equal(o["human"], obs["human"][i])
+        rng = np.random.default_rng(1)
+        for step in range(30):
+            if step in (0, 15):
+                level = 0.5 if step == 0 else 0.0
+                vec.set_assist(level)
+                for env in singles:
+                    env.set_assist(level)
+            a = rng.uniform(0, 0.5, (2, smat_env.N_MUSCLES))
+            obs, *_ = vec.step(a)
+            for i, env in enumerate(singles):
+                o, *_ = env.step(a[i])
+                assert np.array_equal(o["human"], obs["human"][i]), (step, i)
+    finally:
+        vec.close()
+
+
+def test_assist_on_the_warp_backend_is_refused(tmp_path):
+    out = run_script("stage1_gait", *TINY, "--backend", "warp", "--assist-start", "0.5", cwd=tmp_path, check=False)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and "CPU backend only" in lines[0], out.stderr
