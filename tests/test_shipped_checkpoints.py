@@ -1,0 +1,38 @@
+"""The checkpoints shipped under checkpoints/ (README: a walking human, shipped): each loads with
+``weights_only``, is the stage its name says, and its deterministic policy walks 1 s from five
+reference-state starts without a fall (the env's own terminations off; a fall = pelvis below 0.70 m). Whether
+it walks 10 s is the benchmark ``python bench_train.py walks --checkpoint checkpoints/stage1.pt``."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+import smat_env
+from conftest import ROOT
+
+SHIPPED = sorted((ROOT / "checkpoints").glob("stage[1-4].pt"))
+
+
+def test_a_stage1_checkpoint_is_shipped():
+    assert ROOT / "checkpoints" / "stage1.pt" in SHIPPED
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+def test_shipped_checkpoint_loads_and_walks_one_second(path: Path):
+    import evaluate
+
+    assert path.stat().st_size < 2_000_000  # one checkpoint per stage, each < 2 MB
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    assert ckpt["stage"] == int(path.stem[-1]) and ckpt["version"] == smat_env.CHECKPOINT_VERSION
+    policy = evaluate.CheckpointPolicy(path)
+    overrides = dict(policy.env_overrides, fall_height_m=0.0, max_joint_error_rad=1e9, min_mean_speed_m_s=0.0)
+    for name in ("tau_max_nm", "exo_reward"):
+        if policy.args.get(name) is not None:
+            overrides[name] = policy.args[name]
+    env = smat_env.SmatEnv(smat_env.stage_config(policy.stage, **overrides))
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        for step in range(int(round(1.0 / smat_env.CONTROL_DT_S))):
+            obs, *_ = env.step(policy(obs))
+            assert env.data.qpos[2] >= 0.70, f"{path.name}: seed {seed} fell after {step + 1} steps"
