@@ -116,7 +116,7 @@ class Compare:
 
 def train_stage1(total_steps: int, seed: int, save: str, run_dir: str, extra: tuple[str, ...] = ()) -> list[dict[str, str]]:
     cmd = [sys.executable, str(ROOT / "stage1_gait.py"), "--total-timesteps", str(total_steps), "--seed", str(seed),
-           "--save", save, "--run-dir", run_dir, *extra]
+           "--save", save, "--run-dir", run_dir, "--overwrite", *extra]
     print("$ python", Path(cmd[1]).name, " ".join(cmd[2:]), flush=True)
     subprocess.run(cmd, check=True, cwd=ROOT)
     progress = next(Path(run_dir).glob("*/progress.csv"))
@@ -336,6 +336,9 @@ def run_compare(args: Compare) -> None:
         mean = lambda k: float(np.nanmean([float(r[k]) for r in rows]))  # noqa: E731
         policy = evaluate.CheckpointPolicy(Path(path))
         overrides = dict(policy.env_overrides)
+        for name in ("tau_max_nm", "exo_reward"):
+            if a.get(name) is not None:
+                overrides[name] = a[name]
         r = walk_episodes(policy, policy.stage, overrides, walks)
         print(f"| {label} | {ckpt['global_step']:,} | {mean('charts/episodic_length_s'):.2f} | "
               f"{mean('losses/clipfrac'):.2f} | {mean('charts/SPS'):.0f} | {r['survived_s']:.2f} | "

@@ -101,7 +101,7 @@ if has_flag stage1_gait.py --backend; then
   RUN=/tmp/smat_stage1_warp
   rm -rf "$RUN"
   step "stage1_gait --backend warp" $(( $(left) - 20 )) python3 stage1_gait.py --backend warp $(device_flag stage1_gait.py) --seed 1 \
-    --save "$OUT/stage1_warp.pt" --run-dir "$RUN" ${GPU_CHECK_STAGE1_ARGS:-}
+    --save "$OUT/stage1_warp.pt" --overwrite --run-dir "$RUN" ${GPU_CHECK_STAGE1_ARGS:-}
   progress=$(ls "$RUN"/*/progress.csv 2>/dev/null | head -1)
   if [[ -n "$progress" ]]; then
     cp "$progress" "$OUT/progress.csv"

@@ -9,7 +9,7 @@
 #   OUT=myrun bash run_smat.sh           # where checkpoints, logs and the evaluation go (default: smat_run/)
 #
 # The small budget uses `--preset fast` on every stage (smat_env.PRESETS; README "The fast preset"): 32 envs x
-# 32 steps, 4 minibatches, 5 epochs, a learning rate held near a KL, squashed muscle excitations, a wider
+# 32 steps, 4 minibatches, 5 epochs, an adaptive learning rate, squashed muscle excitations, a wider
 # r_qvel kernel, effort that costs, no leg-against-leg contacts. `paper` keeps every script's defaults
 # (32 x 2048, minibatch 16384, 20 epochs, KL 0.01, lr 5e-5 / 3e-5). With BACKEND=warp the batch stays the
 # paper's 65,536 samples, spread as 4096 worlds x 16 steps (README: "Training on a GPU").
@@ -34,7 +34,7 @@ case "$backend" in
   *) echo "BACKEND must be cpu or warp, got '$backend'" >&2; exit 2 ;;
 esac
 if [ "$backend" = warp ] && [ "$budget" = small ]; then
-  sizes=(--num-envs 1024 --num-steps 8)  # 8,192 samples per iteration, minibatch 1024
+  sizes=(--num-envs 1024 --num-steps 8)  # 8,192 samples per iteration
 fi
 mkdir -p "$out"
 common=(--run-dir "$out/runs" --backend "$backend" "${preset[@]}" "${sizes[@]}" --overwrite)

@@ -1630,17 +1630,22 @@ def human_excitation_of(ckpt: dict, requested: Optional[str], path: str | os.Pat
     return recorded
 
 
-RESUME_MUST_MATCH = ("preset", "human_excitation")
+# The settings that define a run, with the value a checkpoint from before the setting existed was trained with
+# (None: every checkpoint records it).
+RESUME_MUST_MATCH = {"preset": "paper", "human_excitation": "clip", "lr_schedule": "constant", "num_envs": None,
+                     "num_steps": None, "env": None, "weights": None}
 
 
 def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
     """--resume continues the run in the checkpoint: a setting that defines it (``RESUME_MUST_MATCH``) given
     differently now is a CheckpointError naming both values."""
     recorded = ckpt.get("args") or {}
-    for name in RESUME_MUST_MATCH:
-        if name in recorded and hasattr(args, name) and getattr(args, name) is not None \
-                and recorded[name] != getattr(args, name):
-            raise CheckpointError(f"{path} was trained with --{name.replace('_', '-')} {recorded[name]}; this run "
+    for name, old_default in RESUME_MUST_MATCH.items():
+        if name not in recorded and old_default is None:
+            continue
+        value = recorded.get(name, old_default)
+        if hasattr(args, name) and getattr(args, name) is not None and value != getattr(args, name):
+            raise CheckpointError(f"{path} was trained with --{name.replace('_', '-')} {value}; this run "
                                   f"has {getattr(args, name)}: give the same to --resume it")
 
 
@@ -1714,15 +1719,16 @@ class StopRequest:
     same code, no traceback; the vector env's workers are still closed at exit).
     """
 
-    # ``timeout -s INT`` (and a terminal's Ctrl-C under some shells) signals the process and then its whole
-    # group, so one request can arrive twice within microseconds: a repeat this soon counts once.
+    # ``timeout -s INT`` signals the process and then its whole group, and torchrun's agent follows a
+    # terminal's Ctrl-C with SIGTERM: one request can arrive twice within milliseconds. A second signal
+    # this soon counts once.
     REPEAT_WINDOW_S = 0.5
 
     def __init__(self) -> None:
         import signal
 
         self.signum: Optional[int] = None
-        self._first_at = 0.0
+        self._first_at = -math.inf
         self.resume_hint = ""  # set by the stage script once a loadable checkpoint exists
         self._previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
 
@@ -1730,8 +1736,9 @@ class StopRequest:
         import time
 
         if self.signum is not None:
-            if signum == self.signum and time.monotonic() - self._first_at < self.REPEAT_WINDOW_S:
-                return  # the same request delivered to the process group as well
+            if time.monotonic() - self._first_at < self.REPEAT_WINDOW_S:
+                return  # the same request delivered to the process group as well (or SIGTERM after SIGINT
+                # from torchrun's agent)
             print(f"{signal_name(signum)} again: stopping now, without saving the current iteration"
                   + (f"; {self.resume_hint}" if self.resume_hint else ""), file=sys.stderr, flush=True)
             raise SystemExit(128 + signum)
@@ -1792,7 +1799,8 @@ BATCH_DEFAULTS = {"cpu": (32, 2048), "warp": (4096, 16)}
 
 # Named settings of the stage scripts' Args (``--preset``). "paper" is every script's own defaults (Tables I
 # and II). "fast" bundles the choices measured side by side to learn more per sample on a CPU (README, "The
-# fast preset"): small rollouts with many small PPO steps held near a KL by an adaptive learning rate,
+# fast preset"): small rollouts with many small PPO steps (an adaptive learning rate, at its 1e-5 floor in
+# the measured runs),
 # squashed excitations with a bounded std, effort that costs something, a wider
 # r_qvel kernel and no leg-against-leg contacts. A preset sets the fields a script has; explicit flags
 # override its values; ``--env`` / ``--weights`` entries merge into the preset's (key by key).
@@ -1878,6 +1886,9 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
         usage_error("--assist-start: the pelvis assist runs on the CPU backend only (not in smat_warp yet)")
     if assist > 0 and not getattr(args, "assist_decay_steps", 0) > 0:
         usage_error(f"--assist-decay-steps must be positive, got {args.assist_decay_steps}")
+    mean_init = getattr(args, "human_mean_init", None)
+    if excitation == "sigmoid" and mean_init is not None and not 0.0 < mean_init < 1.0:
+        usage_error(f"--human-mean-init must be in (0, 1) with --human-excitation sigmoid, got {mean_init}")
     lo, hi = getattr(args, "human_log_std_min", None), getattr(args, "human_log_std_max", None)
     if lo is not None and hi is not None and not lo < hi:
         usage_error(f"--human-log-std-min {lo} must be below --human-log-std-max {hi}")

@@ -356,6 +356,8 @@ if __name__ == "__main__":
         optimizer.load_state_dict(ckpt["optimizer"])
         if ckpt.get("rng") is not None:  # sampling and minibatch order continue where they were
             torch.set_rng_state(ckpt["rng"]["torch"])
+            if ckpt["rng"].get("cuda") is not None and device.type == "cuda":
+                torch.cuda.set_rng_state(ckpt["rng"]["cuda"], device)
         args.run_name = args.run_name or ckpt["args"].get("run_name")
         global_step = int(ckpt["global_step"])
         start_iteration = global_step // batch_size + 1
@@ -386,7 +388,8 @@ if __name__ == "__main__":
             "normalizer": {"human": human_rms.state_dict(), "human_exo_torque": None, "exo": None,
                            "critic": critic_rms.state_dict(), "reward": return_rms.state_dict()},
             "args": dataclasses.asdict(args), "global_step": global_step, "optimizer": optimizer.state_dict(),
-            "rng": {"torch": torch.get_rng_state()},
+            "rng": {"torch": torch.get_rng_state(),
+                    "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None},
         })
         stop.resume_hint = f"{path} holds {global_step:,} steps; continue with --resume"
 
@@ -411,7 +414,7 @@ if __name__ == "__main__":
     raw_returns = torch.zeros((T, N), dtype=torch.float64, device=device)
 
     saved_step = global_step  # the step count of the checkpoint on disk
-    next_obs, _ = envs.reset(seed=args.seed + 1000 * rank)
+    next_obs, _ = envs.reset(seed=args.seed + 1000 * rank + global_step)  # a resumed run: new start states
     next_obs = {k: to_torch(v) for k, v in next_obs.items()}
     start_time = time.time()
     steps_this_run = 0

@@ -106,8 +106,10 @@ def test_leg_self_collision_switch():
 
 
 # ---- presets ------------------------------------------------------------------------------------------
-def test_preset_fills_defaults_and_flags_override():
+def test_preset_fills_defaults_and_flags_override(monkeypatch, tmp_path):
     import stage1_gait
+
+    monkeypatch.chdir(tmp_path)  # the default --save stage1.pt must not exist for check_training_args
 
     paper = smat_env.preset_args(stage1_gait.Args, 1, [])
     assert paper == stage1_gait.Args()
@@ -330,3 +332,34 @@ def test_assist_on_the_warp_backend_is_refused(tmp_path):
     out = run_script("stage1_gait", *TINY, "--backend", "warp", "--assist-start", "0.5", cwd=tmp_path, check=False)
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(lines) == 1 and "CPU backend only" in lines[0], out.stderr
+
+
+def test_resume_checks_treat_old_checkpoints_as_the_paper_setting():
+    from types import SimpleNamespace
+
+    old = {"args": {"num_envs": 32, "num_steps": 2048}}  # a checkpoint from before presets existed
+    paper = SimpleNamespace(preset="paper", human_excitation="clip", lr_schedule="constant", num_envs=32,
+                            num_steps=2048, env={}, weights={})
+    smat_env.check_resume_args(paper, old, "old.pt")  # the same run: accepted
+    for change in (dict(preset="fast"), dict(human_excitation="sigmoid"), dict(lr_schedule="adaptive"),
+                   dict(num_steps=32)):
+        with pytest.raises(smat_env.CheckpointError, match="was trained with"):
+            smat_env.check_resume_args(SimpleNamespace(**{**vars(paper), **change}), old, "old.pt")
+
+
+def test_sigterm_right_after_sigint_counts_once():
+    """torchrun's agent follows a terminal's Ctrl-C with SIGTERM to every worker."""
+    stop = smat_env.StopRequest()
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.name == "SIGINT" and stop.exit_code == 130
+    finally:
+        stop.restore()
+
+
+def test_sigmoid_mean_init_outside_0_1_is_one_error_line(tmp_path):
+    out = run_script("stage1_gait", *TINY, "--human-excitation", "sigmoid", "--human-mean-init", "0",
+                     cwd=tmp_path, check=False)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and "--human-mean-init must be in (0, 1)" in lines[0], out.stderr
