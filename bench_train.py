@@ -246,13 +246,18 @@ def run_learning(args: Learning) -> None:
               f"({np.degrees(r['rmse_rad']):.1f} deg) | {r['imitation']:.3f} ± {r['imitation_sd']:.3f}")
 
 
-def walk_episodes(policy, stage: int, env_overrides: dict, args: Walks) -> dict[str, float]:
-    """``args.episodes`` deterministic episodes of ``policy`` with the env's terminations off (see ``Walks``)."""
-    overrides = dict(env_overrides, fall_height_m=0.0, max_joint_error_rad=1e9, min_mean_speed_m_s=0.0,
-                     max_episode_steps=int(round(args.seconds / smat_env.CONTROL_DT_S)) + 1)
-    env = smat_env.SmatEnv(smat_env.stage_config(stage, **overrides))
-    touch = {"r": [0, 1], "l": [2, 3]}  # FOOT_TOUCH_SENSORS: r_foot, r_toes, l_foot, l_toes
+def walk_episodes(policy, args: Walks) -> dict[str, float]:
+    """``args.episodes`` deterministic episodes of ``policy`` (an ``evaluate.CheckpointPolicy``) in the env it
+    was trained in (Stages 3-4: its tau_max and r_exo too), with the env's terminations off (see ``Walks``)."""
     n_steps = int(round(args.seconds / smat_env.CONTROL_DT_S))
+    overrides = dict(policy.env_overrides, fall_height_m=0.0, max_joint_error_rad=1e9, min_mean_speed_m_s=0.0,
+                     max_episode_steps=n_steps + 1)
+    for name in ("tau_max_nm", "exo_reward"):
+        if policy.args.get(name) is not None:
+            overrides[name] = policy.args[name]
+    env = smat_env.SmatEnv(smat_env.stage_config(policy.stage, **overrides))
+    touch = {"r": [0, 1], "l": [2, 3]}  # FOOT_TOUCH_SENSORS: r_foot, r_toes, l_foot, l_toes
+    foot_force = smat_env.layout_slices(env.human_obs_layout)["foot_force_bw"]
     survived, walked, speed, act, rmse, strikes, alternation = [], 0, [], [], [], {"r": [], "l": []}, []
     for ep in range(args.episodes):
         obs, _ = env.reset(seed=ep)
@@ -263,7 +268,7 @@ def walk_episodes(policy, stage: int, env_overrides: dict, args: Walks) -> dict[
             t += 1
             if env.data.qpos[2] < args.fall_height_m:
                 break
-            force = obs["human"][smat_env.layout_slices(env.human_obs_layout)["foot_force_bw"]]
+            force = obs["human"][foot_force]
             for side, idx in touch.items():
                 f = float(force[idx].sum())
                 if not down[side] and f >= args.strike_bw:
@@ -294,11 +299,7 @@ def run_walks(args: Walks) -> None:
           f"terminations off (a fall: pelvis below {args.fall_height_m} m)")
     for path in args.checkpoint:
         policy = evaluate.CheckpointPolicy(Path(path))
-        overrides = dict(policy.env_overrides)
-        for name in ("tau_max_nm", "exo_reward"):
-            if policy.args.get(name) is not None:
-                overrides[name] = policy.args[name]
-        r = walk_episodes(policy, policy.stage, overrides, args)
+        r = walk_episodes(policy, args)
         steps = int(smat_env.load_checkpoint(path, (1, 2, 3, 4))["global_step"])
         print(f"{path} (Stage {policy.stage}, {steps:,} steps"
               f"{', preset ' + str(policy.args.get('preset')) if policy.args.get('preset') else ''}):")
@@ -328,18 +329,15 @@ def run_compare(args: Compare) -> None:
             raise SystemExit(f"error: --run takes LABEL=CHECKPOINT[:PROGRESS_CSV], got {item!r}")
         ckpt = smat_env.load_checkpoint(path, (1, 2, 3, 4))
         a = ckpt["args"]
-        progress = Path(progress) if progress else Path(a.get("run_dir") or "runs") / str(a.get("run_name")) / "progress.csv"
+        if not progress:
+            progress = Path(a.get("run_dir") or "runs") / str(a.get("run_name")) / "progress.csv"
+        progress = Path(progress)
         if not progress.is_file():
             raise SystemExit(f"error: {path}: its progress.csv is not at {progress}")
         with open(progress) as f:
             rows = [r for r in csv.DictReader(f) if int(r["global_step"]) <= ckpt["global_step"]][-args.window:]
         mean = lambda k: float(np.nanmean([float(r[k]) for r in rows]))  # noqa: E731
-        policy = evaluate.CheckpointPolicy(Path(path))
-        overrides = dict(policy.env_overrides)
-        for name in ("tau_max_nm", "exo_reward"):
-            if a.get(name) is not None:
-                overrides[name] = a[name]
-        r = walk_episodes(policy, policy.stage, overrides, walks)
+        r = walk_episodes(evaluate.CheckpointPolicy(Path(path)), walks)
         print(f"| {label} | {ckpt['global_step']:,} | {mean('charts/episodic_length_s'):.2f} | "
               f"{mean('losses/clipfrac'):.2f} | {mean('charts/SPS'):.0f} | {r['survived_s']:.2f} | "
               f"{r['walked']}/{args.episodes} | {r['speed_m_s']:.2f} | {r['rmse_rad']:.3f} | {r['activation']:.3f} |")

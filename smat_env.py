@@ -1800,10 +1800,9 @@ BATCH_DEFAULTS = {"cpu": (32, 2048), "warp": (4096, 16)}
 # Named settings of the stage scripts' Args (``--preset``). "paper" is every script's own defaults (Tables I
 # and II). "fast" bundles the choices measured side by side to learn more per sample on a CPU (README, "The
 # fast preset"): small rollouts with many small PPO steps (an adaptive learning rate, at its 1e-5 floor in
-# the measured runs),
-# squashed excitations with a bounded std, effort that costs something, a wider
-# r_qvel kernel and no leg-against-leg contacts. A preset sets the fields a script has; explicit flags
-# override its values; ``--env`` / ``--weights`` entries merge into the preset's (key by key).
+# the measured runs), squashed excitations with a bounded std, effort that costs something, a wider r_qvel
+# kernel and no leg-against-leg contacts. A preset sets the fields a script has; explicit flags override its
+# values; ``--env`` / ``--weights`` entries merge into the preset's (key by key).
 _FAST_PPO = dict(num_steps=32, minibatch_size=256, update_epochs=5, clip_coef=0.2, target_kl=None,
                  lr_schedule="adaptive", desired_kl=0.01, learning_rate=3e-4)
 _FAST_ENV = dict(qvel_kernel=1.0, leg_self_collision=0)
@@ -1830,13 +1829,17 @@ def preset_args(args_class: type, stage: int, argv: list[str]):
             name = argv[i + 1]
         elif arg.startswith("--preset="):
             name = arg.split("=", 1)[1]
-    if name not in PRESETS:
-        usage_error(f"--preset: unknown preset {name!r}; the presets are {', '.join(PRESETS)}")
+    _check_preset(name)
     fields = {f.name for f in dataclasses.fields(args_class)}
     # --env / --weights stay empty here (a non-empty dict default would make tyro take fixed keys instead of
     # KEY VALUE pairs): check_training_args merges the preset's entries under the flags' own
     values = {k: v for k, v in PRESETS[name][stage].items() if k in fields and not isinstance(v, dict)}
     return dataclasses.replace(args_class(), preset=name, **values)
+
+
+def _check_preset(name: str) -> None:
+    if name not in PRESETS:
+        usage_error(f"--preset: unknown preset {name!r}; the presets are {', '.join(PRESETS)}")
 
 
 def preset_summary(args: Any, args_class: type) -> str:
@@ -1860,8 +1863,7 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
     ``num_iterations``.
     """
     preset = getattr(args, "preset", "paper")
-    if preset not in PRESETS:
-        usage_error(f"--preset: unknown preset {preset!r}; the presets are {', '.join(PRESETS)}")
+    _check_preset(preset)
     for name in ("env", "weights"):  # explicit --env / --weights entries merge into the preset's
         if hasattr(args, name):
             setattr(args, name, {**PRESETS[preset][stage].get(name, {}), **getattr(args, name)})
@@ -2014,8 +2016,9 @@ class RunLogger:
         """A resumed run continues the same progress.csv: the rows up to the checkpoint's ``step`` are kept
         (rows written after it, by iterations the checkpoint does not hold, are dropped), then appended to."""
         lines = self.csv_path.read_text().splitlines()
-        kept = lines[:1] + [ln for ln in lines[1:] if ln.split(",", 1)[0].isdigit() and int(ln.split(",", 1)[0]) <= step]
-        atomic_write(self.csv_path, lambda f: f.write(("\n".join(kept) + "\n").encode()))
+        step_of = lambda ln: ln.split(",", 1)[0]  # noqa: E731
+        kept = lines[:1] + [ln for ln in lines[1:] if step_of(ln).isdigit() and int(step_of(ln)) <= step]
+        atomic_write(self.csv_path, lambda f: f.write("\n".join(kept) + "\n"), mode="w")
         self._columns = lines[0].split(",")[2:] if lines else None
         self._csv = open(self.csv_path, "a", buffering=1)
 

@@ -28,8 +28,8 @@ std, observation normalisation (running mean/var), reward scaling by the running
 return, GAE, clipped surrogate, early stop at the target KL. Sampled excitations outside [0, 1] are
 clipped by the environment; log-probabilities are of the unclipped sample (--human-excitation clip, the
 paper's setting). --human-excitation sigmoid squashes the sample through MyoSuite's sigmoid instead, so nothing
-clips and the log-probability is exact. --lr-schedule adaptive holds each minibatch's KL near --desired-kl
-(x1.5 / /1.5 steps of the learning rate, as rsl_rl does). --preset fast bundles the CPU setting.
+clips and the log-probability is exact. --lr-schedule adaptive steps the rate towards --desired-kl per minibatch
+(x1.5 or /1.5, within [1e-5, 1e-2], as rsl_rl does). --preset fast bundles the CPU setting.
 """
 
 import dataclasses
