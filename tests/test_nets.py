@@ -16,7 +16,8 @@ import smat_nets
 from exo_contract import ExoPolicy
 
 ROOT = Path(__file__).resolve().parent.parent
-# Which copies each stage script holds: Stages 1-2 train pi_h and V_psi, Stages 3-4 also pi_e.
+# Which copies each stage script holds: Stages 1-2 train pi_h and V_psi, Stages 3-4 also pi_e. (tests/test_copies.py
+# finds and compares every other definition the stage scripts, or a script and a module, share by copy.)
 EXPECTED = {
     "stage1_gait.py": {"layer_init", "HumanActor", "Critic", "RunningMeanStd"},
     "stage2_mass.py": {"layer_init", "HumanActor", "Critic", "RunningMeanStd"},
@@ -111,7 +112,7 @@ def test_what_does_not_fit_is_named(break_it, message):
 
 
 def test_exported_numpy_policy_matches_the_training_forward_pass(tmp_path):
-    ckpt, _, exo, _ = _checkpoint()
+    ckpt, *_ = _checkpoint()
     path = tmp_path / "stage4.pt"
     smat_env.save_checkpoint(path, ckpt)
     policy = ExoPolicy.from_checkpoint(path)
