@@ -72,7 +72,7 @@ import can
 import numpy as np
 import tyro
 
-from exo_contract import CONTROL_DT_S, EXO_OBS_LAYOUT, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy
+from exo_contract import CONTROL_DT_S, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy
 
 SIDES = ("right", "left")  # index 0 = right, 1 = left, as in the observation (q_r before q_l)
 
@@ -1751,6 +1751,9 @@ class StopSignals:
 def build_controller(args: Args):
     if args.controller == "policy":
         try:
+            if args.policy.suffix == ".pt":
+                import exo_export  # a stage checkpoint needs torch and the training code: never on the device
+                return PolicyController(exo_export.exo_policy_from_checkpoint(args.policy))
             return PolicyController(ExoPolicy.load(args.policy))
         except (OSError, ValueError) as exc:
             raise SetupError(str(exc)) from None
@@ -2016,48 +2019,6 @@ def run_calibration(args: Args, *, channel: Optional[str] = None, out=None) -> i
     return 0
 
 
-def export_policy(checkpoint: Path, out_path: Path, out=None) -> int:
-    """Checkpoint (.pt) -> .npz the Pi can run without torch, verified against the training code's forward pass."""
-    out = out or sys.stdout
-    try:
-        policy = ExoPolicy.from_checkpoint(checkpoint)
-    except ImportError as exc:
-        print(f"deploy_exo: cannot export {checkpoint}: reading a checkpoint needs torch and the training code "
-              f"(requirements.txt), not installed here ({exc}); export on the training machine and copy the .npz",
-              file=sys.stderr)
-        return 2
-    except (OSError, ValueError) as exc:
-        print(f"deploy_exo: cannot export {checkpoint}: {exc}", file=sys.stderr)
-        return 2
-    policy.save(out_path)
-    exported = ExoPolicy.load(out_path)
-    err = _compare_with_torch(checkpoint, exported)
-    if not err < 1e-4:
-        print(f"deploy_exo: exported policy differs from the checkpoint's actor by {err:g}; not using it",
-              file=sys.stderr)
-        out_path.unlink(missing_ok=True)
-        return 2
-    print(f"exported {checkpoint} (stage {exported.stage}) -> {out_path}; NumPy vs torch max |du| = {err:.2g} "
-          f"on 256 observations", file=out)
-    return 0
-
-
-def _compare_with_torch(checkpoint: Path, policy: ExoPolicy) -> float:
-    """Max |u_numpy - u_torch| on random observations, torch running the checkpoint's actor and normaliser
-    through the training code's own classes (``smat_nets``, as in the stage scripts)."""
-    import torch  # export only: the Pi never gets here
-
-    import smat_nets
-
-    nets = smat_nets.load_networks(checkpoint, expected_stage=(3, 4), parts=("exo",))
-    rms = nets.exo_rms
-    rng = np.random.default_rng(0)
-    obs = rms.mean.numpy() + np.sqrt(rms.var.numpy()) * rng.normal(size=(256, len(EXO_OBS_LAYOUT))) * 2.0
-    with torch.no_grad():
-        u_torch = nets.exo.mean_net(rms.normalize(torch.from_numpy(obs))).clamp(-1.0, 1.0).double().numpy()
-    return float(np.max(np.abs(policy(obs) - u_torch)))
-
-
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = tyro.cli(Args, args=argv)
     try:
@@ -2066,7 +2027,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"deploy_exo: {exc}", file=sys.stderr)
         return 2
     if args.export is not None:
-        return export_policy(args.export, args.policy)
+        try:
+            import exo_export  # the training side (torch, smat_nets): only an export loads it, never the device
+        except ImportError as exc:
+            print(f"deploy_exo: cannot export {args.export}: reading a checkpoint needs torch and the training code "
+                  f"(requirements.txt), not installed here ({exc}); export on the training machine and copy the .npz",
+                  file=sys.stderr)
+            return 2
+        return exo_export.export_policy(args.export, args.policy, prog="deploy_exo")
     try:
         if args.calibrate:
             return run_calibration(args)

@@ -1323,7 +1323,11 @@ def analyse_dataset(args: DatasetArgs) -> dict[str, Any]:
     """The whole dataset -> JSON-ready result: per trial, per speed (mean/SD/range over subjects), profiles."""
     trials, skipped = discover_gt_trials(args.root, args.trial_glob, args.speeds_m_s)
     try:
-        policy = ExoPolicy.load(args.policy)
+        if args.policy.suffix == ".pt":
+            import exo_export  # a stage checkpoint: the training side reads it (torch), an .npz needs NumPy only
+            policy = exo_export.exo_policy_from_checkpoint(args.policy)
+        else:
+            policy = ExoPolicy.load(args.policy)
     except (OSError, ValueError, KeyError, ImportError) as exc:
         raise EvaluationError(f"{args.policy}: cannot load the exo policy ({exc})") from exc
     results, failed = [], []

@@ -8,8 +8,8 @@ here, so the stage scripts keep importing only ``smat_env`` and all three agree 
 * ``TAU_MAX_PEAK_NM``: the MyActuator X8-25 peak torque (25 N m), Stage 4's tau_max and the device's cap;
 * ``EXO_OBS_LAYOUT`` / ``EXO_OBS_DIM`` / ``ExoObsHistory``: the exo actor's 18-number observation, built the
   same way from the simulator's joints and from the motors' encoders;
-* ``ExoPolicy`` / ``EXO_POLICY_FORMAT``: the trained exo actor as plain NumPy and its ``.npz`` file (only
-  ``ExoPolicy.from_checkpoint``, reading a ``.pt``, needs torch, and imports it when called);
+* ``ExoPolicy`` / ``EXO_POLICY_FORMAT``: the trained exo actor as plain NumPy and its ``.npz`` file (a stage
+  checkpoint ``.pt`` is read on the training side, by ``exo_export.py``, which needs torch);
 * ``atomic_write``: how every file of the project is written (tmp file, fsync, rename).
 """
 
@@ -87,7 +87,7 @@ class ExoPolicy:
     MLP 18 -> 128 -> 64 -> 2, tanh hidden layers, linear output (the mean of the Gaussian policy trained by
     the stage scripts). ``o`` is the 18-number observation of ``ExoObsHistory``.
 
-    Files: ``ExoPolicy.from_checkpoint("stage4.pt")`` reads a stage checkpoint (needs torch);
+    Files: ``exo_export.exo_policy_from_checkpoint("stage4.pt")`` reads a stage checkpoint (training side, torch);
     ``save(path)`` / ``load(path)`` use an ``.npz`` with keys ``format`` (= EXO_POLICY_FORMAT), ``W0 b0 W1
     b1 W2 b2``, ``obs_mean obs_var obs_clip obs_eps``, ``stage`` and ``source``.
     """
@@ -119,24 +119,6 @@ class ExoPolicy:
         h = np.tanh(h @ w1.T + b1)
         return np.clip(h @ w2.T + b2, -1.0, 1.0)
 
-    @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike) -> "ExoPolicy":
-        """Read the exo actor and its normaliser from a stage checkpoint (``stage3.pt`` / ``stage4.pt``).
-
-        Needs torch and the training code (``smat_nets``), imported here only: the device never gets here.
-        """
-        import smat_nets
-
-        p = Path(path)
-        nets = smat_nets.load_networks(p, expected_stage=(3, 4), parts=("exo",))
-        if nets.exo is None:
-            raise ValueError(f"{p}: a stage {nets.stage} checkpoint has no exo actor (train Stage 3 first)")
-        layers = [nets.exo.mean_net[i] for i in (0, 2, 4)]
-        weights = [(m.weight.detach().double().numpy(), m.bias.detach().double().numpy()) for m in layers]
-        rms = nets.exo_rms
-        return cls(weights, rms.mean.numpy(), rms.var.numpy(), float(rms.clip), float(rms.epsilon),
-                   stage=nets.stage, source=p.name)
-
     def save(self, path: str | os.PathLike) -> None:
         """Write the ``.npz`` form atomically (tmp file + rename)."""
         arrays = {f"{n}{i}": a for i, (w, b) in enumerate(self.weights) for n, a in (("W", w), ("b", b))}
@@ -147,10 +129,13 @@ class ExoPolicy:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ExoPolicy":
-        """Read an exported ``.npz`` (or a stage checkpoint ``.pt``, which needs torch)."""
+        """Read an exported ``.npz``. A stage checkpoint ``.pt`` is refused: reading one needs torch and the
+        training code, so ``exo_export`` does it (this module imports nothing of the project)."""
         p = Path(path)
         if p.suffix == ".pt":
-            return cls.from_checkpoint(p)
+            raise ValueError(f"{p} is a stage checkpoint, not an exported policy: export it with 'python exo_export.py "
+                             f"{p} --policy exo_policy.npz' (or 'python deploy_exo.py --export {p}'), or read it "
+                             "with exo_export.exo_policy_from_checkpoint (both need torch)")
         if not p.exists():
             raise FileNotFoundError(f"exo policy file not found: {p}")
         try:

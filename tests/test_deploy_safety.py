@@ -388,6 +388,24 @@ def test_export_of_a_checkpoint_without_exo_actor_is_refused(tmp_path, capsys):
     assert f"cannot export {ckpt}" in err and "Traceback" not in err  # smat_env's reason follows
 
 
+def test_exo_export_runs_on_its_own_and_a_checkpoint_is_not_an_exported_policy(tmp_path, capsys):
+    pytest.importorskip("torch")
+    import exo_export
+
+    ckpt, out = tmp_path / "stage4.pt", tmp_path / "exo_policy.npz"
+    _checkpoint(ckpt)
+    assert exo_export.main([str(ckpt), "--policy", str(out)]) == 0
+    assert "NumPy vs torch max |du|" in capsys.readouterr().out
+    obs = np.random.default_rng(4).normal(0, 1, (16, 18))
+    assert np.array_equal(ExoPolicy.load(out)(obs), exo_export.exo_policy_from_checkpoint(ckpt)(obs))
+    # exo_contract (NumPy only) does not read a .pt: it says which command does
+    with pytest.raises(ValueError, match=r"stage checkpoint, not an exported policy: export it with 'python "
+                                         r"exo_export\.py"):
+        ExoPolicy.load(ckpt)
+    assert exo_export.main([str(tmp_path / "missing.pt"), "--policy", str(tmp_path / "m.npz")]) == 2
+    assert "exo_export: cannot export" in capsys.readouterr().err and not (tmp_path / "m.npz").exists()
+
+
 def test_deploy_module_does_not_import_torch():
     import subprocess
     import sys

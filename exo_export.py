@@ -1,0 +1,96 @@
+"""The training side of deployment: a stage checkpoint (.pt, torch) -> the NumPy exo policy the device runs (.npz).
+
+    python exo_export.py stage4.pt --policy exo_policy.npz    # the same as: python deploy_exo.py --export stage4.pt
+
+``exo_policy_from_checkpoint`` reads the exo actor and its observation normaliser through the training code's own
+networks (``smat_nets``); ``export_policy`` writes the ``.npz`` (``ExoPolicy.save``) and refuses it unless it
+matches a torch forward pass of the checkpoint's actor on 256 observations (``compare_with_torch``).
+
+Needs torch (requirements.txt). The device has only requirements-device.txt and never imports this module:
+``deploy_exo.py`` imports it inside the two code paths that read a ``.pt`` (``--export``, and a ``.pt`` given
+as ``--policy``), and ``exo_contract`` (NumPy only) not at all.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+import tyro
+
+import smat_nets
+from exo_contract import EXO_OBS_DIM, ExoPolicy
+
+COMPARE_OBSERVATIONS = 256  # random observations the export is checked on
+COMPARE_TOLERANCE = 1e-4  # largest |u_numpy - u_torch| accepted
+
+
+def exo_policy_from_checkpoint(path: str | os.PathLike) -> ExoPolicy:
+    """Read the exo actor and its normaliser from a stage checkpoint (``stage3.pt`` / ``stage4.pt``)."""
+    p = Path(path)
+    nets = smat_nets.load_networks(p, expected_stage=(3, 4), parts=("exo",))
+    if nets.exo is None:
+        raise ValueError(f"{p}: a stage {nets.stage} checkpoint has no exo actor (train Stage 3 first)")
+    layers = [nets.exo.mean_net[i] for i in (0, 2, 4)]
+    weights = [(m.weight.detach().double().numpy(), m.bias.detach().double().numpy()) for m in layers]
+    rms = nets.exo_rms
+    return ExoPolicy(weights, rms.mean.numpy(), rms.var.numpy(), float(rms.clip), float(rms.epsilon),
+                     stage=nets.stage, source=p.name)
+
+
+def compare_with_torch(checkpoint: Path, policy: ExoPolicy) -> float:
+    """Max |u_numpy - u_torch| on random observations, torch running the checkpoint's actor and normaliser
+    through the training code's own classes (``smat_nets``, as in the stage scripts)."""
+    nets = smat_nets.load_networks(checkpoint, expected_stage=(3, 4), parts=("exo",))
+    rms = nets.exo_rms
+    rng = np.random.default_rng(0)
+    obs = rms.mean.numpy() + np.sqrt(rms.var.numpy()) * rng.normal(size=(COMPARE_OBSERVATIONS, EXO_OBS_DIM)) * 2.0
+    with torch.no_grad():
+        u_torch = nets.exo.mean_net(rms.normalize(torch.from_numpy(obs))).clamp(-1.0, 1.0).double().numpy()
+    return float(np.max(np.abs(policy(obs) - u_torch)))
+
+
+def export_policy(checkpoint: Path, out_path: Path, out=None, prog: str = "exo_export") -> int:
+    """Checkpoint (.pt) -> .npz the Pi can run without torch, verified against the training code's forward pass.
+    Returns the exit status (0 written, 2 refused); ``prog`` starts the error lines (``deploy_exo`` forwards here)."""
+    out = out or sys.stdout
+    try:
+        policy = exo_policy_from_checkpoint(checkpoint)
+    except (OSError, ValueError) as exc:
+        print(f"{prog}: cannot export {checkpoint}: {exc}", file=sys.stderr)
+        return 2
+    policy.save(out_path)
+    exported = ExoPolicy.load(out_path)
+    err = compare_with_torch(checkpoint, exported)
+    if not err < COMPARE_TOLERANCE:
+        print(f"{prog}: exported policy differs from the checkpoint's actor by {err:g}; not using it",
+              file=sys.stderr)
+        out_path.unlink(missing_ok=True)
+        return 2
+    print(f"exported {checkpoint} (stage {exported.stage}) -> {out_path}; NumPy vs torch max |du| = {err:.2g} "
+          f"on {COMPARE_OBSERVATIONS} observations", file=out)
+    return 0
+
+
+@dataclass
+class ExportArgs:
+    """Export a stage checkpoint's exo actor to the NumPy .npz that deploy_exo.py runs on the device."""
+
+    checkpoint: tyro.conf.Positional[Path]
+    """Stage 3 or Stage 4 checkpoint (.pt)."""
+    policy: Path = Path("exo_policy.npz")
+    """Where to write the exported policy (.npz); copy it to the device."""
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = tyro.cli(ExportArgs, args=argv)
+    return export_policy(args.checkpoint, args.policy)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
