@@ -34,7 +34,7 @@ While it runs the terminal shows a line on every state change (zeroing, standing
 off or fault) and a status line at most once a second: torque commanded and measured, hip angle and speed,
 period error (``OperatorDisplay``). The log records in every row whether it comes from the device or a dry run.
 
-``--dry-run`` runs the same loop against simulated X8-25 motors (``SimulatedX8Motors``) answering on
+``--dry-run`` runs the same loop against simulated X8-25 motors (``deploy_sim.py``, imported only then) answering on
 python-can's in-process ``virtual`` bus and moved by a walking hip trajectory, with the device's arming
 dialogue (``--yes`` skips it on both); ``--inject FAULT`` makes one of the faults above happen ``--inject-at``
 seconds after arming, for tests and operator rehearsal.
@@ -324,7 +324,6 @@ class MotorPair:
         self.last_torque_reply: list[Optional[MotorState]] = [None, None]
         self.off_acknowledged = [False, False]
         self.read_errors = 0
-        self._fail_next_torque_send = False  # dry-run fault injection only (see FaultInjector)
 
     def __enter__(self) -> "MotorPair":
         return self
@@ -436,10 +435,6 @@ class MotorPair:
     def command_current(self, iq_counts: Sequence[int]) -> None:
         """Send 0xA1 to both motors (counts of 0.01 A, motor frame). Raises SendFailed."""
         for side in (0, 1):
-            if self._fail_next_torque_send:
-                self._fail_next_torque_send = False
-                raise SendFailed(f"{describe_motor(side, self.ids)}: 0xA1 frame not sent "
-                                 "(CanOperationError: injected send failure)")
             self._send(side, encode_torque_counts(int(iq_counts[side])))
 
     def motors_off(self, wait_for_ack_s: float = 0.005) -> list[bool]:
@@ -882,7 +877,7 @@ class DeployLoop:
 
     def __init__(self, motors: MotorPair, controller, shaper: TorqueShaper, calibration: Calibration,
                  settings: LoopSettings, log: Optional[TickLog] = None,
-                 injector: Optional["FaultInjector"] = None, display: Optional["OperatorDisplay"] = None,
+                 injector: Optional["deploy_sim.FaultInjector"] = None, display: Optional["OperatorDisplay"] = None,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.motors, self.controller, self.shaper = motors, controller, shaper
         self.calibration, self.settings, self.log, self.injector = calibration, settings, log, injector
@@ -959,6 +954,11 @@ class DeployLoop:
     def event(self) -> str:
         """This tick's note besides a fault or stop cause (a stall that restarted the soft start), or ''."""
         return self._event
+
+    @property
+    def armed(self) -> bool:
+        """Armed and commanding assistance: the soft start or full gain (not zeroing, fading, faulted or off)."""
+        return self.state in (LoopState.RAMP, LoopState.ASSIST)
 
     # ---- the tick ----
     def tick(self, period_s: float = math.nan) -> bool:
@@ -1045,7 +1045,7 @@ class DeployLoop:
             self.shaper.reset()
             self._event = f"stall {self._period_s * 1e3:.0f} ms > motor watchdog: soft start again"
 
-        if self._stop_cause is not None and self.state in (LoopState.RAMP, LoopState.ASSIST):
+        if self._stop_cause is not None and self.armed:
             self.state, self._fade_from, self._fade_ticks = LoopState.FADE, self.gain, 0
         self.gain = self._next_gain()
 
@@ -1071,7 +1071,7 @@ class DeployLoop:
 
         if self.state is LoopState.FADE and self.gain <= 0.0:
             return self._switch_off()
-        if self.state in (LoopState.RAMP, LoopState.ASSIST):
+        if self.armed:
             self.armed_ticks += 1
             duration_s = self.settings.duration_s
             if duration_s is not None and self.armed_ticks * self.settings.dt_s >= duration_s - 1e-9:
@@ -1313,227 +1313,6 @@ class RealTimeLoop:
 
 
 # --------------------------------------------------------------------------------------------------
-# Simulated X8-25 motors (dry run): a thread answering on python-can's virtual bus
-# --------------------------------------------------------------------------------------------------
-SIM_FAULTS = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window", "over_temperature", "motor_error")
-
-
-SIM_WALK_AFTER = ("start", "torque", "polls")  # what starts the simulated wearer's walk (SimulatedX8Motors)
-
-
-class SimulatedX8Motors:
-    """Two X8-25 worn by a simulated walker: standing still, then hip flexion ``mean + amplitude *
-    sin(2 pi f t)`` (left half a cycle later), faded in over one second.
-
-    The wearer stands until ``stand_s`` seconds after the event ``walk_after`` names:
-
-    * ``"start"``: ``start()``, on the simulation's clock (for tests that drive ``clock`` themselves);
-    * ``"torque"``: the first 0xA1 it receives. The loop commands torque only once it has zeroed and checked
-      the standing pose, so the wearer stands through both however long the host stalls the process (a
-      wall-clock start would race the zero, which lasts a number of ticks: a stalled process loses wall time
-      without ticks, and the wearer would walk off while the loop still zeroes);
-    * ``"polls"``: the ``walk_after_polls``-th angle request (0x92) to a motor, for ``--calibrate``, which never
-      commands torque; ticks, not seconds, so a stall cannot bring it forward either.
-
-    Answers 0xA1, 0x92, 0x9A, 0x9C, 0x80 and 0xB3 like the motor, echoes the commanded current, honours its
-    comm watchdog (output off when no command arrives in time, on the wall clock like the real one) and can be
-    made to misbehave (``inject``).
-    """
-
-    def __init__(self, channel: str, motor_ids: tuple[int, int] = (1, 2), signs: tuple[int, int] = (1, 1),
-                 zero_deg: tuple[float, float] = (123.45, -67.89), stand_s: float = 1.5,
-                 walk_after: Literal["start", "torque", "polls"] = "start", walk_after_polls: int = 0,
-                 stride_hz: float = 0.9, amplitude_deg: float = 25.0, mean_deg: float = 5.0,
-                 temp_c: int = 35, voltage_v: float = 48.0, clock: Callable[[], float] = time.perf_counter) -> None:
-        if walk_after not in SIM_WALK_AFTER:
-            raise ValueError(f"walk_after {walk_after!r}: choose from {SIM_WALK_AFTER}")
-        if walk_after == "polls" and walk_after_polls < 1:
-            raise ValueError(f"walk_after 'polls' needs walk_after_polls >= 1, got {walk_after_polls}")
-        self.channel, self.ids, self.signs, self.zero_deg = channel, tuple(motor_ids), signs, zero_deg
-        self.stand_s, self.stride_hz, self.amplitude_deg, self.mean_deg = stand_s, stride_hz, amplitude_deg, mean_deg
-        self.walk_after, self.walk_after_polls = walk_after, walk_after_polls
-        # simulation time (s after start()) at which the walk begins; None: standing until walk_after happens
-        self.walk_from_s: Optional[float] = stand_s if walk_after == "start" else None
-        self.angle_polls = [0, 0]  # 0x92 requests received per motor
-        self.temp_c, self.voltage_v, self.clock = temp_c, voltage_v, clock
-        self.faults: list[set[str]] = [set(), set()]
-        self.frozen_counts: list[Optional[int]] = [None, None]
-        self.frozen_speed = [False, False]  # frozen_encoder with the speed reading stuck at zero as well
-        self.enabled = [False, False]
-        self.iq_counts = [0, 0]
-        self.watchdog_ms = [0, 0]
-        self.watchdog_trips = [0, 0]
-        self.off_received: list[int] = []  # motor ids, in order, of every 0x80 seen
-        self.torque_commands = [0, 0]
-        self._last_rx = [0.0, 0.0]
-        self._stop = threading.Event()
-        self._thread: Optional[threading.Thread] = None
-
-    def __enter__(self) -> "SimulatedX8Motors":
-        self.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    def start(self) -> None:
-        self._bus = can.Bus(interface="virtual", channel=self.channel,
-                            can_filters=[{"can_id": request_id(m), "can_mask": 0x7FF, "extended": False}
-                                         for m in self.ids])
-        self._t0 = self.clock()
-        self._thread = threading.Thread(target=self._run, name="sim-x8", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        self._bus.shutdown()
-
-    def inject(self, fault: str, side: int, *, speed_too: bool = False) -> None:
-        """Make ``fault`` happen on ``side``. ``frozen_encoder`` sticks the 0x92 angle at its present value while
-        0x9C still reports the hip's speed; with ``speed_too`` the speed reads 0 as well (the slow case)."""
-        if fault not in SIM_FAULTS:
-            raise ValueError(f"{fault!r} is not a motor-side fault; choose from {SIM_FAULTS}")
-        if fault == "frozen_encoder":
-            self.frozen_counts[side] = self._angle_counts(side, self.clock() - self._t0)
-            self.frozen_speed[side] = speed_too
-        self.faults[side].add(fault)
-
-    def clear_faults(self) -> None:
-        self.faults = [set(), set()]
-        self.frozen_counts = [None, None]
-        self.frozen_speed = [False, False]
-
-    # ---- the walker ----
-    def hip_deg(self, side: int, t: float) -> tuple[float, float]:
-        """Hip flexion angle (deg) and velocity (deg/s) at t s after start()."""
-        # Standing is never perfectly still: slow sway plus a small physiological tremor (~7 Hz).
-        sway = 0.2 * math.sin(2 * math.pi * 0.3 * t) + 0.03 * math.sin(2 * math.pi * 7.3 * t)
-        dsway = 0.2 * 2 * math.pi * 0.3 * math.cos(2 * math.pi * 0.3 * t) + 0.03 * 2 * math.pi * 7.3 * math.cos(
-            2 * math.pi * 7.3 * t)
-        walk_from = self.walk_from_s  # read once: the motors' thread may set it meanwhile
-        tw = -1.0 if walk_from is None else t - walk_from
-        if tw <= 0:
-            return sway, dsway
-        x = min(tw, 1.0)
-        env, denv = 3 * x * x - 2 * x ** 3, (6 * x - 6 * x * x if tw < 1.0 else 0.0)  # smoothstep fade-in
-        w = 2 * math.pi * self.stride_hz
-        phase = w * tw + (math.pi if side == 1 else 0.0)
-        gait = self.mean_deg + self.amplitude_deg * math.sin(phase)
-        return sway + env * gait, dsway + denv * gait + env * self.amplitude_deg * w * math.cos(phase)
-
-    def _kinematics(self, side: int, t: float) -> tuple[float, float]:
-        q, dq = self.hip_deg(side, t)
-        if "angle_window" in self.faults[side]:
-            q = 100.0  # e.g. the cuff slipped or the wearer fell
-        if "velocity_window" in self.faults[side]:
-            dq = 900.0
-        return q, dq
-
-    def _angle_counts(self, side: int, t: float) -> int:
-        q, _ = self._kinematics(side, t)
-        return round((self.zero_deg[side] + self.signs[side] * q) * ANGLE_COUNTS_PER_DEG)
-
-    def _speed_dps(self, side: int, t: float) -> int:
-        if "frozen_encoder" in self.faults[side] and self.frozen_speed[side]:
-            return 0
-        return max(-INT16_MAX, min(INT16_MAX, round(self.signs[side] * self._kinematics(side, t)[1])))
-
-    # ---- the protocol ----
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            msg = self._bus.recv(timeout=0.005)
-            now = self.clock()
-            if (msg is not None and not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame)
-                    and len(msg.data) == 8):
-                side = self.ids.index(msg.arbitration_id - REQUEST_BASE_ID)
-                self._last_rx[side] = now
-                reply = self._answer(side, bytes(msg.data), now - self._t0)
-                if reply is not None and "stale_reply" not in self.faults[side]:
-                    self._bus.send(can.Message(arbitration_id=reply_id(self.ids[side]), data=reply,
-                                               is_extended_id=False))
-            for side in (0, 1):  # the motor's own comm watchdog
-                wd = self.watchdog_ms[side]
-                if wd and self.enabled[side] and now - self._last_rx[side] > wd / 1000.0:
-                    self.enabled[side], self.iq_counts[side] = False, 0
-                    self.watchdog_trips[side] += 1
-
-    def _answer(self, side: int, data: bytes, t: float) -> Optional[bytes]:
-        cmd = data[0]
-        temp = 90 if "over_temperature" in self.faults[side] else self.temp_c
-        if cmd == CMD_READ_ANGLE:
-            self.angle_polls[side] += 1
-        if self.walk_from_s is None and (
-                (self.walk_after == "torque" and cmd == CMD_TORQUE)
-                or (self.walk_after == "polls" and self.angle_polls[side] >= self.walk_after_polls)):
-            self.walk_from_s = t + self.stand_s  # set before this request is answered: its reply still stands
-        if cmd == CMD_TORQUE:
-            self.iq_counts[side] = _FRAME_TORQUE.unpack(data)[1]
-            self.enabled[side] = True
-            self.torque_commands[side] += 1
-        if cmd in (CMD_TORQUE, CMD_READ_STATUS2):
-            angle_deg = self._reported_angle_counts(side, t) / ANGLE_COUNTS_PER_DEG
-            return _FRAME_STATE.pack(cmd, temp, self.iq_counts[side] if self.enabled[side] else 0,
-                                     self._speed_dps(side, t), max(-INT16_MAX, min(INT16_MAX, round(angle_deg))))
-        if cmd == CMD_READ_ANGLE:
-            return _FRAME_ANGLE.pack(cmd, self._reported_angle_counts(side, t))
-        if cmd == CMD_READ_STATUS1:
-            flags = 0x0010 if "motor_error" in self.faults[side] else 0
-            return _FRAME_STATUS1.pack(cmd, temp, round(self.voltage_v * 10), flags)
-        if cmd == CMD_MOTOR_OFF:
-            self.enabled[side], self.iq_counts[side] = False, 0
-            self.off_received.append(self.ids[side])
-            return data
-        if cmd == CMD_SET_WATCHDOG:
-            self.watchdog_ms[side] = _FRAME_U32.unpack(data)[1]
-            return data
-        return None  # commands the X8-25 has but this loop never sends
-
-    def _reported_angle_counts(self, side: int, t: float) -> int:
-        frozen = self.frozen_counts[side]
-        return frozen if frozen is not None and "frozen_encoder" in self.faults[side] else self._angle_counts(side, t)
-
-
-class NonFiniteOutput:
-    """Wraps a controller; once ``active``, its output is [nan, inf] (dry-run fault injection)."""
-
-    def __init__(self, controller) -> None:
-        self.inner, self.active, self.name = controller, False, controller.name
-
-    def reset(self, hip: np.ndarray) -> None:
-        self.inner.reset(hip)
-
-    def __call__(self, hip: np.ndarray) -> np.ndarray:
-        u = self.inner(hip)
-        return np.array([math.nan, math.inf]) if self.active else u
-
-
-class FaultInjector:
-    """Makes one fault happen at a given tick after arming (dry run only)."""
-
-    def __init__(self, fault: str, at_armed_tick: int, side: int, sim: SimulatedX8Motors,
-                 controller: Optional[NonFiniteOutput] = None) -> None:
-        if fault not in INJECTABLE_FAULTS:
-            raise ValueError(f"fault {fault!r} cannot be injected; choose from {INJECTABLE_FAULTS}")
-        self.fault, self.at_armed_tick, self.side, self.sim, self.controller = fault, at_armed_tick, side, sim, controller
-        self.injected_at_tick: Optional[int] = None
-
-    def before_tick(self, loop: DeployLoop) -> None:
-        if self.injected_at_tick is not None or loop.state not in (LoopState.RAMP, LoopState.ASSIST):
-            return
-        if loop.armed_ticks < self.at_armed_tick:
-            return
-        self.injected_at_tick = loop.tick_index
-        if self.fault in SIM_FAULTS:
-            self.sim.inject(self.fault, self.side)
-        elif self.fault == "send_failed":
-            loop.motors._fail_next_torque_send = True
-        elif self.fault == "non_finite_output":
-            self.controller.active = True
-
-
-# --------------------------------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------------------------------
 @dataclass
@@ -1715,16 +1494,13 @@ def _check_limit(limit_nm: float) -> None:
 # --------------------------------------------------------------------------------------------------
 # Putting it together
 # --------------------------------------------------------------------------------------------------
-_dry_run_channels = itertools.count()
-
-
 @dataclass
 class RunResult:
     exit_code: int
     loop: Optional[DeployLoop] = None
     timing: Optional[RealTimeLoop] = None
-    sim: Optional[SimulatedX8Motors] = None
-    injector: Optional[FaultInjector] = None
+    sim: Optional["deploy_sim.SimulatedX8Motors"] = None  # dry run only
+    injector: Optional["deploy_sim.FaultInjector"] = None
     message: str = ""
     summary: dict = dataclasses.field(default_factory=dict)
 
@@ -1766,19 +1542,14 @@ def build_controller(args: Args):
     return ZeroController()
 
 
-def open_bus(args: Args, channel: Optional[str] = None) -> tuple[can.BusABC, Optional[SimulatedX8Motors]]:
+def open_bus(args: Args,
+             channel: Optional[str] = None) -> tuple[can.BusABC, Optional["deploy_sim.SimulatedX8Motors"]]:
     """The device's bus, or (dry run) a virtual bus with simulated motors on a fresh channel."""
     ids = (args.right_id, args.left_id)
     filters = [{"can_id": reply_id(m), "can_mask": 0x7FF, "extended": False} for m in ids]
     if args.dry_run:
-        channel = channel or f"smat-dry-run-{os.getpid()}-{next(_dry_run_channels)}"
-        zero = args.zero_offsets_deg if args.zero_offsets_deg is not None else (123.45, -67.89)
-        if args.calibrate:  # no torque ever: the wearer walks half a second's ticks after the zero's
-            walk = dict(walk_after="polls", walk_after_polls=seconds_to_ticks(args.zero_s) + 25, stand_s=0.0)
-        else:  # stands through the zero and the arming check, then 0.5 s more once the first torque comes
-            walk = dict(walk_after="torque", stand_s=0.5)
-        sim = SimulatedX8Motors(channel, ids, (args.sign_right, args.sign_left), zero, **walk)
-        return can.Bus(interface="virtual", channel=channel, can_filters=filters), sim
+        import deploy_sim  # the simulated motors: a dry run's only, so the device never loads them
+        return deploy_sim.open_dry_run(args, channel, filters)
     if args.interface == "pcan":
         _quiet_pcan_uptime_warning()
     try:
@@ -1835,8 +1606,6 @@ def run_session(args: Args, *, channel: Optional[str] = None, install_signals: b
         controller = build_controller(args)
     except SetupError as exc:
         return RunResult(2, message=str(exc))
-    if args.inject == "non_finite_output":
-        controller = NonFiniteOutput(controller)
     shaper = TorqueShaper(float(args.limit_nm), args.kt_nm_per_a, args.rate_limit_nm_per_s, dt)
     calibration = Calibration(list(args.zero_offsets_deg or (0.0, 0.0)), (args.sign_right, args.sign_left),
                               args.kt_nm_per_a)
@@ -1870,10 +1639,9 @@ def run_session(args: Args, *, channel: Optional[str] = None, install_signals: b
         except SetupError as exc:
             return RunResult(2, message=str(exc), sim=sim)
         injector = None
-        if args.inject is not None:
-            side = SIDES.index(args.inject_side)
-            injector = FaultInjector(args.inject, round(args.inject_at_s / dt), side, sim,
-                                     controller if isinstance(controller, NonFiniteOutput) else None)
+        if args.inject is not None:  # validate allows it with --dry-run only
+            import deploy_sim  # fault injection: a dry run's only (open_bus loaded it), never the device's
+            controller, injector = deploy_sim.inject_fault(args, controller, sim)
         loop = DeployLoop(motors, controller, shaper, calibration, args.loop_settings(), log, injector, display)
         timing = RealTimeLoop(dt)
         result.loop, result.timing, result.injector = loop, timing, injector

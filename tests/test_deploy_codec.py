@@ -8,6 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import deploy_exo as d
+import deploy_sim
 
 _channels = itertools.count()
 
@@ -104,7 +105,7 @@ def _bus_pair():
 
 def test_frames_use_standard_ids_and_dlc_8():
     loop_bus, sniffer, ch = _bus_pair()
-    with d.SimulatedX8Motors(ch, (1, 2)) as sim:
+    with deploy_sim.SimulatedX8Motors(ch, (1, 2)) as sim:
         motors = d.MotorPair(loop_bus, (1, 2), reply_timeout_s=0.2)  # returns as soon as all replies are in
         motors.start(watchdog_ms=100)
         samples = motors.poll()

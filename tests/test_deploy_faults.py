@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 import deploy_exo as d
+import deploy_sim
 from exo_contract import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
 
 ROOT = Path(d.__file__).resolve().parent
@@ -190,7 +191,7 @@ class ConstantController:
 def test_fault_stays_latched_until_an_operator_resets(tmp_path):
     sniffer = Sniffer()
     # walks from the first torque command on: the arming check sees a standing wearer however late it comes
-    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0, walk_after="torque")
+    sim = deploy_sim.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0, walk_after="torque")
     bus = can.Bus(interface="virtual", channel=sniffer.channel)
     settings = d.LoopSettings(zero_ticks=0, ramp_s=0.1, stale_ticks=10, exit_on_fault=False)
 
@@ -239,7 +240,7 @@ def test_crashed_computer_motor_watchdog_cuts_torque():
     simulation's clock, so a stalled test process can neither trip the watchdog early nor hide a trip."""
     sniffer = Sniffer()
     clock = StepClock()
-    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2), clock=clock)
+    sim = deploy_sim.SimulatedX8Motors(sniffer.channel, (1, 2), clock=clock)
     bus = can.Bus(interface="virtual", channel=sniffer.channel)
 
     def wait_for(condition):
@@ -277,7 +278,7 @@ def _frozen_run(speed_too, frozen_ticks=25, max_ticks=60):
     which the angle froze and the fault's tick."""
     sniffer = Sniffer()
     clock = StepClock()
-    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0, clock=clock)
+    sim = deploy_sim.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0, clock=clock)
     bus = can.Bus(interface="virtual", channel=sniffer.channel)
     settings = d.LoopSettings(zero_ticks=0, ramp_s=0.1, stale_ticks=10, frozen_ticks=frozen_ticks,
                               arm_angle_max_deg=30.0)
@@ -546,8 +547,8 @@ def test_simulated_wearer_stands_until_armed_however_much_time_passes(walk_after
     calibration's zero has had its ticks; the wearer stands all along, then walks stand_s later."""
     sniffer = Sniffer()
     clock = StepClock()
-    sim = d.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.5, walk_after=walk_after,
-                              walk_after_polls=4, clock=clock)
+    sim = deploy_sim.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.5,
+                                       walk_after=walk_after, walk_after_polls=4, clock=clock)
     bus = can.Bus(interface="virtual", channel=sniffer.channel)
     try:
         with sim, d.MotorPair(bus, (1, 2), 0.2) as motors:
@@ -574,6 +575,12 @@ def test_simulated_wearer_stands_until_armed_however_much_time_passes(walk_after
 
 def test_simulated_walk_trigger_is_checked():
     with pytest.raises(ValueError, match="walk_after"):
-        d.SimulatedX8Motors("unused", walk_after="soon")
+        deploy_sim.SimulatedX8Motors("unused", walk_after="soon")
     with pytest.raises(ValueError, match="walk_after_polls"):
-        d.SimulatedX8Motors("unused", walk_after="polls")
+        deploy_sim.SimulatedX8Motors("unused", walk_after="polls")
+
+
+def test_the_dry_run_injects_what_the_command_line_offers():
+    """--inject's choices (deploy_exo, which cannot import deploy_sim at module level) are what FaultInjector does."""
+    assert deploy_sim.INJECTABLE_FAULTS == d.INJECTABLE_FAULTS
+    assert set(deploy_sim.SIM_FAULTS) < set(d.INJECTABLE_FAULTS)
