@@ -21,9 +21,10 @@ not drawn. All are means over the episodes that finished in an iteration.
 
 The weights come from the run's recorded arguments (the ``hyperparameters`` text RunLogger writes to the
 run folder's TensorBoard file: ``exp_name`` gives the stage, ``weights`` the overrides) through
-``smat_env.stage_config(stage, weights=...)``; without them (no TensorBoard file, tensorboard or smat_env not
-installed) the stage is read from the folder name (``stage1_gait__1__...``) and the paper's Table I weights
-are used, and where even the stage is unknown the panels show unweighted per-step means and say so.
+``smat_spec.stage_weights(stage, ...)`` (Table I, no simulator needed); without them (no TensorBoard file, or
+tensorboard not installed) the stage is read from the folder name (``stage1_gait__1__...``) and the paper's
+Table I weights are used, and where even the stage is unknown the panels show unweighted per-step means and
+say so.
 
 Several runs: runs of different stages are drawn one after another, each stage from the last step of the
 stage before it (``layout="chained"``, the default where the runs are of more than one stage), runs of one
@@ -60,7 +61,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import EngFormatter
 
-CONTROL_DT_S = 0.02  # s per control step (50 Hz); the same as smat_env.CONTROL_DT_S (a test checks)
+from exo_contract import CONTROL_DT_S, atomic_write  # NumPy only: no smat_env, no torch here
+from smat_spec import stage_weights  # Table I without a simulator
+
 STEP_COLUMN = "global_step"
 LENGTH_S_COLUMN = "charts/episodic_length_s"
 LENGTH_STEPS_COLUMN = "charts/episodic_length"
@@ -290,7 +293,7 @@ def read_hyperparameters(run_dir: str | os.PathLike) -> dict[str, Any]:
 def run_info(progress_csv: str | os.PathLike) -> RunInfo:
     """The stage and reward weights of the run whose ``progress.csv`` (or folder) this is: the stage from the
     recorded ``exp_name`` or the folder name (``stage<N>_...``), the weights from
-    ``smat_env.stage_config(stage, weights=<recorded --weights>)``: Table I with the run's overrides."""
+    ``smat_spec.stage_weights(stage, <recorded --weights>)``: Table I with the run's overrides."""
     folder = resolve_progress(progress_csv).parent
     hp = read_hyperparameters(folder)
     match = STAGE_NAME_RE.match(str(hp.get("exp_name") or "")) or STAGE_NAME_RE.match(folder.name)
@@ -299,10 +302,8 @@ def run_info(progress_csv: str | os.PathLike) -> RunInfo:
         return info
     overrides = hp.get("weights") if isinstance(hp.get("weights"), dict) else {}
     try:
-        import smat_env  # only here: plotting alone needs no simulator
-
-        info.weights = dict(smat_env.stage_config(info.stage, weights=overrides).weights)
-    except (ImportError, ValueError, TypeError):  # no smat_env here, or weights this version does not know
+        info.weights = stage_weights(info.stage, overrides)
+    except ValueError:  # a reward term this version does not know (a run of another version)
         return info
     if not hp:
         info.weights_from = "Table I (the run's own arguments were not found)"
@@ -452,8 +453,6 @@ def _new_figure(size_in: tuple[float, float]) -> Figure:
 
 def _save_png(fig: Figure, png_path: str | os.PathLike) -> Path:
     """Save atomically (exo_contract.atomic_write: a temporary file beside ``png_path``, fsynced, renamed)."""
-    from exo_contract import atomic_write  # NumPy only: this module stays free of smat_env and torch
-
     path = Path(png_path)
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=FIG_DPI))
     return path

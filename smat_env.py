@@ -21,10 +21,14 @@ stage scripts share beside it (they import only this module):
 * ``ExoObsHistory`` (the exo actor's 18-number observation), ``ExoPolicy`` (the exported NumPy actor), the
   control period and the torque constants live in ``exo_contract.py`` (NumPy only, also imported by
   ``deploy_exo.py`` on the device) and are re-exported here, so simulation and hardware cannot disagree.
-* For the stage scripts: versioned, atomic checkpoints (``save_checkpoint`` / ``load_checkpoint``, errors
-  as ``CheckpointError``), argument checks (``check_training_args``, ``usage_error``), the training device
-  (``resolve_device``), Ctrl-C / SIGTERM handling (``StopRequest``), per-iteration episode statistics
-  (``EpisodeLog``) and the run log (``RunLogger``: TensorBoard, progress.csv, learning_curve.png).
+* The muscles, the observation layouts, ``REWARD_TERMS``, ``METRICS`` and Table I's weights live in
+  ``smat_spec.py`` (plain data) and are re-exported here: what reads runs and checkpoints needs no simulator.
+* For the stage scripts, re-exported from ``smat_train.py`` (the training plumbing, without a simulator):
+  versioned, atomic checkpoints (``save_checkpoint`` / ``load_checkpoint``, errors as ``CheckpointError``),
+  presets and ``usage_error``, the training device (``resolve_device``), Ctrl-C / SIGTERM handling
+  (``StopRequest``), per-iteration episode statistics (``EpisodeLog``) and the run log (``RunLogger``:
+  TensorBoard, progress.csv, learning_curve.png). The argument check against the simulation
+  (``check_training_args``) is here.
 * ``make_vec_env(..., backend="warp")`` hands over to ``smat_warp.py``, the MuJoCo Warp version of the vector
   env (GPU), which uses this module's model builder, reward definitions and layouts.
 
@@ -43,7 +47,8 @@ import io
 import math
 import multiprocessing as mp
 import os
-import sys
+import signal
+import traceback
 import warnings
 import weakref
 from dataclasses import dataclass, field
@@ -57,6 +62,16 @@ from exo_contract import (  # noqa: F401  (re-exported: the stage scripts and te
     CONTROL_DT_S, EXO_OBS_DIM, EXO_OBS_LAYOUT, EXO_POLICY_FORMAT, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy,
     atomic_write,
 )
+from smat_spec import (  # noqa: F401  (re-exported, as above)
+    CRITIC_EXTRA_LAYOUT, CRITIC_OBS_DIM, CRITIC_OBS_LAYOUT, HUMAN_OBS_DIM, HUMAN_OBS_EXO_TORQUE_LAYOUT,
+    HUMAN_OBS_LAYOUT, METRICS, MUSCLES, N_MUSCLES, REWARD_TERMS, table1_weights,
+)
+from smat_train import (  # noqa: F401  (re-exported: the stage scripts call them as smat_env.<name>)
+    BATCH_DEFAULTS, CHECKPOINT_KEYS, CHECKPOINT_OPTIONAL_KEYS, CHECKPOINT_VERSION, PRESETS, RESUME_MUST_MATCH,
+    STAGE_SCRIPTS, CheckpointError, EpisodeLog, RunLogger, StopRequest, check_preset, check_resume_args,
+    episode_statistics, exit_on_checkpoint_error, human_excitation_of, load_checkpoint, load_weights,
+    preset_args, preset_summary, resolve_device, save_checkpoint, signal_name, usage_error,
+)
 
 # Offscreen rendering needs a GL backend chosen before mujoco is imported; EGL works headless.
 if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
@@ -64,6 +79,7 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
 
 import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
+import myo_sim  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 from gymnasium.vector import AutoresetMode, VectorEnv  # noqa: E402
 from gymnasium.vector.utils import batch_space  # noqa: E402
@@ -80,16 +96,9 @@ FRAME_SKIP = 10  # substeps per control step
 assert SIM_TIMESTEP_S * FRAME_SKIP == CONTROL_DT_S  # 0.02 s: the paper's 50 Hz control (exo_contract)
 TARGET_SPEED_M_S = 1.25  # v*
 GRAVITY_M_S2 = 9.81
+# The muscles (MUSCLES, N_MUSCLES), REWARD_TERMS, METRICS and Table I (table1_weights) are in smat_spec,
+# imported above: the modules that read runs and checkpoints need them without a simulator.
 
-MUSCLES = tuple(
-    f"{name}_{side}"
-    for side in ("r", "l")
-    for name in (
-        "abd", "add", "hamstrings", "bifemsh", "edl", "fdl", "glutmax",
-        "iliopsoas", "rectfem", "vasti", "gastroc", "soleus", "tibant",
-    )
-)
-N_MUSCLES = len(MUSCLES)  # 26
 HIP_MUSCLES = tuple(f"{n}_{s}" for s in ("r", "l") for n in ("iliopsoas", "glutmax", "rectfem", "hamstrings"))
 EXO_ACTUATORS = ("exo_hip_flexion_r", "exo_hip_flexion_l")
 EXO_ABDUCTION_JOINTS = ("exo_abduction_r", "exo_abduction_l")
@@ -111,13 +120,6 @@ IMITATION_COORDS = (
 )
 REQUIRED_REFERENCE_COORDS = IMITATION_COORDS[2:]
 
-REWARD_TERMS = (
-    "r_fwd", "r_muscle", "r_delta_a", "r_qpos", "r_qvel",
-    "r_hip_act", "r_exo", "r_delta_tau", "r_constraint", "r_foot",
-)
-# Per-step gait metrics in ``info["metrics"]`` (not rewards): forward pelvis speed (m/s) and the RMS error of
-# the imitated angles (pelvis tilt, hip, knee, ankle; rad). The vector env reports their per-episode means.
-METRICS = ("forward_speed_m_s", "imitation_rmse_rad")
 
 # --------------------------------------------------------------------------------------------------
 # The exo actor's observation (paper Sec. II-A) and the exported policy: in exo_contract (NumPy only, shared
@@ -262,19 +264,6 @@ def r_foot_batch(f_r_n, f_l_n, body_weight_n: float, dt: float, threshold: float
 # --------------------------------------------------------------------------------------------------
 # Stage configuration (Algorithm 1, Table I)
 # --------------------------------------------------------------------------------------------------
-def _table1(stage: int) -> dict[str, float]:
-    """Table I weights; every term not listed for a stage has weight 0 (inactive)."""
-    if stage in (1, 2):
-        w = dict(r_fwd=0.8, r_muscle=0.01, r_delta_a=0.005, r_qpos=1.0, r_qvel=1.0)
-    elif stage == 3:
-        w = dict(r_fwd=1.5, r_muscle=0.15, r_delta_a=0.05, r_hip_act=2.0, r_exo=4.0,
-                 r_qpos=1.0, r_qvel=1.0, r_constraint=0.5, r_foot=0.3)
-    else:
-        w = dict(r_fwd=1.5, r_muscle=0.15, r_delta_a=0.05, r_hip_act=5.0, r_exo=4.0, r_delta_tau=1.0,
-                 r_qpos=1.0, r_qvel=1.0, r_constraint=0.5, r_foot=0.3)
-    return {k: float(w.get(k, 0.0)) for k in REWARD_TERMS}
-
-
 # Per-coordinate imitation weights w_i (not given by the paper): MyoAssist's published tutorial values.
 DEFAULT_QPOS_WEIGHTS = dict(pelvis_ty=0.1, pelvis_tilt=1.0, hip_flexion=0.2, knee_angle=1.0, ankle_angle=0.2)
 DEFAULT_QVEL_WEIGHTS = dict(pelvis_ty=0.1, pelvis_tilt=0.1, hip_flexion=0.2, knee_angle=0.1, ankle_angle=0.1)
@@ -379,7 +368,7 @@ def stage_config(stage: int, **overrides: Any) -> StageConfig:
     if unknown:
         raise TypeError(f"unknown StageConfig field(s) {sorted(unknown)}; valid: {sorted(fields)}")
     kwargs: dict[str, Any] = dict(STAGE_DEFAULTS[stage])
-    weights = _table1(stage)
+    weights = table1_weights(stage)
     weights.update(overrides.pop("weights", None) or {})
     kwargs.update(overrides)
     return StageConfig(stage=stage, weights=weights, **kwargs)
@@ -613,8 +602,6 @@ def _quiet_attach_warning():
 
 
 def _load_human_spec() -> mujoco.MjSpec:
-    import myo_sim  # imported here: only model building needs it
-
     with _quiet_attach_warning():
         return myo_sim.load_spec("myolegs26")
 
@@ -762,18 +749,7 @@ def reference_root_height(model: mujoco.MjModel, ref: ReferenceGait, n: int) -> 
 # --------------------------------------------------------------------------------------------------
 # The environment
 # --------------------------------------------------------------------------------------------------
-HUMAN_OBS_LAYOUT = (
-    ("joint_q", 12), ("joint_dq", 12), ("root_height", 1), ("root_quat", 4), ("root_lin_vel", 3),
-    ("root_ang_vel", 3), ("muscle_act", 26), ("muscle_length", 26), ("muscle_velocity", 26),
-    ("muscle_force", 26), ("foot_force_bw", 4), ("phase_sin_cos", 2),
-)
-HUMAN_OBS_DIM = sum(n for _, n in HUMAN_OBS_LAYOUT)  # 145 (+2 exo torques in Stage 4)
-HUMAN_OBS_EXO_TORQUE_LAYOUT = (("exo_torque", 2),)  # Stage 4 appends the current normalized torques [u_r, u_l]
-CRITIC_EXTRA_LAYOUT = (("tau_max_frac", 1), ("exo_attached", 1), ("exo_abduction_q", 2), ("exo_abduction_dq", 2))
-# The critic sees the human part (without the Stage 4 torques: its input is the same in every stage), the
-# exo observation and the extras.
-CRITIC_OBS_LAYOUT = (("human", HUMAN_OBS_DIM), ("exo", EXO_OBS_DIM)) + CRITIC_EXTRA_LAYOUT
-CRITIC_OBS_DIM = sum(n for _, n in CRITIC_OBS_LAYOUT)  # 169 in every stage
+# The observation layouts (HUMAN_OBS_LAYOUT, CRITIC_OBS_LAYOUT, their sizes) are in smat_spec, imported above.
 
 
 # π_h's action -> the 26 muscle excitations the env receives. One map for every consumer of π_h (the stage
@@ -1297,8 +1273,6 @@ def _buffers_nbytes(specs) -> int:
 
 
 def _worker(config: StageConfig, lo: int, hi: int, shm_name: str, specs, conn) -> None:
-    import signal
-
     # Ctrl-C reaches the whole process group: the parent decides when to stop and closes the workers
     # (a worker also ends when its pipe closes, e.g. if the parent is killed).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -1322,8 +1296,6 @@ def _worker(config: StageConfig, lo: int, hi: int, shm_name: str, specs, conn) -
     except (KeyboardInterrupt, EOFError):
         pass
     except Exception as exc:  # report to the parent instead of dying silently
-        import traceback
-
         try:
             conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
         except (BrokenPipeError, OSError):
@@ -1533,323 +1505,23 @@ def make_vec_env(stage: int, num_envs: int, seed: Optional[int] = None, num_work
             raise ValueError("njmax / nconmax size MuJoCo Warp's buffers and need backend='warp'")
         return SmatVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, num_workers=num_workers)
     if backend == "warp":
-        import smat_warp  # imported here: only the Warp backend needs warp and mujoco_warp (a missing one is
-        # reported by WarpVecEnv as one line naming requirements-gpu.txt)
-
-        return smat_warp.WarpVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, device=device,
-                                    njmax=njmax, nconmax=nconmax)
+        return _warp_backend().WarpVecEnv(stage_config(stage, **overrides), num_envs, seed=seed, device=device,
+                                          njmax=njmax, nconmax=nconmax)
     raise ValueError(f"backend must be 'cpu' or 'warp', got {backend!r}")
 
 
+def _warp_backend():
+    """The ``smat_warp`` module: the one place this module imports it (make_vec_env and check_training_args)."""
+    import smat_warp  # here, at run time: only the Warp backend needs warp and mujoco_warp (a missing one is
+    # reported by smat_warp as one line naming requirements-gpu.txt), and smat_warp builds on this module
+
+    return smat_warp
+
+
 # --------------------------------------------------------------------------------------------------
-# Checkpoints and run logs shared by the stage scripts (torch and tensorboard are imported lazily)
+# The stage scripts' argument check, against the simulation (the rest of the training plumbing is in
+# smat_train, re-exported above)
 # --------------------------------------------------------------------------------------------------
-CHECKPOINT_VERSION = 1
-CHECKPOINT_KEYS = ("version", "stage", "human", "exo", "critic", "normalizer", "args", "global_step", "optimizer")
-# Written by the stage scripts, not required of a checkpoint (older ones lack it): "rng", the torch RNG state,
-# so that --resume samples actions and minibatches where the run left off.
-CHECKPOINT_OPTIONAL_KEYS = ("rng",)
-STAGE_SCRIPTS = {1: "stage1_gait.py", 2: "stage2_mass.py", 3: "stage3_exo.py", 4: "stage4_coadapt.py"}
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that is missing, unreadable, of another stage or version, or whose shapes do not fit."""
-
-
-@contextlib.contextmanager
-def exit_on_checkpoint_error():
-    """In the stage scripts: report a CheckpointError as one line on stderr and exit with status 2."""
-    try:
-        yield
-    except CheckpointError as exc:
-        print(f"error: {exc}", file=sys.stderr, flush=True)
-        raise SystemExit(2) from None
-
-
-def save_checkpoint(path: str | os.PathLike, ckpt: dict) -> None:
-    """Atomically save a stage checkpoint (a dict of tensors and plain values with ``CHECKPOINT_KEYS``)."""
-    import torch
-
-    missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
-    if missing:
-        raise ValueError(f"checkpoint lacks keys {missing}")
-
-    def to_cpu(x):  # a GPU run's checkpoint loads on any CPU-only machine
-        if isinstance(x, torch.Tensor):
-            return x.detach().cpu()
-        if isinstance(x, dict):
-            return {k: to_cpu(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return type(x)(to_cpu(v) for v in x)
-        return x
-
-    ckpt = to_cpu(ckpt)
-    atomic_write(path, lambda f: torch.save(ckpt, f))
-
-
-def load_checkpoint(path: str | os.PathLike, expected_stage: int | tuple[int, ...]) -> dict:
-    """Load a stage checkpoint with ``weights_only=True`` and check it is what the caller expects.
-
-    Raises CheckpointError naming the problem for a missing or corrupted file, a
-    file that is not a SMAT checkpoint, another version, or a checkpoint of the wrong stage.
-    """
-    import torch
-
-    p = Path(path)
-    expected = (expected_stage,) if isinstance(expected_stage, int) else tuple(expected_stage)
-    want = " or ".join(f"Stage {s} ({STAGE_SCRIPTS[s]} -> stage{s}.pt)" for s in expected)
-    if not p.exists():
-        raise CheckpointError(f"checkpoint not found: {p} (expected a {want} checkpoint)")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        first = (str(exc).splitlines() or [""])[0]
-        detail = first if len(first) <= 160 else first[:160].rsplit(" ", 1)[0] + " ..."
-        raise CheckpointError(f"{p}: cannot read the checkpoint: the file is truncated, corrupted or not a torch "
-                              f"checkpoint ({type(exc).__name__}: {detail})") from exc
-    if not isinstance(ckpt, dict):
-        raise CheckpointError(f"{p}: not a SMAT checkpoint (a {type(ckpt).__name__}, expected a dict)")
-    missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
-    if missing:
-        raise CheckpointError(f"{p}: not a SMAT checkpoint, missing keys {missing}")
-    if ckpt["version"] != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{p}: checkpoint version {ckpt['version']}, this code reads version {CHECKPOINT_VERSION}")
-    if ckpt["stage"] not in expected:
-        raise CheckpointError(f"{p}: this is a Stage {ckpt['stage']} checkpoint; expected a {want} checkpoint")
-    return ckpt
-
-
-def human_excitation_of(ckpt: dict, requested: Optional[str], path: str | os.PathLike) -> str:
-    """The action-to-excitation map pi_h was trained with (``muscle_excitation``), as the checkpoint records it
-    (checkpoints from before the switch: "clip"). An explicit ``--human-excitation`` that differs is a usage
-    error: the loaded pi_h would drive the muscles through a map it never learned."""
-    recorded = (ckpt.get("args") or {}).get("human_excitation") or "clip"
-    if requested is not None and requested != recorded:
-        usage_error(f"--human-excitation {requested}: {path} holds a pi_h trained with --human-excitation "
-                    f"{recorded}; leave the flag out to use that")
-    return recorded
-
-
-# The settings that define a run, with the value a checkpoint from before the setting existed was trained with
-# (None: every checkpoint records it).
-RESUME_MUST_MATCH = {"preset": "paper", "human_excitation": "clip", "lr_schedule": "constant", "num_envs": None,
-                     "num_steps": None, "env": None, "weights": None}
-
-
-def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
-    """--resume continues the run in the checkpoint: a setting that defines it (``RESUME_MUST_MATCH``) given
-    differently now is a CheckpointError naming both values."""
-    recorded = ckpt.get("args") or {}
-    for name, old_default in RESUME_MUST_MATCH.items():
-        if name not in recorded and old_default is None:
-            continue
-        value = recorded.get(name, old_default)
-        if hasattr(args, name) and getattr(args, name) is not None and value != getattr(args, name):
-            raise CheckpointError(f"{path} was trained with --{name.replace('_', '-')} {value}; this run "
-                                  f"has {getattr(args, name)}: give the same to --resume it")
-
-
-def load_weights(module, state_dict: dict, what: str, path: str | os.PathLike) -> None:
-    """``module.load_state_dict(state_dict)`` with an error that names the expected and found shapes."""
-    expected = {k: tuple(v.shape) for k, v in module.state_dict().items()}
-    found = {k: tuple(v.shape) for k, v in state_dict.items()}
-    if expected != found:
-        diff = {k: (expected.get(k), found.get(k)) for k in sorted(set(expected) | set(found))
-                if expected.get(k) != found.get(k)}
-        detail = "; ".join(f"{k}: expected {e}, found {f}" for k, (e, f) in list(diff.items())[:4])
-        raise CheckpointError(f"{path}: the {what} weights do not fit this network ({detail})")
-    module.load_state_dict(state_dict)
-
-
-def episode_statistics(episodes: list[tuple[float, int, dict[str, float], dict[str, float]]]) -> dict[str, float]:
-    """Means over the episodes finished in one iteration: return, length (control steps and seconds), every
-    reward term's per-episode sum (unweighted) and every ``METRICS`` per-episode mean. Each episode is
-    ``(return, length, reward_terms, metrics)``. NaN when no episode finished, so the columns stay the same."""
-    out = {"charts/episodes": float(len(episodes))}
-    mean = lambda xs: float(np.mean(xs)) if episodes else float("nan")  # noqa: E731
-    out["charts/episodic_return"] = mean([e[0] for e in episodes])
-    out["charts/episodic_length"] = mean([e[1] for e in episodes])
-    out["charts/episodic_length_s"] = out["charts/episodic_length"] * CONTROL_DT_S
-    for k in REWARD_TERMS:
-        out[f"episode/{k}"] = mean([e[2][k] for e in episodes])
-    for k in METRICS:
-        out[f"episode/{k}"] = mean([e[3][k] for e in episodes])
-    return out
-
-
-class EpisodeLog:
-    """Collects the episodes that finish during one PPO iteration from the vector env's ``infos``.
-
-    ``add(infos)`` is called after every step; it only keeps references (NumPy arrays from the CPU env, torch
-    tensors on the GPU from the Warp env), so nothing is copied to the host per step. ``pop_statistics()``
-    at the end of the iteration moves them to the host once and returns ``episode_statistics``.
-    """
-
-    def __init__(self) -> None:
-        self._steps: list[tuple[Any, Any, Any, dict, dict]] = []
-
-    def add(self, infos: dict) -> None:
-        if "episode" in infos:
-            e = infos["episode"]
-            self._steps.append((infos["_episode"], e["r"], e["l"], e["reward_terms"], e["metrics"]))
-
-    def pop_statistics(self) -> dict[str, float]:
-        host = lambda x: x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)  # noqa: E731
-        episodes = []
-        for mask, r, ln, terms, metrics in self._steps:
-            idx = np.flatnonzero(host(mask))
-            if idx.size == 0:
-                continue
-            r, ln = host(r)[idx], host(ln)[idx]
-            terms = {k: host(v)[idx] for k, v in terms.items()}
-            metrics = {k: host(v)[idx] for k, v in metrics.items()}
-            for j in range(idx.size):
-                episodes.append((float(r[j]), int(ln[j]), {k: float(v[j]) for k, v in terms.items()},
-                                 {k: float(v[j]) for k, v in metrics.items()}))
-        self._steps = []
-        return episode_statistics(episodes)
-
-
-class StopRequest:
-    """Ctrl-C (SIGINT) and SIGTERM as a request to stop at the next safe point, not an exception.
-
-    The stage scripts poll ``requested`` between environment steps and after each PPO update, drop a
-    half-collected rollout, save the checkpoint of the last finished iteration and exit with
-    ``exit_code`` (130 for SIGINT, 143 for SIGTERM). A second signal stops at once (SystemExit with the
-    same code, no traceback; the vector env's workers are still closed at exit).
-    """
-
-    # ``timeout -s INT`` signals the process and then its whole group, and torchrun's agent follows a
-    # terminal's Ctrl-C with SIGTERM: one request can arrive twice within milliseconds. A second signal
-    # this soon counts once.
-    REPEAT_WINDOW_S = 0.5
-
-    def __init__(self) -> None:
-        import signal
-
-        self.signum: Optional[int] = None
-        self._first_at = -math.inf
-        self.resume_hint = ""  # set by the stage script once a loadable checkpoint exists
-        self._previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
-
-    def _handle(self, signum, frame) -> None:
-        import time
-
-        if self.signum is not None:
-            if time.monotonic() - self._first_at < self.REPEAT_WINDOW_S:
-                return  # the same request delivered to the process group as well (or SIGTERM after SIGINT
-                # from torchrun's agent)
-            print(f"{signal_name(signum)} again: stopping now, without saving the current iteration"
-                  + (f"; {self.resume_hint}" if self.resume_hint else ""), file=sys.stderr, flush=True)
-            raise SystemExit(128 + signum)
-        self.signum, self._first_at = signum, time.monotonic()
-        print(f"{signal_name(signum)}: stopping after the current step (again to stop at once)", flush=True)
-
-    @property
-    def requested(self) -> bool:
-        return self.signum is not None
-
-    def requested_by_any(self, world: int, device=None) -> bool:
-        """Whether any process asked to stop. Under torchrun (``world`` > 1) every process calls this at the
-        same point of each iteration and they agree (one tiny all_reduce), so none waits in a collective
-        for a process that has left; a process that got no signal of its own then exits with 143."""
-        if world == 1:
-            return self.requested
-        import signal
-
-        import torch
-        import torch.distributed as dist
-
-        flag = torch.tensor([1.0 if self.requested else 0.0], device=device)
-        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-        if flag.item() > 0 and self.signum is None:
-            self.signum = int(signal.SIGTERM)
-        return self.signum is not None
-
-    @property
-    def name(self) -> str:
-        return signal_name(self.signum) if self.signum else ""
-
-    @property
-    def exit_code(self) -> int:
-        return 128 + (self.signum or 0)
-
-    def restore(self) -> None:
-        import signal
-
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-
-
-def signal_name(signum: int) -> str:
-    import signal
-
-    return signal.Signals(signum).name
-
-
-def usage_error(message: str) -> "NoReturn":  # noqa: F821
-    """A bad command-line value: one line ``error: ...`` on stderr, exit status 2 (like tyro's own errors)."""
-    print(f"error: {message}", file=sys.stderr, flush=True)
-    raise SystemExit(2)
-
-
-# (num_envs, num_steps) per backend: Table II's 32 x 2048 on the CPU; on a GPU the same 65,536 samples per
-# iteration as 4096 worlds x 16 steps (a shorter GAE horizon, bootstrapped from V at the rollout's end).
-BATCH_DEFAULTS = {"cpu": (32, 2048), "warp": (4096, 16)}
-
-# Named settings of the stage scripts' Args (``--preset``). "paper" is every script's own defaults (Tables I
-# and II). "fast" bundles the choices measured side by side to learn more per sample on a CPU (README, "The
-# fast preset"): small rollouts with many small PPO steps (an adaptive learning rate, at its 1e-5 floor in
-# the measured runs), squashed excitations with a bounded std, effort that costs something, a wider r_qvel
-# kernel and no leg-against-leg contacts. A preset sets the fields a script has; explicit flags override its
-# values; ``--env`` / ``--weights`` entries merge into the preset's (key by key).
-_FAST_PPO = dict(num_steps=32, minibatch_size=256, update_epochs=5, clip_coef=0.2, target_kl=None,
-                 lr_schedule="adaptive", desired_kl=0.01, learning_rate=3e-4)
-_FAST_ENV = dict(qvel_kernel=1.0, leg_self_collision=0)
-_FAST_HUMAN_STD = dict(human_log_std_min=math.log(0.05), human_log_std_max=0.0)
-PRESETS: dict[str, dict[int, dict[str, Any]]] = {
-    "paper": {1: {}, 2: {}, 3: {}, 4: {}},
-    "fast": {
-        1: dict(_FAST_PPO, **_FAST_HUMAN_STD, human_excitation="sigmoid", human_log_std_init=-1.4,
-                env=dict(_FAST_ENV), weights=dict(r_muscle=0.5)),
-        2: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=2e-4, env=dict(_FAST_ENV), weights=dict(r_muscle=0.5)),
-        3: dict(_FAST_PPO, learning_rate=2e-4, env=dict(_FAST_ENV)),
-        4: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=2e-4, env=dict(_FAST_ENV)),
-    },
-}
-
-
-def preset_args(args_class: type, stage: int, argv: list[str]):
-    """The default ``args_class()`` of a stage script with the preset named by ``--preset`` in ``argv``
-    applied (the paper's when none is given): tyro then parses the flags over these defaults, so explicit
-    flags win. An unknown preset is one ``error:`` line listing the presets."""
-    name = "paper"
-    for i, arg in enumerate(argv):
-        if arg == "--preset" and i + 1 < len(argv):
-            name = argv[i + 1]
-        elif arg.startswith("--preset="):
-            name = arg.split("=", 1)[1]
-    _check_preset(name)
-    fields = {f.name for f in dataclasses.fields(args_class)}
-    # --env / --weights stay empty here (a non-empty dict default would make tyro take fixed keys instead of
-    # KEY VALUE pairs): check_training_args merges the preset's entries under the flags' own
-    values = {k: v for k, v in PRESETS[name][stage].items() if k in fields and not isinstance(v, dict)}
-    return dataclasses.replace(args_class(), preset=name, **values)
-
-
-def _check_preset(name: str) -> None:
-    if name not in PRESETS:
-        usage_error(f"--preset: unknown preset {name!r}; the presets are {', '.join(PRESETS)}")
-
-
-def preset_summary(args: Any, args_class: type) -> str:
-    """``preset <name>`` and every resolved value that differs from the script's (paper) defaults."""
-    paper = dataclasses.asdict(args_class())
-    diff = [f"{k}={v}" for k, v in dataclasses.asdict(args).items()
-            if k not in ("preset", "save", "load", "run_dir", "run_name", "resume", "overwrite") and v != paper.get(k)]
-    return f"preset {args.preset}" + (f" ({', '.join(diff)})" if diff else "")
-
-
 ENV_OVERRIDE_FIELDS = tuple(f.name for f in dataclasses.fields(StageConfig)
                             if f.type in ("float", "int", float, int) and f.name not in ("stage", "max_episode_steps"))
 
@@ -1863,7 +1535,7 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
     ``num_iterations``.
     """
     preset = getattr(args, "preset", "paper")
-    _check_preset(preset)
+    check_preset(preset)
     for name in ("env", "weights"):  # explicit --env / --weights entries merge into the preset's
         if hasattr(args, name):
             setattr(args, name, {**PRESETS[preset][stage].get(name, {}), **getattr(args, name)})
@@ -1898,8 +1570,7 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
     if backend not in BATCH_DEFAULTS:
         usage_error(f"--backend must be cpu or warp, got {backend!r}")
     if backend == "warp":  # its packages are optional (requirements-gpu.txt): say so before any work
-        import smat_warp
-
+        smat_warp = _warp_backend()
         try:
             smat_warp.import_warp()
         except smat_warp.WarpUnavailableError as exc:
@@ -1958,121 +1629,3 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
                     f"--num-envs {args.num_envs} x --num-steps {args.num_steps})")
     return dict(batch_size=batch_size, minibatch_size=minibatch_size, local_envs=args.num_envs // world,
                 local_minibatch=minibatch_size // world, num_iterations=num_iterations)
-
-
-def resolve_device(backend: str, device: Optional[str], local_rank: int = 0) -> str:
-    """The torch device of a training run: ``device`` if given, else ``cuda`` for the Warp backend when a GPU
-    exists, else ``cpu``; under torchrun a bare ``cuda`` means this process's GPU, ``cuda:LOCAL_RANK``.
-    An unusable device is a usage error."""
-    import torch
-
-    if device is None:
-        device = "cuda" if backend == "warp" and torch.cuda.is_available() else "cpu"
-    if device == "cuda" and "LOCAL_RANK" in os.environ:
-        device = f"cuda:{local_rank}"
-    try:
-        dev = torch.device(device)
-    except RuntimeError as exc:
-        usage_error(f"--device {device!r}: {exc}")
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        usage_error(f"--device {device}: this machine has no CUDA GPU (torch {torch.__version__}); use --device cpu")
-    if backend == "cpu" and dev.type != "cpu":
-        print(f"note: --backend cpu steps the environment on the CPU; the learner runs on {device}", flush=True)
-    return str(dev)
-
-
-class RunLogger:
-    """TensorBoard event files, ``progress.csv`` (one row per PPO iteration, flushed and fsynced) and a
-    learning-curve PNG (``learning_curve.png``, redrawn every ``plot_every_s`` -- or 50x the last drawing's time
-    if that is longer, so drawing never takes more than ~2 % of a run -- and at close) in ``run_dir``,
-    and a one-line progress report per iteration on stdout (``iter i/N``, elapsed, ETA, episode seconds)."""
-
-    def __init__(self, run_dir: str | os.PathLike, hyperparameters: dict, num_iterations: int = 0,
-                 start_iteration: int = 1, plot_every_s: float = 120.0, continue_at_step: Optional[int] = None) -> None:
-        import time
-
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.dir = Path(run_dir)
-        self.dir.mkdir(parents=True, exist_ok=True)
-        self.writer = SummaryWriter(str(self.dir))
-        table = "\n".join(f"|{k}|{v}|" for k, v in hyperparameters.items())
-        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
-        self.csv_path = self.dir / "progress.csv"
-        self.png_path = self.dir / "learning_curve.png"
-        self._columns: Optional[list[str]] = None
-        if continue_at_step is not None and self.csv_path.exists():
-            self._continue_csv(continue_at_step)
-        else:
-            self._csv = open(self.csv_path, "w", buffering=1)
-        self.num_iterations, self.start_iteration = num_iterations, start_iteration
-        self._t0 = time.time()
-        self._last_plot = self._t0
-        self.plot_every_s = plot_every_s
-        self._plot_cost_s = 0.0
-        self._title = str(hyperparameters.get("exp_name", ""))
-
-    def _continue_csv(self, step: int) -> None:
-        """A resumed run continues the same progress.csv: the rows up to the checkpoint's ``step`` are kept
-        (rows written after it, by iterations the checkpoint does not hold, are dropped), then appended to."""
-        lines = self.csv_path.read_text().splitlines()
-        step_of = lambda ln: ln.split(",", 1)[0]  # noqa: E731
-        kept = lines[:1] + [ln for ln in lines[1:] if step_of(ln).isdigit() and int(step_of(ln)) <= step]
-        atomic_write(self.csv_path, lambda f: f.write("\n".join(kept) + "\n"), mode="w")
-        self._columns = lines[0].split(",")[2:] if lines else None
-        self._csv = open(self.csv_path, "a", buffering=1)
-
-    def log(self, global_step: int, iteration: int, stats: dict[str, float]) -> None:
-        import time
-
-        for k, v in stats.items():
-            self.writer.add_scalar(k, v, global_step)
-        self.writer.flush()
-        if self._columns is None:
-            self._columns = list(stats)
-            self._csv.write(",".join(["global_step", "iteration"] + self._columns) + "\n")
-        row = [str(global_step), str(iteration)] + [f"{stats.get(k, float('nan')):.6g}" for k in self._columns]
-        self._csv.write(",".join(row) + "\n")
-        self._csv.flush()
-        os.fsync(self._csv.fileno())
-        g = lambda k: stats.get(k, float("nan"))  # noqa: E731
-        elapsed = time.time() - self._t0
-        done = iteration - self.start_iteration + 1
-        eta = elapsed / done * (self.num_iterations - iteration) if done > 0 else float("nan")
-        total = f"/{self.num_iterations}" if self.num_iterations else ""
-        print(f"iter {iteration}{total} | step {global_step:,d} | {_clock(elapsed)} elapsed, ETA {_clock(eta)} | "
-              f"SPS {g('charts/SPS'):.0f} | episodes {g('charts/episodes'):.0f}: "
-              f"{g('charts/episodic_length_s'):.2f} s, return {g('charts/episodic_return'):.3f}, "
-              f"{g('episode/forward_speed_m_s'):.2f} m/s | approx_kl {g('losses/approx_kl'):.4f} | "
-              f"clipfrac {g('losses/clipfrac'):.3f} | explained_var {g('losses/explained_variance'):.3f}",
-              flush=True)
-        if time.time() - self._last_plot >= max(self.plot_every_s, 50.0 * self._plot_cost_s):
-            self.plot()
-
-    def plot(self) -> None:
-        """Redraw ``learning_curve.png`` from ``progress.csv`` (a failure to plot never stops training)."""
-        import time
-
-        t0 = time.time()
-        try:
-            import learning_curves
-
-            learning_curves.plot_run(self.csv_path, self.png_path, title=self._title)
-        except Exception as exc:  # matplotlib missing or a broken font cache: say so, keep training
-            print(f"warning: could not draw {self.png_path}: {type(exc).__name__}: {exc}", flush=True)
-        self._last_plot = time.time()
-        self._plot_cost_s = self._last_plot - t0
-
-    def close(self) -> None:
-        self.writer.close()
-        self._csv.close()
-        if self._columns is not None:
-            self.plot()
-
-
-def _clock(seconds: float) -> str:
-    """``h:mm:ss`` (or ``?`` when unknown)."""
-    if not math.isfinite(seconds):
-        return "?"
-    s = int(round(seconds))
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"

@@ -13,6 +13,7 @@ networks uses them: ``evaluate.py`` (the deterministic policy of a checkpoint) a
 from __future__ import annotations
 
 import os
+import types
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -23,8 +24,15 @@ import torch.distributed as dist
 import torch.nn as nn
 from torch.distributions.normal import Normal
 
-import smat_env
-from smat_env import CheckpointError
+from exo_contract import EXO_OBS_DIM
+from smat_spec import CRITIC_OBS_DIM, N_MUSCLES
+from smat_train import CheckpointError, load_checkpoint, load_weights
+
+# The classes below are the stage scripts' own, word for word (tests/test_nets.py compares their source), and
+# there they read these four names from smat_env. Here they come from the modules without a simulator, so
+# that reading a checkpoint's networks needs torch but neither MuJoCo nor gymnasium.
+smat_env = types.SimpleNamespace(N_MUSCLES=N_MUSCLES, EXO_OBS_DIM=EXO_OBS_DIM, CRITIC_OBS_DIM=CRITIC_OBS_DIM,
+                                 CheckpointError=CheckpointError)
 
 NETWORK_CLASSES = ("layer_init", "HumanActor", "ExoActor", "Critic", "RunningMeanStd")  # the stage scripts' copies
 
@@ -177,7 +185,7 @@ def _normaliser(ckpt: dict, name: str, shape: tuple[int, ...], path: Path) -> Ru
 
 
 def networks_from_checkpoint(ckpt: dict, path: str | os.PathLike, parts: Sequence[str] = PARTS) -> CheckpointNetworks:
-    """Build the networks named in ``parts`` (of ``PARTS``) from a checkpoint dict (``smat_env.load_checkpoint``),
+    """Build the networks named in ``parts`` (of ``PARTS``) from a checkpoint dict (``smat_train.load_checkpoint``),
     with their normalisers, in eval mode. Raises CheckpointError naming what is missing or does not fit."""
     p = Path(path)
     unknown = [x for x in parts if x not in PARTS]
@@ -187,7 +195,7 @@ def networks_from_checkpoint(ckpt: dict, path: str | os.PathLike, parts: Sequenc
     if "human" in parts and ckpt["human"] is not None:
         human_dim = int(_weights(ckpt, "human", "mean_net.0.weight", p).shape[1])
         nets.human = HumanActor(human_dim)
-        smat_env.load_weights(nets.human, ckpt["human"], "human actor", p)
+        load_weights(nets.human, ckpt["human"], "human actor", p)
         body = ckpt["normalizer"].get("human") if isinstance(ckpt["normalizer"], dict) else None
         body_dim = int(body["mean"].shape[0]) if isinstance(body, dict) and "mean" in body else human_dim
         nets.human_rms = _normaliser(ckpt, "human", (body_dim,), p)
@@ -199,12 +207,12 @@ def networks_from_checkpoint(ckpt: dict, path: str | os.PathLike, parts: Sequenc
                                   f"{body_dim + widened}")
     if "exo" in parts and ckpt["exo"] is not None:
         nets.exo = ExoActor()
-        smat_env.load_weights(nets.exo, ckpt["exo"], "exo actor", p)
-        nets.exo_rms = _normaliser(ckpt, "exo", (smat_env.EXO_OBS_DIM,), p)
+        load_weights(nets.exo, ckpt["exo"], "exo actor", p)
+        nets.exo_rms = _normaliser(ckpt, "exo", (EXO_OBS_DIM,), p)
     if "critic" in parts and ckpt["critic"] is not None:
         critic_dim = int(_weights(ckpt, "critic", "net.0.weight", p).shape[1])
         nets.critic = Critic(critic_dim)
-        smat_env.load_weights(nets.critic, ckpt["critic"], "critic", p)
+        load_weights(nets.critic, ckpt["critic"], "critic", p)
         nets.critic_rms = _normaliser(ckpt, "critic", (critic_dim,), p)
     for net in (nets.human, nets.exo, nets.critic):
         if net is not None:
@@ -214,5 +222,5 @@ def networks_from_checkpoint(ckpt: dict, path: str | os.PathLike, parts: Sequenc
 
 def load_networks(path: str | os.PathLike, expected_stage: int | tuple[int, ...] = (1, 2, 3, 4),
                   parts: Sequence[str] = PARTS) -> CheckpointNetworks:
-    """``smat_env.load_checkpoint`` (weights_only, stage and version checked), then ``networks_from_checkpoint``."""
-    return networks_from_checkpoint(smat_env.load_checkpoint(path, expected_stage), path, parts)
+    """``smat_train.load_checkpoint`` (weights_only, stage and version checked), then ``networks_from_checkpoint``."""
+    return networks_from_checkpoint(load_checkpoint(path, expected_stage), path, parts)

@@ -12,6 +12,7 @@ from PIL import Image
 import evaluate as ev
 import learning_curves as lc
 import smat_env
+import smat_spec
 
 TERMS = ("r_fwd", "r_muscle", "r_qpos", "r_exo")
 
@@ -52,6 +53,20 @@ def is_png(path):
 
 def test_control_dt_matches_the_env():
     assert lc.CONTROL_DT_S == smat_env.CONTROL_DT_S
+
+
+def test_run_weights_are_the_envs_without_the_env():
+    """learning_curves reads a run's weights from smat_spec (no simulator): the same as the env's StageConfig."""
+    for stage in (1, 2, 3, 4):
+        for overrides in (None, {}, {"r_exo": 0.0, "r_muscle": 0.5}):
+            expected = smat_env.stage_config(stage, weights=overrides).weights
+            assert smat_spec.stage_weights(stage, overrides) == expected
+            assert list(smat_spec.stage_weights(stage, overrides)) == list(expected)  # the panels' order too
+    for bad in ((1, {"r_nope": 1.0}), (5, None)):
+        with pytest.raises(ValueError):
+            smat_spec.stage_weights(*bad)
+        with pytest.raises(ValueError):
+            smat_env.stage_config(bad[0], weights=bad[1])
 
 
 def test_importable_without_smat_env_or_torch():

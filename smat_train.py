@@ -1,0 +1,444 @@
+"""Training plumbing shared by the four stage scripts: checkpoints, argument checks, presets, stop requests, run logs.
+
+The stage scripts import only ``smat_env``, which re-exports every name here; this module is their home, so
+that what reads or writes a run's files needs no simulator (it imports neither ``smat_env`` nor MuJoCo nor
+gymnasium; ``smat_nets`` reads a checkpoint's networks through it):
+
+* versioned, atomic checkpoints (``save_checkpoint`` / ``load_checkpoint``, errors as ``CheckpointError``,
+  ``load_weights``) and what ``--resume`` must match (``check_resume_args``, ``human_excitation_of``);
+* the presets (``PRESETS``, ``preset_args``, ``preset_summary``), the batch defaults per backend
+  (``BATCH_DEFAULTS``) and the one-line usage error (``usage_error``); ``smat_env.check_training_args``
+  checks the arguments against the simulation with them;
+* the training device (``resolve_device``), Ctrl-C / SIGTERM handling (``StopRequest``), per-iteration episode
+  statistics (``EpisodeLog``) and the run log (``RunLogger``: TensorBoard, progress.csv, learning_curve.png).
+
+torch and tensorboard are imported inside the functions that use them: ``import smat_env`` (which imports
+this module) stays free of torch, and so do the vector env's worker processes, which import smat_env.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, NoReturn, Optional
+
+import numpy as np
+
+from exo_contract import CONTROL_DT_S, atomic_write
+from smat_spec import METRICS, REWARD_TERMS
+
+# --------------------------------------------------------------------------------------------------
+# Checkpoints
+# --------------------------------------------------------------------------------------------------
+CHECKPOINT_VERSION = 1
+CHECKPOINT_KEYS = ("version", "stage", "human", "exo", "critic", "normalizer", "args", "global_step", "optimizer")
+# Written by the stage scripts, not required of a checkpoint (older ones lack it): "rng", the torch RNG state,
+# so that --resume samples actions and minibatches where the run left off.
+CHECKPOINT_OPTIONAL_KEYS = ("rng",)
+STAGE_SCRIPTS = {1: "stage1_gait.py", 2: "stage2_mass.py", 3: "stage3_exo.py", 4: "stage4_coadapt.py"}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, unreadable, of another stage or version, or whose shapes do not fit."""
+
+
+@contextlib.contextmanager
+def exit_on_checkpoint_error():
+    """In the stage scripts: report a CheckpointError as one line on stderr and exit with status 2."""
+    try:
+        yield
+    except CheckpointError as exc:
+        print(f"error: {exc}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+
+
+def save_checkpoint(path: str | os.PathLike, ckpt: dict) -> None:
+    """Atomically save a stage checkpoint (a dict of tensors and plain values with ``CHECKPOINT_KEYS``)."""
+    import torch
+
+    missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
+    if missing:
+        raise ValueError(f"checkpoint lacks keys {missing}")
+
+    def to_cpu(x):  # a GPU run's checkpoint loads on any CPU-only machine
+        if isinstance(x, torch.Tensor):
+            return x.detach().cpu()
+        if isinstance(x, dict):
+            return {k: to_cpu(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return type(x)(to_cpu(v) for v in x)
+        return x
+
+    ckpt = to_cpu(ckpt)
+    atomic_write(path, lambda f: torch.save(ckpt, f))
+
+
+def load_checkpoint(path: str | os.PathLike, expected_stage: int | tuple[int, ...]) -> dict:
+    """Load a stage checkpoint with ``weights_only=True`` and check it is what the caller expects.
+
+    Raises CheckpointError naming the problem for a missing or corrupted file, a
+    file that is not a SMAT checkpoint, another version, or a checkpoint of the wrong stage.
+    """
+    import torch
+
+    p = Path(path)
+    expected = (expected_stage,) if isinstance(expected_stage, int) else tuple(expected_stage)
+    want = " or ".join(f"Stage {s} ({STAGE_SCRIPTS[s]} -> stage{s}.pt)" for s in expected)
+    if not p.exists():
+        raise CheckpointError(f"checkpoint not found: {p} (expected a {want} checkpoint)")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        first = (str(exc).splitlines() or [""])[0]
+        detail = first if len(first) <= 160 else first[:160].rsplit(" ", 1)[0] + " ..."
+        raise CheckpointError(f"{p}: cannot read the checkpoint: the file is truncated, corrupted or not a torch "
+                              f"checkpoint ({type(exc).__name__}: {detail})") from exc
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{p}: not a SMAT checkpoint (a {type(ckpt).__name__}, expected a dict)")
+    missing = [k for k in CHECKPOINT_KEYS if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{p}: not a SMAT checkpoint, missing keys {missing}")
+    if ckpt["version"] != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{p}: checkpoint version {ckpt['version']}, this code reads version {CHECKPOINT_VERSION}")
+    if ckpt["stage"] not in expected:
+        raise CheckpointError(f"{p}: this is a Stage {ckpt['stage']} checkpoint; expected a {want} checkpoint")
+    return ckpt
+
+
+def human_excitation_of(ckpt: dict, requested: Optional[str], path: str | os.PathLike) -> str:
+    """The action-to-excitation map pi_h was trained with (``muscle_excitation``), as the checkpoint records it
+    (checkpoints from before the switch: "clip"). An explicit ``--human-excitation`` that differs is a usage
+    error: the loaded pi_h would drive the muscles through a map it never learned."""
+    recorded = (ckpt.get("args") or {}).get("human_excitation") or "clip"
+    if requested is not None and requested != recorded:
+        usage_error(f"--human-excitation {requested}: {path} holds a pi_h trained with --human-excitation "
+                    f"{recorded}; leave the flag out to use that")
+    return recorded
+
+
+# The settings that define a run, with the value a checkpoint from before the setting existed was trained with
+# (None: every checkpoint records it).
+RESUME_MUST_MATCH = {"preset": "paper", "human_excitation": "clip", "lr_schedule": "constant", "num_envs": None,
+                     "num_steps": None, "env": None, "weights": None}
+
+
+def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
+    """--resume continues the run in the checkpoint: a setting that defines it (``RESUME_MUST_MATCH``) given
+    differently now is a CheckpointError naming both values."""
+    recorded = ckpt.get("args") or {}
+    for name, old_default in RESUME_MUST_MATCH.items():
+        if name not in recorded and old_default is None:
+            continue
+        value = recorded.get(name, old_default)
+        if hasattr(args, name) and getattr(args, name) is not None and value != getattr(args, name):
+            raise CheckpointError(f"{path} was trained with --{name.replace('_', '-')} {value}; this run "
+                                  f"has {getattr(args, name)}: give the same to --resume it")
+
+
+def load_weights(module, state_dict: dict, what: str, path: str | os.PathLike) -> None:
+    """``module.load_state_dict(state_dict)`` with an error that names the expected and found shapes."""
+    expected = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+    found = {k: tuple(v.shape) for k, v in state_dict.items()}
+    if expected != found:
+        diff = {k: (expected.get(k), found.get(k)) for k in sorted(set(expected) | set(found))
+                if expected.get(k) != found.get(k)}
+        detail = "; ".join(f"{k}: expected {e}, found {f}" for k, (e, f) in list(diff.items())[:4])
+        raise CheckpointError(f"{path}: the {what} weights do not fit this network ({detail})")
+    module.load_state_dict(state_dict)
+
+
+def episode_statistics(episodes: list[tuple[float, int, dict[str, float], dict[str, float]]]) -> dict[str, float]:
+    """Means over the episodes finished in one iteration: return, length (control steps and seconds), every
+    reward term's per-episode sum (unweighted) and every ``METRICS`` per-episode mean. Each episode is
+    ``(return, length, reward_terms, metrics)``. NaN when no episode finished, so the columns stay the same."""
+    out = {"charts/episodes": float(len(episodes))}
+    mean = lambda xs: float(np.mean(xs)) if episodes else float("nan")  # noqa: E731
+    out["charts/episodic_return"] = mean([e[0] for e in episodes])
+    out["charts/episodic_length"] = mean([e[1] for e in episodes])
+    out["charts/episodic_length_s"] = out["charts/episodic_length"] * CONTROL_DT_S
+    for k in REWARD_TERMS:
+        out[f"episode/{k}"] = mean([e[2][k] for e in episodes])
+    for k in METRICS:
+        out[f"episode/{k}"] = mean([e[3][k] for e in episodes])
+    return out
+
+
+class EpisodeLog:
+    """Collects the episodes that finish during one PPO iteration from the vector env's ``infos``.
+
+    ``add(infos)`` is called after every step; it only keeps references (NumPy arrays from the CPU env, torch
+    tensors on the GPU from the Warp env), so nothing is copied to the host per step. ``pop_statistics()``
+    at the end of the iteration moves them to the host once and returns ``episode_statistics``.
+    """
+
+    def __init__(self) -> None:
+        self._steps: list[tuple[Any, Any, Any, dict, dict]] = []
+
+    def add(self, infos: dict) -> None:
+        if "episode" in infos:
+            e = infos["episode"]
+            self._steps.append((infos["_episode"], e["r"], e["l"], e["reward_terms"], e["metrics"]))
+
+    def pop_statistics(self) -> dict[str, float]:
+        host = lambda x: x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)  # noqa: E731
+        episodes = []
+        for mask, r, ln, terms, metrics in self._steps:
+            idx = np.flatnonzero(host(mask))
+            if idx.size == 0:
+                continue
+            r, ln = host(r)[idx], host(ln)[idx]
+            terms = {k: host(v)[idx] for k, v in terms.items()}
+            metrics = {k: host(v)[idx] for k, v in metrics.items()}
+            for j in range(idx.size):
+                episodes.append((float(r[j]), int(ln[j]), {k: float(v[j]) for k, v in terms.items()},
+                                 {k: float(v[j]) for k, v in metrics.items()}))
+        self._steps = []
+        return episode_statistics(episodes)
+
+
+class StopRequest:
+    """Ctrl-C (SIGINT) and SIGTERM as a request to stop at the next safe point, not an exception.
+
+    The stage scripts poll ``requested`` between environment steps and after each PPO update, drop a
+    half-collected rollout, save the checkpoint of the last finished iteration and exit with
+    ``exit_code`` (130 for SIGINT, 143 for SIGTERM). A second signal stops at once (SystemExit with the
+    same code, no traceback; the vector env's workers are still closed at exit).
+    """
+
+    # ``timeout -s INT`` signals the process and then its whole group, and torchrun's agent follows a
+    # terminal's Ctrl-C with SIGTERM: one request can arrive twice within milliseconds. A second signal
+    # this soon counts once.
+    REPEAT_WINDOW_S = 0.5
+
+    def __init__(self) -> None:
+        self.signum: Optional[int] = None
+        self._first_at = -math.inf
+        self.resume_hint = ""  # set by the stage script once a loadable checkpoint exists
+        self._previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            if time.monotonic() - self._first_at < self.REPEAT_WINDOW_S:
+                return  # the same request delivered to the process group as well (or SIGTERM after SIGINT
+                # from torchrun's agent)
+            print(f"{signal_name(signum)} again: stopping now, without saving the current iteration"
+                  + (f"; {self.resume_hint}" if self.resume_hint else ""), file=sys.stderr, flush=True)
+            raise SystemExit(128 + signum)
+        self.signum, self._first_at = signum, time.monotonic()
+        print(f"{signal_name(signum)}: stopping after the current step (again to stop at once)", flush=True)
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def requested_by_any(self, world: int, device=None) -> bool:
+        """Whether any process asked to stop. Under torchrun (``world`` > 1) every process calls this at the
+        same point of each iteration and they agree (one tiny all_reduce), so none waits in a collective
+        for a process that has left; a process that got no signal of its own then exits with 143."""
+        if world == 1:
+            return self.requested
+        import torch  # only under torchrun, where torch is loaded already
+        import torch.distributed as dist
+
+        flag = torch.tensor([1.0 if self.requested else 0.0], device=device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        if flag.item() > 0 and self.signum is None:
+            self.signum = int(signal.SIGTERM)
+        return self.signum is not None
+
+    @property
+    def name(self) -> str:
+        return signal_name(self.signum) if self.signum else ""
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + (self.signum or 0)
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def signal_name(signum: int) -> str:
+    return signal.Signals(signum).name
+
+
+def usage_error(message: str) -> NoReturn:
+    """A bad command-line value: one line ``error: ...`` on stderr, exit status 2 (like tyro's own errors)."""
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    raise SystemExit(2)
+
+
+# (num_envs, num_steps) per backend: Table II's 32 x 2048 on the CPU; on a GPU the same 65,536 samples per
+# iteration as 4096 worlds x 16 steps (a shorter GAE horizon, bootstrapped from V at the rollout's end).
+BATCH_DEFAULTS = {"cpu": (32, 2048), "warp": (4096, 16)}
+
+# Named settings of the stage scripts' Args (``--preset``). "paper" is every script's own defaults (Tables I
+# and II). "fast" bundles the choices measured side by side to learn more per sample on a CPU (README, "The
+# fast preset"): small rollouts with many small PPO steps (an adaptive learning rate, at its 1e-5 floor in
+# the measured runs), squashed excitations with a bounded std, effort that costs something, a wider r_qvel
+# kernel and no leg-against-leg contacts. A preset sets the fields a script has; explicit flags override its
+# values; ``--env`` / ``--weights`` entries merge into the preset's (key by key).
+_FAST_PPO = dict(num_steps=32, minibatch_size=256, update_epochs=5, clip_coef=0.2, target_kl=None,
+                 lr_schedule="adaptive", desired_kl=0.01, learning_rate=3e-4)
+_FAST_ENV = dict(qvel_kernel=1.0, leg_self_collision=0)
+_FAST_HUMAN_STD = dict(human_log_std_min=math.log(0.05), human_log_std_max=0.0)
+PRESETS: dict[str, dict[int, dict[str, Any]]] = {
+    "paper": {1: {}, 2: {}, 3: {}, 4: {}},
+    "fast": {
+        1: dict(_FAST_PPO, **_FAST_HUMAN_STD, human_excitation="sigmoid", human_log_std_init=-1.4,
+                env=dict(_FAST_ENV), weights=dict(r_muscle=0.5)),
+        2: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=2e-4, env=dict(_FAST_ENV), weights=dict(r_muscle=0.5)),
+        3: dict(_FAST_PPO, learning_rate=2e-4, env=dict(_FAST_ENV)),
+        4: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=2e-4, env=dict(_FAST_ENV)),
+    },
+}
+
+
+def preset_args(args_class: type, stage: int, argv: list[str]):
+    """The default ``args_class()`` of a stage script with the preset named by ``--preset`` in ``argv``
+    applied (the paper's when none is given): tyro then parses the flags over these defaults, so explicit
+    flags win. An unknown preset is one ``error:`` line listing the presets."""
+    name = "paper"
+    for i, arg in enumerate(argv):
+        if arg == "--preset" and i + 1 < len(argv):
+            name = argv[i + 1]
+        elif arg.startswith("--preset="):
+            name = arg.split("=", 1)[1]
+    check_preset(name)
+    fields = {f.name for f in dataclasses.fields(args_class)}
+    # --env / --weights stay empty here (a non-empty dict default would make tyro take fixed keys instead of
+    # KEY VALUE pairs): check_training_args merges the preset's entries under the flags' own
+    values = {k: v for k, v in PRESETS[name][stage].items() if k in fields and not isinstance(v, dict)}
+    return dataclasses.replace(args_class(), preset=name, **values)
+
+
+def check_preset(name: str) -> None:
+    if name not in PRESETS:
+        usage_error(f"--preset: unknown preset {name!r}; the presets are {', '.join(PRESETS)}")
+
+
+def preset_summary(args: Any, args_class: type) -> str:
+    """``preset <name>`` and every resolved value that differs from the script's (paper) defaults."""
+    paper = dataclasses.asdict(args_class())
+    diff = [f"{k}={v}" for k, v in dataclasses.asdict(args).items()
+            if k not in ("preset", "save", "load", "run_dir", "run_name", "resume", "overwrite") and v != paper.get(k)]
+    return f"preset {args.preset}" + (f" ({', '.join(diff)})" if diff else "")
+
+
+def resolve_device(backend: str, device: Optional[str], local_rank: int = 0) -> str:
+    """The torch device of a training run: ``device`` if given, else ``cuda`` for the Warp backend when a GPU
+    exists, else ``cpu``; under torchrun a bare ``cuda`` means this process's GPU, ``cuda:LOCAL_RANK``.
+    An unusable device is a usage error."""
+    import torch
+
+    if device is None:
+        device = "cuda" if backend == "warp" and torch.cuda.is_available() else "cpu"
+    if device == "cuda" and "LOCAL_RANK" in os.environ:
+        device = f"cuda:{local_rank}"
+    try:
+        dev = torch.device(device)
+    except RuntimeError as exc:
+        usage_error(f"--device {device!r}: {exc}")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        usage_error(f"--device {device}: this machine has no CUDA GPU (torch {torch.__version__}); use --device cpu")
+    if backend == "cpu" and dev.type != "cpu":
+        print(f"note: --backend cpu steps the environment on the CPU; the learner runs on {device}", flush=True)
+    return str(dev)
+
+
+class RunLogger:
+    """TensorBoard event files, ``progress.csv`` (one row per PPO iteration, flushed and fsynced) and a
+    learning-curve PNG (``learning_curve.png``, redrawn every ``plot_every_s`` -- or 50x the last drawing's time
+    if that is longer, so drawing never takes more than ~2 % of a run -- and at close) in ``run_dir``,
+    and a one-line progress report per iteration on stdout (``iter i/N``, elapsed, ETA, episode seconds)."""
+
+    def __init__(self, run_dir: str | os.PathLike, hyperparameters: dict, num_iterations: int = 0,
+                 start_iteration: int = 1, plot_every_s: float = 120.0, continue_at_step: Optional[int] = None) -> None:
+        from torch.utils.tensorboard import SummaryWriter  # tensorboard and torch: only a training run needs them
+
+        self.dir = Path(run_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.writer = SummaryWriter(str(self.dir))
+        table = "\n".join(f"|{k}|{v}|" for k, v in hyperparameters.items())
+        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        self.csv_path = self.dir / "progress.csv"
+        self.png_path = self.dir / "learning_curve.png"
+        self._columns: Optional[list[str]] = None
+        if continue_at_step is not None and self.csv_path.exists():
+            self._continue_csv(continue_at_step)
+        else:
+            self._csv = open(self.csv_path, "w", buffering=1)
+        self.num_iterations, self.start_iteration = num_iterations, start_iteration
+        self._t0 = time.time()
+        self._last_plot = self._t0
+        self.plot_every_s = plot_every_s
+        self._plot_cost_s = 0.0
+        self._title = str(hyperparameters.get("exp_name", ""))
+
+    def _continue_csv(self, step: int) -> None:
+        """A resumed run continues the same progress.csv: the rows up to the checkpoint's ``step`` are kept
+        (rows written after it, by iterations the checkpoint does not hold, are dropped), then appended to."""
+        lines = self.csv_path.read_text().splitlines()
+        step_of = lambda ln: ln.split(",", 1)[0]  # noqa: E731
+        kept = lines[:1] + [ln for ln in lines[1:] if step_of(ln).isdigit() and int(step_of(ln)) <= step]
+        atomic_write(self.csv_path, lambda f: f.write("\n".join(kept) + "\n"), mode="w")
+        self._columns = lines[0].split(",")[2:] if lines else None
+        self._csv = open(self.csv_path, "a", buffering=1)
+
+    def log(self, global_step: int, iteration: int, stats: dict[str, float]) -> None:
+        for k, v in stats.items():
+            self.writer.add_scalar(k, v, global_step)
+        self.writer.flush()
+        if self._columns is None:
+            self._columns = list(stats)
+            self._csv.write(",".join(["global_step", "iteration"] + self._columns) + "\n")
+        row = [str(global_step), str(iteration)] + [f"{stats.get(k, float('nan')):.6g}" for k in self._columns]
+        self._csv.write(",".join(row) + "\n")
+        self._csv.flush()
+        os.fsync(self._csv.fileno())
+        g = lambda k: stats.get(k, float("nan"))  # noqa: E731
+        elapsed = time.time() - self._t0
+        done = iteration - self.start_iteration + 1
+        eta = elapsed / done * (self.num_iterations - iteration) if done > 0 else float("nan")
+        total = f"/{self.num_iterations}" if self.num_iterations else ""
+        print(f"iter {iteration}{total} | step {global_step:,d} | {_clock(elapsed)} elapsed, ETA {_clock(eta)} | "
+              f"SPS {g('charts/SPS'):.0f} | episodes {g('charts/episodes'):.0f}: "
+              f"{g('charts/episodic_length_s'):.2f} s, return {g('charts/episodic_return'):.3f}, "
+              f"{g('episode/forward_speed_m_s'):.2f} m/s | approx_kl {g('losses/approx_kl'):.4f} | "
+              f"clipfrac {g('losses/clipfrac'):.3f} | explained_var {g('losses/explained_variance'):.3f}",
+              flush=True)
+        if time.time() - self._last_plot >= max(self.plot_every_s, 50.0 * self._plot_cost_s):
+            self.plot()
+
+    def plot(self) -> None:
+        """Redraw ``learning_curve.png`` from ``progress.csv`` (a failure to plot never stops training)."""
+        t0 = time.time()
+        try:
+            import learning_curves  # in the try: it imports matplotlib, whose absence only costs the PNG
+
+            learning_curves.plot_run(self.csv_path, self.png_path, title=self._title)
+        except Exception as exc:  # matplotlib missing or a broken font cache: say so, keep training
+            print(f"warning: could not draw {self.png_path}: {type(exc).__name__}: {exc}", flush=True)
+        self._last_plot = time.time()
+        self._plot_cost_s = self._last_plot - t0
+
+    def close(self) -> None:
+        self.writer.close()
+        self._csv.close()
+        if self._columns is not None:
+            self.plot()
+
+
+def _clock(seconds: float) -> str:
+    """``h:mm:ss`` (or ``?`` when unknown)."""
+    if not math.isfinite(seconds):
+        return "?"
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
