@@ -1,48 +1,41 @@
-"""Run the trained SMAT exo policy on the hip exoskeleton: a 50 Hz CAN loop for two MyActuator X8-25.
+"""The device program: the trained SMAT exo policy on the hip exoskeleton, a 50 Hz CAN loop for two MyActuator X8-25.
 
-A person wears this device, so the loop is built around its safety (SPEC §8, paper Sec. II-C):
+One tick, every CONTROL_DT_S = 0.02 s on absolute deadlines (``RealTimeLoop``); its body is ``DeployLoop._step``:
 
-    python deploy_exo.py --export stage4.pt            # once, on a machine with torch -> exo_policy.npz
+    1. read replies     MotorPair.poll: both motors' multi-turn angle (0x92), speed and current (0x9C), status (0x9A)
+    2. safety checks    missing replies, error flags, temperature, speed; the standing zero; the hip angle window,
+                        a frozen encoder; at arming, the standing pose (FAULT_CODES)
+    3. observation      Calibration.hip_state: hip angle and velocity, flexion positive; the policy's ExoObsHistory
+                        makes the 18 numbers it was trained on (exo_contract, order EXO_OBS_LAYOUT)
+    4. policy           PolicyController (ExoPolicy in NumPy), DofcController (Lim et al. 2019) or ZeroController -> u
+    5. torque shaping   TorqueShaper: reject NaN/inf -> clip to [-1, 1] -> x limit -> soft start / fade -> rate limit
+                        -> current = tau / K_T -> clamp, so the torque never exceeds --limit whatever u is
+    6. send             MotorPair.command_current: 0xA1 to both motors
+    7. log              TickLog (a CSV row, written and fsynced by a thread), OperatorDisplay (the terminal)
+
+A fault latches (``DeployLoop._latch``): torque zero, 0x80 to both motors (motor off: freewheel, back-drivable;
+never 0x81, which holds), the cause logged and printed, and only an operator re-arms (``DeployLoop.operator_reset``;
+on the command line: start the program again). The motors' own CAN watchdog (0xB3) is set at start so a crashed
+computer also cuts torque. SIGINT/SIGTERM fade the torque out and switch the motors off; a second one stops at once.
+The motors get 0x80 on every exit path (``MotorPair`` is a context manager).
+
     python deploy_exo.py --limit 10                     # on the Raspberry Pi: policy, can0, motors 1 and 2
     python deploy_exo.py --limit 10 --dry-run --log run.csv --duration 20   # rehearsal on simulated motors
     python deploy_exo.py --calibrate                    # zero while standing, then check the signs
+    python deploy_exo.py --export stage4.pt             # on the training machine (forwards to exo_export.py)
 
-Every tick (CONTROL_DT_S = 0.02 s, on absolute deadlines): read both motors' multi-turn angle (0x92),
-speed and current (0x9C) and status (0x9A); turn them into hip angle and velocity (flexion positive, the
-standing zero and a sign per side); build the exo actor's 18-number observation exactly as in training
-(``exo_contract.ExoObsHistory``, order ``EXO_OBS_LAYOUT``); run the controller (the policy in NumPy with the
-checkpoint's normaliser, the DOFC baseline of Lim et al. 2019, or zero torque); shape the command through
-the safety pipeline and send the current as a torque command (0xA1).
-
-Safety pipeline, in this order on every tick (``TorqueShaper``): reject NaN/inf -> clip to [-1, 1] -> x the
-per-hip limit -> soft-start ramp (and fade-out) -> torque-rate limit -> current = tau / K_T -> clamp, so
-that the commanded torque never exceeds ``--limit`` whatever the controller outputs.
-
-Faults latch (``DeployLoop``, codes ``FAULT_CODES``): stale or missing replies, a frozen encoder, hip angle or
-velocity outside a window, over-temperature, a motor error flag, a failed send, a non-finite controller output,
-a wearer not standing at the zero when armed. Torque goes
-to zero, both motors get 0x80 (motor off: freewheel, back-drivable; never 0x81, which holds), the cause is
-logged and printed, and only an operator re-arms (``DeployLoop.operator_reset``; on the command line:
-start the program again). The motors' own CAN watchdog (0xB3) is set at start so a crashed computer also
-cuts torque. SIGINT/SIGTERM fade the torque out and switch the motors off; a second one stops at once.
-The motors get 0x80 on every exit path (``MotorPair`` is a context manager).
+The file follows the tick: the CAN codec, the safety settings (``SAFETY_SETTINGS``: every default and the range
+``validate`` allows), the motors, the checks, calibration, the controllers, the torque pipeline, the log, the loop,
+the operator's terminal, the scheduling, then the command line and ``run_session`` (set-up, the loop, motors off).
 
 Exit status: 0 finished (``--duration`` or an operator stop), 2 bad arguments or set-up error, 3 a fault
 latched, 1 an internal error (a bug; the motors are off and the traceback is printed).
 
-While it runs the terminal shows a line on every state change (zeroing, standing, armed, ramp, assist, fade,
-off or fault) and a status line at most once a second: torque commanded and measured, hip angle and speed,
-period error (``OperatorDisplay``). The log records in every row whether it comes from the device or a dry run.
-
-``--dry-run`` runs the same loop against simulated X8-25 motors (``deploy_sim.py``, imported only then) answering on
-python-can's in-process ``virtual`` bus and moved by a walking hip trajectory, with the device's arming
-dialogue (``--yes`` skips it on both); ``--inject FAULT`` makes one of the faults above happen ``--inject-at``
-seconds after arming, for tests and operator rehearsal.
-On the device this module needs numpy, python-can and tyro only (``requirements-device.txt``): it imports the
-NumPy contract it shares with the simulator (``exo_contract``), never ``smat_env``; only ``--export`` (and a
-``.pt`` given as ``--policy``) imports torch and the training code, inside that code path.
-
-Every safety default and the range ``validate`` allows for it live in one table, ``SAFETY_SETTINGS``.
+On the device this module needs numpy, python-can and tyro only (``requirements-device.txt``) and imports only
+``exo_contract`` of the project. ``--dry-run`` runs the same loop against simulated motors on python-can's
+in-process ``virtual`` bus, with the device's arming dialogue, and ``--inject FAULT`` makes one of the faults
+happen: both live in ``deploy_sim.py``, imported on that path only. ``--export`` and a ``.pt`` given as
+``--policy`` import ``exo_export.py`` (torch, the training code) inside their code path.
 """
 
 from __future__ import annotations
@@ -457,6 +450,117 @@ def describe_motor(side: int, motor_ids: Sequence[int]) -> str:
 
 
 # --------------------------------------------------------------------------------------------------
+# Safety checks on the readings: one small piece per thing checked
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Fault:
+    code: str  # one of FAULT_CODES
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.code}: {self.message}"
+
+
+# Every code a fault can carry (the README's fault table, in its order); a test checks the source raises no other.
+FAULT_CODES = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window", "over_temperature",
+               "motor_error", "send_failed", "non_finite_output", "zeroing_failed", "not_standing", "log_failed",
+               "internal_error")
+INJECTABLE_FAULTS = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window", "over_temperature",
+                     "motor_error", "send_failed", "non_finite_output")  # what --inject makes happen in a dry run
+
+
+class StaleReplies:
+    """A motor whose replies are missing for ``max_missed`` consecutive ticks has stopped answering."""
+
+    def __init__(self, max_missed: int) -> None:
+        self.max_missed, self.missed = max_missed, [0, 0]
+
+    def check(self, samples: Sequence[Optional[MotorSample]], ids: Sequence[int]) -> Optional[Fault]:
+        for s in (0, 1):
+            self.missed[s] = 0 if samples[s] is not None else self.missed[s] + 1
+            if self.missed[s] >= self.max_missed:
+                return Fault("stale_reply", f"{describe_motor(s, ids)} sent no complete reply for "
+                                            f"{self.missed[s]} ticks")
+        return None
+
+
+class FrozenEncoder:
+    """A stuck 0x92 angle, two ways (counted over the ticks with a complete reply from that motor):
+
+    * fast: the angle identical to 0.01 deg on ``moving_ticks`` readings in a row while the motor's own speed
+      (0x9C) reads more than ``moving_dps`` on each; a hip really turning at 30 deg/s moves 0.6 deg (60 counts)
+      per tick, so this cannot be a still hip, and the fault comes ~4 ticks (60-80 ms) after the angle stuck;
+    * slow: the angle identical for ``max_ticks`` readings whatever the speed says (the speed frozen too, or at
+      zero): torque on a frozen angle for at most that long (``--frozen-s``, 1 s).
+    """
+
+    def __init__(self, max_ticks: int, moving_ticks: int = FROZEN_MOVING_TICKS,
+                 moving_dps: float = FROZEN_MOVING_SPEED_DPS) -> None:
+        self.max_ticks, self.moving_ticks, self.moving_dps = max_ticks, moving_ticks, moving_dps
+        self.reset()
+
+    def reset(self) -> None:
+        self.same, self.moving, self.last = [0, 0], [0, 0], [None, None]
+
+    def check(self, samples: Sequence[Optional[MotorSample]], ids: Sequence[int]) -> Optional[Fault]:
+        for s in (0, 1):
+            if samples[s] is None:
+                continue
+            angle, speed = samples[s].angle_counts, samples[s].speed_dps
+            unchanged = angle == self.last[s]
+            self.same[s] = self.same[s] + 1 if unchanged else 0
+            self.moving[s] = self.moving[s] + 1 if unchanged and abs(speed) > self.moving_dps else 0
+            self.last[s] = angle
+            if self.moving[s] >= self.moving_ticks:
+                return Fault("frozen_encoder", f"{describe_motor(s, ids)} angle stuck at {angle / 100:.2f} deg "
+                                               f"for {self.moving[s]} ticks while its speed reads {speed} deg/s")
+            if self.same[s] >= self.max_ticks:
+                return Fault("frozen_encoder", f"{describe_motor(s, ids)} angle stuck at {angle / 100:.2f} deg "
+                                               f"for {self.same[s]} ticks")
+        return None
+
+
+def check_motor_error(sample: MotorSample, side: int, ids: Sequence[int]) -> Optional[Fault]:
+    if sample.error_flags:
+        return Fault("motor_error", f"{describe_motor(side, ids)} reports error flags 0x{sample.error_flags:04X} "
+                                    f"({describe_error_flags(sample.error_flags)})")
+    return None
+
+
+def check_temperature(sample: MotorSample, side: int, ids: Sequence[int], max_c: float) -> Optional[Fault]:
+    if sample.temp_c > max_c:
+        return Fault("over_temperature", f"{describe_motor(side, ids)} at {sample.temp_c} deg C exceeds {max_c:g}")
+    return None
+
+
+def check_velocity_window(dq_rad_s: float, side: int, max_dps: float) -> Optional[Fault]:
+    if abs(math.degrees(dq_rad_s)) > max_dps:
+        return Fault("velocity_window", f"{SIDES[side]} hip velocity {math.degrees(dq_rad_s):.0f} deg/s outside "
+                                        f"+-{max_dps:g} deg/s")
+    return None
+
+
+def check_angle_window(q_rad: float, side: int, window_deg: tuple[float, float]) -> Optional[Fault]:
+    lo, hi = window_deg
+    if not lo <= math.degrees(q_rad) <= hi:
+        return Fault("angle_window", f"{SIDES[side]} hip angle {math.degrees(q_rad):.1f} deg outside "
+                                     f"[{lo:g}, {hi:g}] deg")
+    return None
+
+
+def check_standing_pose(hip: np.ndarray, max_angle_deg: float) -> Optional[Fault]:
+    """At arming the wearer stands upright, so both hips read about 0: a zero taken elsewhere (wrong offsets,
+    a slipped cuff) would shift the angle window and the policy's inputs by the same error."""
+    for side in (0, 1):
+        a = math.degrees(hip[side])
+        if not abs(a) <= max_angle_deg:
+            return Fault("not_standing", f"{SIDES[side]} hip reads {a:.1f} deg at arming, not within +-"
+                                         f"{max_angle_deg:g} deg of the standing zero: check --zero-offsets-deg "
+                                         "and that the wearer stands still and upright")
+    return None
+
+
+# --------------------------------------------------------------------------------------------------
 # Calibration: the standing zero, a direction sign per side, the torque constant
 # --------------------------------------------------------------------------------------------------
 @dataclass
@@ -612,117 +716,6 @@ class TorqueShaper:
         tau_cmd = torque_of_counts(counts, self.kt_nm_per_a)
         self.tau_prev_nm = tau_cmd  # rate-limit what was really commanded
         return ShapedCommand(u, tau_cmd, counts, finite)
-
-
-# --------------------------------------------------------------------------------------------------
-# Safety checks on the readings: one small piece per thing checked
-# --------------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Fault:
-    code: str  # one of FAULT_CODES
-    message: str
-
-    def __str__(self) -> str:
-        return f"{self.code}: {self.message}"
-
-
-# Every code a fault can carry (the README's fault table, in its order); a test checks the source raises no other.
-FAULT_CODES = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window", "over_temperature",
-               "motor_error", "send_failed", "non_finite_output", "zeroing_failed", "not_standing", "log_failed",
-               "internal_error")
-INJECTABLE_FAULTS = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window", "over_temperature",
-                     "motor_error", "send_failed", "non_finite_output")  # what --inject makes happen in a dry run
-
-
-class StaleReplies:
-    """A motor whose replies are missing for ``max_missed`` consecutive ticks has stopped answering."""
-
-    def __init__(self, max_missed: int) -> None:
-        self.max_missed, self.missed = max_missed, [0, 0]
-
-    def check(self, samples: Sequence[Optional[MotorSample]], ids: Sequence[int]) -> Optional[Fault]:
-        for s in (0, 1):
-            self.missed[s] = 0 if samples[s] is not None else self.missed[s] + 1
-            if self.missed[s] >= self.max_missed:
-                return Fault("stale_reply", f"{describe_motor(s, ids)} sent no complete reply for "
-                                            f"{self.missed[s]} ticks")
-        return None
-
-
-class FrozenEncoder:
-    """A stuck 0x92 angle, two ways (counted over the ticks with a complete reply from that motor):
-
-    * fast: the angle identical to 0.01 deg on ``moving_ticks`` readings in a row while the motor's own speed
-      (0x9C) reads more than ``moving_dps`` on each; a hip really turning at 30 deg/s moves 0.6 deg (60 counts)
-      per tick, so this cannot be a still hip, and the fault comes ~4 ticks (60-80 ms) after the angle stuck;
-    * slow: the angle identical for ``max_ticks`` readings whatever the speed says (the speed frozen too, or at
-      zero): torque on a frozen angle for at most that long (``--frozen-s``, 1 s).
-    """
-
-    def __init__(self, max_ticks: int, moving_ticks: int = FROZEN_MOVING_TICKS,
-                 moving_dps: float = FROZEN_MOVING_SPEED_DPS) -> None:
-        self.max_ticks, self.moving_ticks, self.moving_dps = max_ticks, moving_ticks, moving_dps
-        self.reset()
-
-    def reset(self) -> None:
-        self.same, self.moving, self.last = [0, 0], [0, 0], [None, None]
-
-    def check(self, samples: Sequence[Optional[MotorSample]], ids: Sequence[int]) -> Optional[Fault]:
-        for s in (0, 1):
-            if samples[s] is None:
-                continue
-            angle, speed = samples[s].angle_counts, samples[s].speed_dps
-            unchanged = angle == self.last[s]
-            self.same[s] = self.same[s] + 1 if unchanged else 0
-            self.moving[s] = self.moving[s] + 1 if unchanged and abs(speed) > self.moving_dps else 0
-            self.last[s] = angle
-            if self.moving[s] >= self.moving_ticks:
-                return Fault("frozen_encoder", f"{describe_motor(s, ids)} angle stuck at {angle / 100:.2f} deg "
-                                               f"for {self.moving[s]} ticks while its speed reads {speed} deg/s")
-            if self.same[s] >= self.max_ticks:
-                return Fault("frozen_encoder", f"{describe_motor(s, ids)} angle stuck at {angle / 100:.2f} deg "
-                                               f"for {self.same[s]} ticks")
-        return None
-
-
-def check_motor_error(sample: MotorSample, side: int, ids: Sequence[int]) -> Optional[Fault]:
-    if sample.error_flags:
-        return Fault("motor_error", f"{describe_motor(side, ids)} reports error flags 0x{sample.error_flags:04X} "
-                                    f"({describe_error_flags(sample.error_flags)})")
-    return None
-
-
-def check_temperature(sample: MotorSample, side: int, ids: Sequence[int], max_c: float) -> Optional[Fault]:
-    if sample.temp_c > max_c:
-        return Fault("over_temperature", f"{describe_motor(side, ids)} at {sample.temp_c} deg C exceeds {max_c:g}")
-    return None
-
-
-def check_velocity_window(dq_rad_s: float, side: int, max_dps: float) -> Optional[Fault]:
-    if abs(math.degrees(dq_rad_s)) > max_dps:
-        return Fault("velocity_window", f"{SIDES[side]} hip velocity {math.degrees(dq_rad_s):.0f} deg/s outside "
-                                        f"+-{max_dps:g} deg/s")
-    return None
-
-
-def check_angle_window(q_rad: float, side: int, window_deg: tuple[float, float]) -> Optional[Fault]:
-    lo, hi = window_deg
-    if not lo <= math.degrees(q_rad) <= hi:
-        return Fault("angle_window", f"{SIDES[side]} hip angle {math.degrees(q_rad):.1f} deg outside "
-                                     f"[{lo:g}, {hi:g}] deg")
-    return None
-
-
-def check_standing_pose(hip: np.ndarray, max_angle_deg: float) -> Optional[Fault]:
-    """At arming the wearer stands upright, so both hips read about 0: a zero taken elsewhere (wrong offsets,
-    a slipped cuff) would shift the angle window and the policy's inputs by the same error."""
-    for side in (0, 1):
-        a = math.degrees(hip[side])
-        if not abs(a) <= max_angle_deg:
-            return Fault("not_standing", f"{SIDES[side]} hip reads {a:.1f} deg at arming, not within +-"
-                                         f"{max_angle_deg:g} deg of the standing zero: check --zero-offsets-deg "
-                                         "and that the wearer stands still and upright")
-    return None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -916,50 +909,6 @@ class DeployLoop:
         # standing zero is taken, ("armed", detail) when the standing-pose check passes
         self.notes: list[tuple[str, str]] = []
 
-    # ---- operator interface ----
-    def request_stop(self, cause: str, immediate: bool = False) -> None:
-        """Fade out and switch off (SIGINT, SIGTERM, duration); ``immediate`` skips the fade."""
-        if self._stop_cause is None:
-            self._stop_cause = cause
-        self._stop_now = self._stop_now or immediate
-
-    def operator_reset(self) -> None:
-        """The only way out of a latched fault: re-arm with a fresh soft start."""
-        if self.state is not LoopState.FAULT:
-            raise RuntimeError(f"operator_reset in state {self.state.value}: only a latched fault needs a reset")
-        self.state, self.cause, self.fault = LoopState.RAMP, "", None
-        self.armed_ticks, self._needs_reset, self._arming_check_due = 0, True, True
-        self.stale = StaleReplies(self.settings.stale_ticks)
-        self.frozen.reset()
-        self.shaper.reset()
-        # readings from before the fault must not drive the first torque after re-arming
-        self.last_samples = [None, None]
-        self.hip[:] = np.nan
-
-    @property
-    def commanded_torque_nm(self) -> np.ndarray:
-        return self.tau_nm.copy()
-
-    @property
-    def period_s(self) -> float:
-        """Time since the previous tick started, as given to this tick (nan on the first)."""
-        return self._period_s
-
-    @property
-    def stop_cause(self) -> Optional[str]:
-        """Why a stop was requested (SIGINT, SIGTERM, duration), or None."""
-        return self._stop_cause
-
-    @property
-    def event(self) -> str:
-        """This tick's note besides a fault or stop cause (a stall that restarted the soft start), or ''."""
-        return self._event
-
-    @property
-    def armed(self) -> bool:
-        """Armed and commanding assistance: the soft start or full gain (not zeroing, fading, faulted or off)."""
-        return self.state in (LoopState.RAMP, LoopState.ASSIST)
-
     # ---- the tick ----
     def tick(self, period_s: float = math.nan) -> bool:
         """Run one control step; False when the loop is over (off, or a fault with exit_on_fault)."""
@@ -978,24 +927,17 @@ class DeployLoop:
         except Exception as exc:  # a bug: still zero torque, 0x80, and a cause in the log
             self.internal_error_traceback = traceback.format_exc()
             keep_going = self._latch(Fault("internal_error", f"{type(exc).__name__}: {exc}"))
-        self._log_row(now, period_s)
+        self._log_row(now, period_s)  # 7. log (and the operator's terminal)
         self._show()
         self.busy_s.append(time.perf_counter() - busy_from)
         return keep_going
 
-    def _show(self) -> None:
-        if self.display is None:
-            return
-        try:
-            self.display.after_tick(self)
-        except Exception as exc:  # what the operator reads must never stop the loop or its log
-            self.display = None
-            print(f"deploy_exo: the operator display failed ({type(exc).__name__}: {exc}); the loop and its log "
-                  "go on without it", file=sys.stderr, flush=True)
-
     def _step(self) -> bool:
-        if self.injector is not None:
+        """One tick's body, in the order of the module docstring's map (``tick`` then logs and shows it).
+        Every fault returns ``self._latch(...)`` at once: nothing after it runs, so no torque follows a fault."""
+        if self.injector is not None:  # dry run only (deploy_sim.FaultInjector)
             self.injector.before_tick(self)
+        # 1. read replies
         try:
             samples = self.motors.poll()
         except SendFailed as exc:
@@ -1012,6 +954,7 @@ class DeployLoop:
         if self._stop_cause is not None and (self._stop_now or self.state is LoopState.ZEROING):
             return self._switch_off()
 
+        # 2. safety checks: what the motors report, the standing zero, the hip angle (the observation's q, dq)
         fault = self._check_motors(samples)
         if fault is not None:
             return self._latch(fault)
@@ -1049,11 +992,13 @@ class DeployLoop:
             self.state, self._fade_from, self._fade_ticks = LoopState.FADE, self.gain, 0
         self.gain = self._next_gain()
 
+        # 3. observation and 4. policy: the controller takes the hip state (the policy its ExoObsHistory) -> u
         t_compute = time.perf_counter()
         if self._needs_reset:
             self.controller.reset(self.hip)
             self._needs_reset = False
         u_raw = self.controller(self.hip)
+        # 5. torque shaping: NaN/inf -> fault; clip, x limit, gain, rate limit, current, clamp
         shaped = self.shaper.shape(u_raw, self.gain)
         if not shaped.finite:
             self.u = np.array(u_raw, dtype=np.float64).reshape(2)  # log what the controller really said
@@ -1063,6 +1008,7 @@ class DeployLoop:
         iq_motor = np.array([self.calibration.sign[s] * shaped.iq_counts[s] for s in (0, 1)], dtype=np.int64)
         self.compute_this_tick_s = time.perf_counter() - t_compute
         self.compute_s.append(self.compute_this_tick_s)
+        # 6. send
         try:
             self.motors.command_current(iq_motor)
         except SendFailed as exc:
@@ -1174,6 +1120,60 @@ class DeployLoop:
         return [self.calibration.sign[s] * math.radians(self.last_samples[s].speed_dps) if self.last_samples[s]
                 else math.nan for s in (0, 1)]
 
+
+    def _show(self) -> None:
+        if self.display is None:
+            return
+        try:
+            self.display.after_tick(self)
+        except Exception as exc:  # what the operator reads must never stop the loop or its log
+            self.display = None
+            print(f"deploy_exo: the operator display failed ({type(exc).__name__}: {exc}); the loop and its log "
+                  "go on without it", file=sys.stderr, flush=True)
+
+    # ---- operator interface ----
+    def request_stop(self, cause: str, immediate: bool = False) -> None:
+        """Fade out and switch off (SIGINT, SIGTERM, duration); ``immediate`` skips the fade."""
+        if self._stop_cause is None:
+            self._stop_cause = cause
+        self._stop_now = self._stop_now or immediate
+
+    def operator_reset(self) -> None:
+        """The only way out of a latched fault: re-arm with a fresh soft start."""
+        if self.state is not LoopState.FAULT:
+            raise RuntimeError(f"operator_reset in state {self.state.value}: only a latched fault needs a reset")
+        self.state, self.cause, self.fault = LoopState.RAMP, "", None
+        self.armed_ticks, self._needs_reset, self._arming_check_due = 0, True, True
+        self.stale = StaleReplies(self.settings.stale_ticks)
+        self.frozen.reset()
+        self.shaper.reset()
+        # readings from before the fault must not drive the first torque after re-arming
+        self.last_samples = [None, None]
+        self.hip[:] = np.nan
+
+    @property
+    def commanded_torque_nm(self) -> np.ndarray:
+        return self.tau_nm.copy()
+
+    @property
+    def period_s(self) -> float:
+        """Time since the previous tick started, as given to this tick (nan on the first)."""
+        return self._period_s
+
+    @property
+    def stop_cause(self) -> Optional[str]:
+        """Why a stop was requested (SIGINT, SIGTERM, duration), or None."""
+        return self._stop_cause
+
+    @property
+    def event(self) -> str:
+        """This tick's note besides a fault or stop cause (a stall that restarted the soft start), or ''."""
+        return self._event
+
+    @property
+    def armed(self) -> bool:
+        """Armed and commanding assistance: the soft start or full gain (not zeroing, fading, faulted or off)."""
+        return self.state in (LoopState.RAMP, LoopState.ASSIST)
 
 # --------------------------------------------------------------------------------------------------
 # What the operator sees while the loop runs
@@ -1649,7 +1649,7 @@ def run_session(args: Args, *, channel: Optional[str] = None, install_signals: b
               f"controller {args.controller}, limit {args.limit_nm:g} N·m, motors {motors.ids}; "
               f"{'zeroing - stand still' if args.zero_on_start else 'armed'}", file=out, flush=True)
         with StopSignals(loop) if install_signals else contextlib.nullcontext(), _quiet_garbage_collector():
-            timing.run(loop.tick)
+            timing.run(loop.tick)  # every 20 ms until off or a fault; one tick's body: DeployLoop._step
     # Out of the with block: motors got 0x80 again, the log is closed, the simulated motors stopped.
     result.summary = summarize(loop, timing, motors)
     if loop.state is LoopState.FAULT:
