@@ -2,9 +2,11 @@
 
 The four stage scripts stay self-contained (cleanRL style, importing only ``smat_env``), so each keeps an
 inline copy of its networks. The canonical copies live here and everything else that reads a checkpoint's
-networks uses them: ``evaluate.py`` (the deterministic policy of a checkpoint) and ``deploy_exo.py --export``
-(through ``ExoPolicy.from_checkpoint``). ``tests/test_nets.py`` checks that every stage script's copies of
-``layer_init``, ``HumanActor``, ``ExoActor``, ``Critic`` and ``RunningMeanStd`` are identical to these.
+networks uses them: ``evaluate.py`` (the deterministic policy of a checkpoint) and ``exo_export.py`` (the
+exo actor as the device's NumPy policy). ``tests/test_nets.py`` and ``tests/test_copies.py`` check that every
+stage script's copies of ``layer_init``, ``HumanActor``, ``ExoActor``, ``Critic`` and ``RunningMeanStd`` are
+identical to these. Reading a checkpoint needs torch only: this module imports ``smat_train``, ``smat_spec``
+and ``exo_contract``, not ``smat_env`` (no MuJoCo, no gymnasium).
 
     nets = load_networks("stage4.pt")            # CheckpointNetworks: stage, args, the actors, critic, normalisers
     u = nets.exo.mean_net(nets.exo_rms.normalize(obs_exo))

@@ -1,0 +1,170 @@
+"""The project's modules import each other without loops (issue #19, "a ground floor without loops").
+
+Every top-level ``*.py`` of the repository is read with ``ast`` (not imported), and every import of another
+project module is an edge, those inside functions included: a loop through a function-level import is a
+loop all the same, it only fails later. The one loop allowed is the backend chosen at run time:
+``smat_env`` hands the vector env to ``smat_warp`` (which builds on smat_env), importing it in one function
+only, so that warp and mujoco_warp stay optional.
+"""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PROJECT = {p.stem: p for p in sorted(ROOT.glob("*.py"))}
+# (importer, imported) -> the one function that may hold that import; nowhere else, not at module level.
+ALLOWED = {("smat_env", "smat_warp"): "_warp_backend"}
+
+
+def project_imports(path: Path) -> list[tuple[str, int, str]]:
+    """(imported project module, line, enclosing function or '<module>') for every import in ``path``."""
+    found = []
+
+    def visit(node, scope):
+        for child in ast.iter_child_nodes(node):
+            names = []
+            if isinstance(child, ast.Import):
+                names = [alias.name for alias in child.names]
+            elif isinstance(child, ast.ImportFrom) and child.level == 0 and child.module:
+                names = [child.module]
+            elif (isinstance(child, ast.Call) and child.args and isinstance(child.args[0], ast.Constant)
+                  and isinstance(child.args[0].value, str)
+                  and (getattr(child.func, "attr", None) == "import_module"
+                       or getattr(child.func, "id", None) in ("import_module", "__import__"))):
+                names = [child.args[0].value]  # importlib.import_module("smat_x") is an import as well
+            for name in names:
+                top = name.split(".")[0]
+                if top in PROJECT and top != path.stem:
+                    found.append((top, child.lineno, scope))
+            inner = child.name if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)) else scope
+            visit(child, inner)
+
+    visit(ast.parse(path.read_text(), filename=str(path)), "<module>")
+    return found
+
+
+def import_graph() -> dict[str, dict[str, list[tuple[int, str]]]]:
+    """importer -> imported -> [(line, scope)], without the allowed import."""
+    graph: dict[str, dict[str, list[tuple[int, str]]]] = {m: {} for m in PROJECT}
+    for module, path in PROJECT.items():
+        for imported, line, scope in project_imports(path):
+            if ALLOWED.get((module, imported)) == scope:
+                continue
+            graph[module].setdefault(imported, []).append((line, scope))
+    return graph
+
+
+def loops(graph) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan), each sorted."""
+    index, low, stack, on_stack, out = {}, {}, [], set(), []
+
+    def strongconnect(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph[v]:
+            if w not in index:
+                strongconnect(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            strongconnect(v)
+    return out
+
+
+def a_cycle(graph, component) -> list[str]:
+    """One shortest cycle through the component's first module (breadth first)."""
+    start = component[0]
+    paths = {start: [start]}
+    queue = [start]
+    while queue:
+        v = queue.pop(0)
+        for w in sorted(graph[v]):
+            if w == start:
+                return paths[v] + [start]
+            if w in component and w not in paths:
+                paths[w] = paths[v] + [w]
+                queue.append(w)
+    raise AssertionError(f"{component} is not a loop")
+
+
+def describe(graph, component) -> str:
+    edges = [f"    {a} -> {b}: " + ", ".join(f"{a}.py:{line} ({scope})" for line, scope in sites)
+             for a in component for b, sites in sorted(graph[a].items()) if b in component]
+    return "  " + " -> ".join(a_cycle(graph, component)) + ", among the imports\n" + "\n".join(edges)
+
+
+def test_the_scan_sees_imports_inside_functions():
+    """Without this the loop test could pass by missing the imports it is about."""
+    scope_of = {imported: scope for imported, _, scope in project_imports(PROJECT["smat_env"])}
+    assert scope_of.get("smat_warp") == ALLOWED[("smat_env", "smat_warp")]
+    assert ("smat_env", "<module>") in {(m, s) for m, _, s in project_imports(PROJECT["smat_warp"])}
+    looped = {"a": {"b": [(1, "f")]}, "b": {"a": [(2, "<module>")]}, "c": {"a": [(3, "<module>")]}}
+    assert loops(looped) == [["a", "b"]] and a_cycle(looped, ["a", "b"]) == ["a", "b", "a"]
+
+
+def test_no_import_loops():
+    graph = import_graph()
+    found = loops(graph)
+    assert not found, "import loops among the project's modules:\n" + "\n".join(
+        describe(graph, c) for c in found)
+
+
+def test_smat_warp_is_imported_in_one_place():
+    """The allowed exception stays one function, not a module-level import that would load warp for all."""
+    sites = [(line, scope) for imported, line, scope in project_imports(PROJECT["smat_env"]) if imported == "smat_warp"]
+    assert len(sites) == 1 and sites[0][1] == ALLOWED[("smat_env", "smat_warp")], sites
+
+
+def test_exo_contract_imports_no_project_module():
+    """exo_contract is the floor that the device program stands on: NumPy only, nothing of the project (not
+    even inside a function: reading a checkpoint into an ExoPolicy is exo_export's)."""
+    assert project_imports(PROJECT["exo_contract"]) == []
+
+
+def test_smat_nets_reads_a_checkpoint_without_the_simulator(tmp_path):
+    """Reading a checkpoint's networks needs torch, not MuJoCo or gymnasium: in a fresh interpreter, write a
+    small checkpoint, read its networks back, and look at what got imported."""
+    code = f"""
+import sys
+import smat_nets, smat_train
+human, critic = smat_nets.HumanActor(145), smat_nets.Critic()
+normalizer = dict(human=smat_nets.RunningMeanStd((145,)).state_dict(),
+                  critic=smat_nets.RunningMeanStd((169,)).state_dict())
+ckpt = dict(version=smat_train.CHECKPOINT_VERSION, stage=1, human=human.state_dict(), exo=None,
+            critic=critic.state_dict(), normalizer=normalizer, args={{}}, global_step=0, optimizer=None)
+smat_train.save_checkpoint({str(tmp_path / 'stage1.pt')!r}, ckpt)
+nets = smat_nets.load_networks({str(tmp_path / 'stage1.pt')!r})
+assert nets.human is not None and nets.critic is not None
+bad = [m for m in ("mujoco", "gymnasium", "smat_env") if m in sys.modules]
+assert not bad, bad
+"""
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def test_smat_nets_names_are_the_simulations():
+    """The networks' source reads ``smat_env.<name>`` as the stage scripts' copies do; in smat_nets that is a
+    namespace of the same objects, taken from the modules without a simulator."""
+    import smat_env
+    import smat_nets
+
+    names = vars(smat_nets.smat_env)
+    assert set(names) == {"N_MUSCLES", "EXO_OBS_DIM", "CRITIC_OBS_DIM", "CheckpointError"}
+    for name, value in names.items():
+        assert value is getattr(smat_env, name), name
