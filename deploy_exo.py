@@ -1561,6 +1561,17 @@ def open_bus(args: Args,
     return bus, None
 
 
+def open_motors(stack: contextlib.ExitStack, args: Args,
+                channel: Optional[str] = None) -> tuple[MotorPair, Optional["deploy_sim.SimulatedX8Motors"]]:
+    """The bus and both motors, entered into ``stack``: unwinding it sends 0x80 to both, then stops the simulated
+    motors (a dry run's), then closes the bus. Raises SetupError when the bus cannot be opened."""
+    bus, sim = open_bus(args, channel)
+    stack.callback(bus.shutdown)
+    if sim is not None:
+        stack.enter_context(sim)  # entered before the motors, so it still hears their final 0x80
+    return stack.enter_context(MotorPair(bus, (args.right_id, args.left_id), args.reply_timeout_ms / 1e3)), sim
+
+
 class _NotPcanUptimeWarning(logging.Filter):
     """Drops python-can's import-time PCAN warning that, without the optional ``uptime`` package, frame
     timestamps count from boot rather than from the epoch. This program never reads frame timestamps (it times
@@ -1609,16 +1620,12 @@ def run_session(args: Args, *, channel: Optional[str] = None, install_signals: b
     shaper = TorqueShaper(float(args.limit_nm), args.kt_nm_per_a, args.rate_limit_nm_per_s, dt)
     calibration = Calibration(list(args.zero_offsets_deg or (0.0, 0.0)), (args.sign_right, args.sign_left),
                               args.kt_nm_per_a)
-    try:
-        bus, sim = open_bus(args, channel)
-    except SetupError as exc:
-        return RunResult(2, message=str(exc))
-    result.sim = sim
     with contextlib.ExitStack() as stack:
-        stack.callback(bus.shutdown)
-        if sim is not None:
-            stack.enter_context(sim)  # entered before the motors, so it still hears their final 0x80
-        motors = stack.enter_context(MotorPair(bus, (args.right_id, args.left_id), args.reply_timeout_ms / 1e3))
+        try:
+            motors, sim = open_motors(stack, args, channel)
+        except SetupError as exc:
+            return RunResult(2, message=str(exc))
+        result.sim = sim
         try:
             status = motors.start(args.motor_watchdog_ms)
             for s, st in enumerate(status):
@@ -1723,18 +1730,14 @@ def format_summary(summary: dict) -> str:
 def run_calibration(args: Args, *, channel: Optional[str] = None, out=None) -> int:
     """Standing zero, then print hip angles at 5 Hz so the operator can check flexion reads positive."""
     out = out or sys.stdout
-    bus, sim = open_bus(args, channel)
-    ids = (args.right_id, args.left_id)
     with contextlib.ExitStack() as stack:
-        stack.callback(bus.shutdown)
-        if sim is not None:
-            stack.enter_context(sim)
-        motors = stack.enter_context(MotorPair(bus, ids, args.reply_timeout_ms / 1e3))
+        motors, _ = open_motors(stack, args, channel)
+        ids = motors.ids
         try:
             motors.start(args.motor_watchdog_ms)  # motors stay off: only reads follow
         except SendFailed as exc:
             raise SetupError(f"set-up failed: {exc}") from None
-        zero = StandingZero(max(1, round(args.zero_s / CONTROL_DT_S)))
+        zero = StandingZero(seconds_to_ticks(args.zero_s))
         stale = StaleReplies(args.stale_ticks)
         calibration = Calibration([0.0, 0.0], (args.sign_right, args.sign_left), args.kt_nm_per_a)
         print("calibrate: wearer standing still and upright ...", file=out, flush=True)
