@@ -3,7 +3,7 @@
 ``deploy_exo.py --dry-run`` runs the device's own loop against ``SimulatedX8Motors``, a thread answering on
 python-can's in-process ``virtual`` bus, moved by a scripted walking wearer; ``--inject FAULT`` makes one fault
 happen ``--inject-at`` seconds after arming (``FaultInjector``). deploy_exo imports this module only on that path
-(``open_bus``, ``run_session``), so the device never loads it; the tests and ``bench_deploy.py`` import it directly.
+(``open_bus``, ``run_session``), so the device never loads it; the tests import it directly.
 
 The motor's side of the protocol (SPEC §8) is written out here, not taken from deploy_exo: deploy_exo imports this
 module, so this one cannot import deploy_exo back (``tests/test_import_layers.py``: no import loops), and a
@@ -25,6 +25,7 @@ import numpy as np
 
 from exo_contract import CONTROL_DT_S
 
+
 # --------------------------------------------------------------------------------------------------
 # The X8-25's side of the CAN protocol: request 0x140 + id, reply 0x240 + id, DLC 8, little-endian
 # --------------------------------------------------------------------------------------------------
@@ -44,6 +45,7 @@ ANGLE_REPLY = struct.Struct("<B3xi")  # 0x92
 STATUS1_REPLY = struct.Struct("<Bb2xHH")  # 0x9A: temp, voltage uint16 0.1 V, error flags uint16
 U32_FRAME = struct.Struct("<B3xI")  # 0xB3 request and its echo: watchdog uint32 ms
 OVER_CURRENT_FLAG = 0x0010  # what motor_error sets in 0x9A
+
 
 # --------------------------------------------------------------------------------------------------
 # Simulated X8-25 motors: a thread answering on python-can's virtual bus
