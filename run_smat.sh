@@ -8,11 +8,11 @@
 #   BACKEND=warp bash run_smat.sh paper  # the same on one GPU (MuJoCo Warp; pip install -r requirements-gpu.txt)
 #   OUT=myrun bash run_smat.sh           # where checkpoints, logs and the evaluation go (default: smat_run/)
 #
-# The small budget uses `--preset fast` on every stage (smat_env.PRESETS; README "The fast preset"): 32 envs x
+# The small budget uses `--preset fast` on every stage (smat_env.PRESETS; docs/fast_preset.md): 32 envs x
 # 32 steps, 4 minibatches, 5 epochs, an adaptive learning rate, squashed muscle excitations, a wider
 # r_qvel kernel, effort that costs, no leg-against-leg contacts. `paper` keeps every script's defaults
 # (32 x 2048, minibatch 16384, 20 epochs, KL 0.01, lr 5e-5 / 3e-5). With BACKEND=warp the batch stays the
-# paper's 65,536 samples, spread as 4096 worlds x 16 steps (README: "Training on a GPU").
+# paper's 65,536 samples, spread as 4096 worlds x 16 steps (docs/gpu.md, "Training on a GPU").
 # The pipeline writes its outputs afresh: each stage replaces its checkpoint in $OUT (--overwrite).
 set -euo pipefail
 cd "$(dirname "$0")"
