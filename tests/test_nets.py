@@ -13,7 +13,7 @@ import torch
 
 import smat_env
 import smat_nets
-from exo_contract import ExoPolicy
+from exo_export import exo_policy_from_checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
 # Which copies each stage script holds: Stages 1-2 train pi_h and V_psi, Stages 3-4 also pi_e. (tests/test_copies.py
@@ -115,7 +115,7 @@ def test_exported_numpy_policy_matches_the_training_forward_pass(tmp_path):
     ckpt, *_ = _checkpoint()
     path = tmp_path / "stage4.pt"
     smat_env.save_checkpoint(path, ckpt)
-    policy = ExoPolicy.from_checkpoint(path)
+    policy = exo_policy_from_checkpoint(path)
     nets = smat_nets.load_networks(path, expected_stage=4, parts=("exo",))
     obs = np.random.default_rng(9).normal(0, 2, (64, smat_env.EXO_OBS_DIM))
     with torch.no_grad():
