@@ -58,7 +58,8 @@ are importable from here as well. This file holds the subcommands on top of it, 
 
 Adding a subcommand: write a dataclass of options (one docstring per field) and a ``run_<job>(args) ->
 dict`` that builds its numbers, a Markdown string and matplotlib Figures, and hands them to
-``write_outputs``; then register it in ``SUBCOMMANDS`` at the bottom. Shared helpers: ``write_json``,
+``write_outputs`` (which writes them and prints the table and the ``wrote`` line); then register it in
+``SUBCOMMANDS`` at the bottom. Shared helpers: ``write_json``,
 ``markdown_table``, ``fmt_num``/``fmt_mean_sd``, ``new_figure``, ``plot_mean_band``, ``style_cycle_axis``,
 ``save_figure``, ``stats``, ``read_csv_columns`` and the gait-cycle tools above.
 """
@@ -75,7 +76,7 @@ import sys
 import textwrap
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Callable, Collection, Literal, Mapping, Optional, Sequence
+from typing import Annotated, Any, Callable, Collection, Iterable, Literal, Mapping, Optional, Sequence
 
 if __name__ == "__main__" and not os.environ.get("DISPLAY"):
     # headless command line: offscreen rendering (video) needs EGL, and mujoco reads this at import
@@ -284,9 +285,18 @@ def save_figure(fig: Figure, path: Path) -> None:
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=FIG_DPI))
 
 
-def write_outputs(out_dir: Path, job: str, numbers: dict, markdown: str,
-                  figures: Mapping[str, Figure]) -> dict[str, Path]:
-    """Write ``<job>_metrics.json``, ``<job>_table.md`` and ``<job>_<name>.png`` into ``out_dir``."""
+def print_wrote(paths: Iterable[Path | str]) -> None:
+    """The line every job ends its report with: ``wrote`` and the files it wrote, in order."""
+    print("wrote " + ", ".join(str(p) for p in paths))
+
+
+def write_outputs(out_dir: Path, job: str, numbers: Mapping[str, Any], markdown: str, figures: Mapping[str, Figure],
+                  *, warnings: Sequence[str] = (), notes: Sequence[str] = ()) -> dict[str, str]:
+    """The one ending of the table jobs (sim, ablation, trial, dataset): write ``<job>_metrics.json``
+    (``numbers``), ``<job>_table.md`` (``markdown``) and ``<job>_<name>.png`` per entry of ``figures`` into
+    ``out_dir``, each atomically; then print each of ``warnings`` to stderr (``warning: ...``), the table,
+    the ``wrote`` line and each of ``notes``. Returns the paths written, by kind (``json``, ``markdown``, the
+    figure names), as strings: the job's ``outputs``."""
     out_dir = Path(out_dir)
     paths = {"json": out_dir / f"{job}_metrics.json", "markdown": out_dir / f"{job}_table.md"}
     write_json(paths["json"], numbers)
@@ -294,7 +304,13 @@ def write_outputs(out_dir: Path, job: str, numbers: dict, markdown: str,
     for name, fig in figures.items():
         paths[name] = out_dir / f"{job}_{name}.png"
         save_figure(fig, paths[name])
-    return paths
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(markdown)
+    print_wrote(paths.values())
+    for line in notes:
+        print(line)
+    return {k: str(v) for k, v in paths.items()}
 
 
 def read_csv_columns(path: Path, columns: Mapping[str, str], *, text: Collection[str] = (),
@@ -717,15 +733,10 @@ def run_trial(args: TrialArgs) -> dict[str, Any]:
     """The `trial` job: discover logs, analyse, write JSON, Markdown and Fig. 7; returns the result."""
     _check_trial_args(args)
     result = analyse_trials(discover_logs(args.logs_dir, args.log), args)
-    md = trial_markdown(result, args.side)
-    paths = write_outputs(args.out_dir, "trial", result, md, {"fig7": trial_figure(result, args.side)})
-    result["outputs"] = {k: str(v) for k, v in paths.items()}
-    for w in result["warnings"]:
-        print(f"warning: {w}", file=sys.stderr)
-    print(md)
-    print("wrote " + ", ".join(str(p) for p in paths.values()))
-    if _is_dry_run(result):
-        print(f"trial: these logs are a {DRY_RUN_LABEL}: a check of the pipeline, not hardware results")
+    dry = [f"trial: these logs are a {DRY_RUN_LABEL}: a check of the pipeline, not hardware results"]
+    result["outputs"] = write_outputs(args.out_dir, "trial", result, trial_markdown(result, args.side),
+                                      {"fig7": trial_figure(result, args.side)}, warnings=result["warnings"],
+                                      notes=dry if _is_dry_run(result) else ())
     return result
 
 
@@ -1032,11 +1043,8 @@ def dataset_figure(result: dict[str, Any], side: str = "r") -> Figure:
 def run_dataset(args: DatasetArgs) -> dict[str, Any]:
     """The `dataset` job: analyse every trial, write JSON, Markdown and Fig. 6; returns the result."""
     result = analyse_dataset(args)
-    md = dataset_markdown(result, args.side)
-    paths = write_outputs(args.out_dir, "dataset", result, md, {"fig6": dataset_figure(result, args.side)})
-    result["outputs"] = {k: str(v) for k, v in paths.items()}
-    print(md)
-    print("wrote " + ", ".join(str(p) for p in paths.values()))
+    result["outputs"] = write_outputs(args.out_dir, "dataset", result, dataset_markdown(result, args.side),
+                                      {"fig6": dataset_figure(result, args.side)})
     return result
 
 
@@ -1564,13 +1572,9 @@ def run_sim(args: SimArgs) -> dict[str, Any]:
     figures = sim_figures(runs)
     result["verdict"] = sim_verdict(result)
     md = sim_markdown(result)
-    numbers = {k: v for k, v in result.items() if k != "runs"}
+    numbers = {k: v for k, v in result.items() if k != "runs"}  # the JSON: summaries, not the rollouts
     numbers["runs"] = {k: {"checkpoint": v["checkpoint"], "summary": v["summary"]} for k, v in runs.items()}
-    paths = write_outputs(args.out_dir, "sim", numbers, md, figures)
-    print(md)
-    print("wrote " + ", ".join(str(p) for p in paths.values()))
-    print(result["verdict"])
-    result["outputs"] = {k: str(v) for k, v in paths.items()}
+    result["outputs"] = write_outputs(args.out_dir, "sim", numbers, md, figures, notes=[result["verdict"]])
     return result
 
 
@@ -1654,10 +1658,7 @@ def run_ablation(args: AblationArgs) -> dict[str, Any]:
           + "\nOpposing fraction: share of samples with |û| > 0.05 whose torque opposes the hip velocity (ûω < 0). "
             "Negative-power fraction: share of samples with τω < 0. The paper's 0.40 for the run without r_exo(4) "
             "is the fraction of the gait cycle with negative exo power.\n")
-    paths = write_outputs(args.out_dir, "ablation", result, md, {"fig5": fig})
-    print(md)
-    print("wrote " + ", ".join(str(p) for p in paths.values()))
-    result["outputs"] = {k: str(v) for k, v in paths.items()}
+    result["outputs"] = write_outputs(args.out_dir, "ablation", result, md, {"fig5": fig})
     return result
 
 
@@ -1819,7 +1820,7 @@ def run_video(args: VideoArgs) -> dict[str, Any]:
                  max_abs_tau_nm=float(np.max(np.abs(run["tau"]))) if run["tau"].size else 0.0)
     print(f"{label}: {facts['frames']} frames, {facts['episodes']} episode(s), {facts['falls']} fall(s), "
           f"peak |τ| {facts['max_abs_tau_nm']:.2f} N·m of {facts['tau_max_nm']:g}")
-    print(f"wrote {out}, {strip_path}")
+    print_wrote([out, strip_path])
     return dict(facts, outputs={"mp4": str(out), "strip": str(strip_path)})
 
 
@@ -1873,7 +1874,7 @@ def run_curves(args: CurvesArgs) -> dict[str, Any]:
               f"{g(sm['episode/forward_speed_m_s_first'], 2)} -> {g(sm['episode/forward_speed_m_s_last'], 2)} m/s"
               f" | imitation RMSE {g(sm['episode/imitation_rmse_rad_first'], 3)} -> "
               f"{g(sm['episode/imitation_rmse_rad_last'], 3)} rad")
-    print(f"wrote {args.out}")
+    print_wrote([args.out])
     return dict(runs={lbl: str(p) for lbl, p in zip(labels, paths)}, summaries=summaries, outputs={"png": str(args.out)})
 
 
