@@ -168,3 +168,32 @@ def test_smat_nets_names_are_the_simulations():
     assert set(names) == {"N_MUSCLES", "EXO_OBS_DIM", "CRITIC_OBS_DIM", "CheckpointError"}
     for name, value in names.items():
         assert value is getattr(smat_env, name), name
+
+
+def test_gait_analysis_stands_on_numpy_only_modules():
+    """evaluate.py's analysis library imports of the project only what needs no simulator or torch, anywhere
+    in the file (a function-level import of smat_env would load MuJoCo as soon as that function ran)."""
+    assert {m for m, _, _ in project_imports(PROJECT["gait_analysis"])} <= {"exo_contract", "smat_spec"}
+
+
+def test_gait_analysis_runs_without_the_simulator_or_torch():
+    """In a fresh interpreter: import gait_analysis, use it (filter, segment, metrics, lag, the exo policy over
+    hip states), and look at what got imported."""
+    code = """
+import sys
+import numpy as np
+import gait_analysis as ga
+fs = 50.0
+t = np.arange(0, 12, 1 / fs)
+q = 0.4 * np.sin(2 * np.pi * t)
+dq = ga.apply_velocity_filter(0.8 * np.pi * np.cos(2 * np.pi * t), fs, "zero-phase")
+m = ga.torque_power_metrics(5 * dq, dq, q, fs)
+assert m["n_cycles"] >= 10 and m["mpp"] > 0, m
+assert abs(ga.phase_lag(q, np.roll(q, 5), fs) - 0.1) < 0.01
+u = ga.run_exo_policy(lambda obs: np.zeros(2), q, q, dq, dq)
+assert u.shape == (t.size, 2)
+bad = [m for m in ("mujoco", "gymnasium", "torch", "smat_env", "evaluate") if m in sys.modules]
+assert not bad, bad
+"""
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
