@@ -2,7 +2,8 @@
 
 One tick, every CONTROL_DT_S = 0.02 s on absolute deadlines (``RealTimeLoop``); its body is ``DeployLoop._step``:
 
-    1. read replies     MotorPair.poll: both motors' multi-turn angle (0x92), speed and current (0x9C), status (0x9A)
+    1. read replies     x8_motors.MotorPair.poll: both motors' multi-turn angle (0x92), speed and current (0x9C),
+                        status (0x9A)
     2. safety checks    missing replies, error flags, temperature, speed; the standing zero; the hip angle window,
                         a frozen encoder; at arming, the standing pose (FAULT_CODES)
     3. observation      Calibration.hip_state: hip angle and velocity, flexion positive; the policy's ExoObsHistory
@@ -10,7 +11,7 @@ One tick, every CONTROL_DT_S = 0.02 s on absolute deadlines (``RealTimeLoop``); 
     4. policy           PolicyController (ExoPolicy in NumPy), DofcController (Lim et al. 2019) or ZeroController -> u
     5. torque shaping   TorqueShaper: reject NaN/inf -> clip to [-1, 1] -> x limit -> soft start / fade -> rate limit
                         -> current = tau / K_T -> clamp, so the torque never exceeds --limit whatever u is
-    6. send             MotorPair.command_current: 0xA1 to both motors
+    6. send             x8_motors.MotorPair.command_current: 0xA1 to both motors
     7. log              TickLog (a CSV row, written and fsynced by a thread), OperatorDisplay (the terminal)
 
 A fault latches (``DeployLoop._latch``): torque zero, 0x80 to both motors (motor off: freewheel, back-drivable;
@@ -24,15 +25,16 @@ The motors get 0x80 on every exit path (``MotorPair`` is a context manager).
     python deploy_exo.py --calibrate                    # zero while standing, then check the signs
     python deploy_exo.py --export stage4.pt             # on the training machine (forwards to exo_export.py)
 
-The file follows the tick: the CAN codec, the safety settings (``SAFETY_SETTINGS``: every default and the range
-``validate`` allows), the motors, the checks, calibration, the controllers, the torque pipeline, the log, the loop,
-the operator's terminal, the scheduling, then the command line and ``run_session`` (set-up, the loop, motors off).
+The motors and their CAN protocol are ``x8_motors.py``. This file follows the tick: the safety settings
+(``SAFETY_SETTINGS``: every default and the range ``validate`` allows), the checks, calibration, the controllers,
+the torque pipeline, the log, the loop, the operator's terminal, the scheduling, then the command line and
+``run_session`` (set-up, the loop, motors off).
 
 Exit status: 0 finished (``--duration`` or an operator stop), 2 bad arguments or set-up error, 3 a fault
 latched, 1 an internal error (a bug; the motors are off and the traceback is printed).
 
 On the device this module needs numpy, python-can and tyro only (``requirements-device.txt``) and imports only
-``exo_contract`` of the project. ``--dry-run`` runs the same loop against simulated motors on python-can's
+``x8_motors`` and ``exo_contract`` of the project. ``--dry-run`` runs the same loop against simulated motors on python-can's
 in-process ``virtual`` bus, with the device's arming dialogue, and ``--inject FAULT`` makes one of the faults
 happen: both live in ``deploy_sim.py``, imported on that path only. ``--export`` and a ``.pt`` given as
 ``--policy`` import ``exo_export.py`` (torch, the training code) inside their code path.
@@ -51,7 +53,6 @@ import math
 import os
 import queue
 import signal
-import struct
 import sys
 import threading
 import time
@@ -66,141 +67,10 @@ import numpy as np
 import tyro
 
 from exo_contract import CONTROL_DT_S, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy
-
-SIDES = ("right", "left")  # index 0 = right, 1 = left, as in the observation (q_r before q_l)
-
-# --------------------------------------------------------------------------------------------------
-# MyActuator X8-25 CAN protocol (V3 / V4.2): CAN 2.0, 1 Mbit/s, standard 11-bit IDs, DLC 8, little-endian
-# --------------------------------------------------------------------------------------------------
-REQUEST_BASE_ID = 0x140  # request to motor n: 0x140 + n
-REPLY_BASE_ID = 0x240  # its reply: 0x240 + n
-CMD_MOTOR_OFF = 0x80  # freewheel, back-drivable: the e-stop
-CMD_READ_ANGLE = 0x92  # multi-turn output angle, int32 0.01 deg at bytes 4-7
-CMD_READ_STATUS1 = 0x9A  # temperature, voltage (uint16 0.1 V), error flags (uint16)
-CMD_READ_STATUS2 = 0x9C  # temperature, iq, speed, angle (same layout as the 0xA1 reply)
-CMD_TORQUE = 0xA1  # torque closed loop: int16 iq in 0.01 A at bytes 4-5
-CMD_SET_WATCHDOG = 0xB3  # the motor's CAN communication watchdog, uint32 ms at bytes 4-7 (0 = off)
-IQ_COUNTS_PER_A = 100  # iq unit 0.01 A
-ANGLE_COUNTS_PER_DEG = 100  # 0x92 unit 0.01 deg
-INT16_MAX = 32767
-MOTOR_ID_RANGE = (1, 32)  # MyActuator motor IDs
-X8_25_KT_RANGE_NM_PER_A = (1.9, 3.1)  # what public sources give at the output (gear ratio 9:1)
-ERROR_FLAGS = {
-    0x0002: "stall", 0x0004: "low voltage", 0x0008: "over-voltage", 0x0010: "over-current",
-    0x0040: "power overrun", 0x0100: "overspeed", 0x1000: "over-temperature",
-}
-POLL_COMMANDS = (CMD_READ_ANGLE, CMD_READ_STATUS2, CMD_READ_STATUS1)  # what one tick reads from each motor
-
-_FRAME_TORQUE = struct.Struct("<B3xh2x")  # 0xA1 request
-_FRAME_STATE = struct.Struct("<Bbhhh")  # 0xA1 / 0x9C reply: temp int8, iq int16, speed int16, angle int16
-_FRAME_ANGLE = struct.Struct("<B3xi")  # 0x92 reply
-_FRAME_STATUS1 = struct.Struct("<Bb2xHH")  # 0x9A reply
-_FRAME_U32 = struct.Struct("<B3xI")  # 0xB3 request and its echo
-
-
-def request_id(motor_id: int) -> int:
-    return REQUEST_BASE_ID + motor_id
-
-
-def reply_id(motor_id: int) -> int:
-    return REPLY_BASE_ID + motor_id
-
-
-def encode_torque_counts(iq_counts: int) -> bytes:
-    """0xA1 frame commanding ``iq_counts`` x 0.01 A."""
-    if not -INT16_MAX <= iq_counts <= INT16_MAX:
-        raise ValueError(f"torque current {iq_counts} x 0.01 A does not fit the frame's int16")
-    return _FRAME_TORQUE.pack(CMD_TORQUE, int(iq_counts))
-
-
-def encode_torque(iq_a: float) -> bytes:
-    """0xA1 frame commanding ``iq_a`` amperes (rounded to 0.01 A)."""
-    if not math.isfinite(iq_a):
-        raise ValueError(f"torque current {iq_a} A is not a finite number")
-    return encode_torque_counts(round(iq_a * IQ_COUNTS_PER_A))
-
-
-def encode_read(cmd: int) -> bytes:
-    """A read request (0x92, 0x9A, 0x9C): the command byte and seven zeros."""
-    if cmd not in (CMD_READ_ANGLE, CMD_READ_STATUS1, CMD_READ_STATUS2):
-        raise ValueError(f"0x{cmd:02X} is not a read command")
-    return bytes([cmd]) + bytes(7)
-
-
-def encode_motor_off() -> bytes:
-    return bytes([CMD_MOTOR_OFF]) + bytes(7)
-
-
-def encode_set_watchdog(timeout_ms: int) -> bytes:
-    """0xB3: the motor stops its output when no CAN command arrives for ``timeout_ms`` (0 disables)."""
-    if not 0 <= timeout_ms <= 0xFFFFFFFF:
-        raise ValueError(f"watchdog {timeout_ms} ms does not fit uint32")
-    return _FRAME_U32.pack(CMD_SET_WATCHDOG, int(timeout_ms))
-
-
-@dataclass(frozen=True)
-class MotorState:
-    """The 0xA1 / 0x9C reply: temperature (deg C), torque current (A), output speed (deg/s), angle (deg)."""
-
-    temp_c: int
-    iq_a: float
-    speed_dps: int
-    angle_deg: int  # 1 deg: too coarse for the policy, hence 0x92
-
-
-@dataclass(frozen=True)
-class MotorStatus:
-    """The 0x9A reply: temperature (deg C), bus voltage (V), error flags."""
-
-    temp_c: int
-    voltage_v: float
-    error_flags: int
-
-
-def _check_frame(data: bytes, cmd: int) -> None:
-    if len(data) != 8 or data[0] != cmd:
-        raise ValueError(f"not a 0x{cmd:02X} reply: {bytes(data).hex(' ')}")
-
-
-def decode_motor_state(data: bytes) -> MotorState:
-    """Decode a 0xA1 or 0x9C reply."""
-    if len(data) != 8 or data[0] not in (CMD_TORQUE, CMD_READ_STATUS2):
-        raise ValueError(f"not a 0xA1/0x9C reply: {bytes(data).hex(' ')}")
-    _, temp, iq, speed, angle = _FRAME_STATE.unpack(bytes(data))
-    return MotorState(temp, iq / IQ_COUNTS_PER_A, speed, angle)
-
-
-def decode_angle_counts(data: bytes) -> int:
-    """Decode a 0x92 reply to the multi-turn output angle in 0.01 deg counts (exact, for the frozen check)."""
-    _check_frame(data, CMD_READ_ANGLE)
-    return _FRAME_ANGLE.unpack(bytes(data))[1]
-
-
-def decode_multi_turn_angle(data: bytes) -> float:
-    """Decode a 0x92 reply to degrees."""
-    return decode_angle_counts(data) / ANGLE_COUNTS_PER_DEG
-
-
-def decode_status1(data: bytes) -> MotorStatus:
-    """Decode a 0x9A reply."""
-    _check_frame(data, CMD_READ_STATUS1)
-    _, temp, voltage, flags = _FRAME_STATUS1.unpack(bytes(data))
-    return MotorStatus(temp, voltage / 10.0, flags)
-
-
-def decode_watchdog_echo(data: bytes) -> int:
-    """Decode the 0xB3 echo to the timeout (ms) the motor accepted."""
-    _check_frame(data, CMD_SET_WATCHDOG)
-    return _FRAME_U32.unpack(bytes(data))[1]
-
-
-def describe_error_flags(flags: int) -> str:
-    names = [name for bit, name in ERROR_FLAGS.items() if flags & bit]
-    unknown = flags & ~sum(ERROR_FLAGS)
-    if unknown:
-        names.append(f"unknown bits 0x{unknown:04X}")
-    return ", ".join(names) if names else "none"
-
+from x8_motors import (
+    ANGLE_COUNTS_PER_DEG, INT16_MAX, IQ_COUNTS_PER_A, MOTOR_ID_RANGE, SIDES, X8_25_KT_RANGE_NM_PER_A, MotorPair,
+    MotorSample, SendFailed, SetupError, describe_error_flags, describe_motor, reply_id,
+)
 
 # --------------------------------------------------------------------------------------------------
 # Safety settings: each default and the range validate() allows, in this one place. ``Args`` (the command
@@ -278,175 +148,6 @@ def default(flag: str):
 # The fast frozen-encoder rule (FrozenEncoder): physical facts, not tuning, so not command-line options.
 FROZEN_MOVING_SPEED_DPS = 30.0  # the motor's own speed above this says the hip moves ...
 FROZEN_MOVING_TICKS = 3  # ... on this many readings in a row while the 0x92 angle does not change
-
-
-# --------------------------------------------------------------------------------------------------
-# The two motors on one bus
-# --------------------------------------------------------------------------------------------------
-SEND_TIMEOUT_S = 0.005  # a send that cannot leave within 5 ms (full TX queue, bus-off) is a failed send
-
-
-class SendFailed(Exception):
-    """A frame could not be put on the bus."""
-
-
-class SetupError(Exception):
-    """The device is not ready to run (bus, motors, policy file); the message says what to do."""
-
-
-@dataclass
-class MotorSample:
-    """One tick's readings from one motor (all three poll replies arrived)."""
-
-    angle_counts: int  # multi-turn output angle, 0.01 deg
-    speed_dps: int  # output speed, deg/s
-    iq_a: float  # measured torque current, A
-    temp_c: int
-    voltage_v: float
-    error_flags: int
-
-
-class MotorPair:
-    """The right and left X8-25 on one CAN bus. Leaving the ``with`` block always sends 0x80 to both."""
-
-    def __init__(self, bus: can.BusABC, motor_ids: tuple[int, int], reply_timeout_s: float) -> None:
-        self.bus = bus
-        self.ids = tuple(motor_ids)
-        self.reply_timeout_s = reply_timeout_s
-        self._side_of_reply = {reply_id(mid): i for i, mid in enumerate(self.ids)}
-        self.last_torque_reply: list[Optional[MotorState]] = [None, None]
-        self.off_acknowledged = [False, False]
-        self.read_errors = 0
-
-    def __enter__(self) -> "MotorPair":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.motors_off()
-
-    def _send(self, side: int, data: bytes) -> None:
-        msg = can.Message(arbitration_id=request_id(self.ids[side]), data=data, is_extended_id=False)
-        try:
-            self.bus.send(msg, timeout=SEND_TIMEOUT_S)
-        except can.CanError as exc:
-            raise SendFailed(f"{describe_motor(side, self.ids)}: 0x{data[0]:02X} frame not sent "
-                             f"({type(exc).__name__}: {exc})") from None
-
-    def _replies(self, wanted: set[tuple[int, int]], timeout_s: float) -> dict[tuple[int, int], bytes]:
-        """Collect replies keyed (side, command byte) until all ``wanted`` arrived or the timeout passed."""
-        got: dict[tuple[int, int], bytes] = {}
-        deadline = time.perf_counter() + timeout_s
-        while True:
-            remaining = deadline - time.perf_counter()
-            if remaining <= 0:  # checked on every pass: a babbling bus must not stretch the tick
-                return got
-            try:
-                msg = self.bus.recv(timeout=remaining)
-            except can.CanError:  # a read error counts as missing replies (stale after a few ticks)
-                self.read_errors += 1
-                return got
-            if msg is None:
-                continue
-            key = self._key(msg)
-            if key is None:
-                continue
-            if key[1] == CMD_TORQUE:  # the previous tick's 0xA1 echo: keep its current for the log
-                self.last_torque_reply[key[0]] = decode_motor_state(msg.data)
-            if key in wanted:
-                got[key] = bytes(msg.data)
-                if wanted.issubset(got):
-                    return got
-
-    def _key(self, msg: can.Message) -> Optional[tuple[int, int]]:
-        """(side, command byte) of a well-formed reply; None for anything else, which is then ignored.
-
-        A reply is a classic data frame with a standard ID of one of our motors and 8 data bytes. Anything on
-        the bus may send other frames: a remote frame (RTR, e.g. ``cansend can0 241#R``) has a DLC but no data,
-        an error frame or an FD frame is no reply, so ``dlc`` alone is not trusted: the data must be there.
-        """
-        if (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame or msg.is_fd or msg.dlc != 8
-                or len(msg.data) != 8):
-            return None
-        side = self._side_of_reply.get(msg.arbitration_id)
-        return None if side is None else (side, msg.data[0])
-
-    def _drain(self) -> None:
-        """Drop late replies to an earlier poll so they cannot pass for this tick's."""
-        while True:
-            try:
-                msg = self.bus.recv(timeout=0.0)
-            except can.CanError:
-                self.read_errors += 1
-                return
-            if msg is None:
-                return
-            key = self._key(msg)
-            if key is not None and key[1] == CMD_TORQUE:
-                self.last_torque_reply[key[0]] = decode_motor_state(msg.data)
-
-    def start(self, watchdog_ms: int) -> list[MotorStatus]:
-        """Switch both off (known state), set the comm watchdog, read their status. Raises SetupError."""
-        for side in (0, 1):
-            self._send(side, encode_motor_off())
-        self._replies({(s, CMD_MOTOR_OFF) for s in (0, 1)}, 0.05)
-        for side in (0, 1):
-            self._send(side, encode_set_watchdog(watchdog_ms))
-        echoes = self._replies({(s, CMD_SET_WATCHDOG) for s in (0, 1)}, 0.1)
-        for side in (0, 1):
-            if (side, CMD_SET_WATCHDOG) not in echoes:
-                raise SetupError(f"{describe_motor(side, self.ids)} did not answer 0xB3: check its power, the CAN "
-                                 "wiring and 120 Ohm termination, the motor ID and the bus bitrate (1 Mbit/s)")
-            accepted = decode_watchdog_echo(echoes[(side, CMD_SET_WATCHDOG)])
-            if accepted != watchdog_ms:
-                raise SetupError(f"{describe_motor(side, self.ids)} set its watchdog to {accepted} ms, not "
-                                 f"{watchdog_ms} ms")
-        for side in (0, 1):
-            self._send(side, encode_read(CMD_READ_STATUS1))
-        status = self._replies({(s, CMD_READ_STATUS1) for s in (0, 1)}, 0.1)
-        if len(status) != 2:
-            raise SetupError("a motor did not answer its status request (0x9A)")
-        return [decode_status1(status[(s, CMD_READ_STATUS1)]) for s in (0, 1)]
-
-    def poll(self) -> list[Optional[MotorSample]]:
-        """Request angle, state and status from both motors; None for a motor whose replies did not all come."""
-        self._drain()
-        for side in (0, 1):
-            for cmd in POLL_COMMANDS:
-                self._send(side, encode_read(cmd))
-        got = self._replies({(s, c) for s in (0, 1) for c in POLL_COMMANDS}, self.reply_timeout_s)
-        samples: list[Optional[MotorSample]] = []
-        for side in (0, 1):
-            if not all((side, c) in got for c in POLL_COMMANDS):
-                samples.append(None)
-                continue
-            state = decode_motor_state(got[(side, CMD_READ_STATUS2)])
-            status = decode_status1(got[(side, CMD_READ_STATUS1)])
-            samples.append(MotorSample(decode_angle_counts(got[(side, CMD_READ_ANGLE)]), state.speed_dps,
-                                       state.iq_a, status.temp_c, status.voltage_v, status.error_flags))
-        return samples
-
-    def command_current(self, iq_counts: Sequence[int]) -> None:
-        """Send 0xA1 to both motors (counts of 0.01 A, motor frame). Raises SendFailed."""
-        for side in (0, 1):
-            self._send(side, encode_torque_counts(int(iq_counts[side])))
-
-    def motors_off(self, wait_for_ack_s: float = 0.005) -> list[bool]:
-        """0x80 to both motors; never raises. Returns which ones acknowledged. Safe to call repeatedly."""
-        for side in (0, 1):
-            try:
-                self._send(side, encode_motor_off())
-            except SendFailed:
-                pass  # the other motor still gets its 0x80; the motor's own watchdog cuts this one
-        try:
-            acks = self._replies({(s, CMD_MOTOR_OFF) for s in (0, 1)}, wait_for_ack_s)
-        except Exception:  # a broken bus must not stop the shutdown path
-            acks = {}
-        self.off_acknowledged = [(s, CMD_MOTOR_OFF) in acks for s in (0, 1)]
-        return list(self.off_acknowledged)
-
-
-def describe_motor(side: int, motor_ids: Sequence[int]) -> str:
-    return f"{SIDES[side]} motor (id {motor_ids[side]})"
 
 
 # --------------------------------------------------------------------------------------------------

@@ -5,9 +5,9 @@ python-can's in-process ``virtual`` bus, moved by a scripted walking wearer; ``-
 happen ``--inject-at`` seconds after arming (``FaultInjector``). deploy_exo imports this module only on that path
 (``open_bus``, ``run_session``), so the device never loads it; the tests import it directly.
 
-The motor's side of the protocol (SPEC §8) is written out here, not taken from deploy_exo: deploy_exo imports this
-module, so this one cannot import deploy_exo back (``tests/test_import_layers.py``: no import loops), and a
-simulated motor that reads the spec on its own shows a slip in the host's codec instead of mirroring it.
+The motor's side of the protocol (SPEC §8) uses the IDs, command bytes and frame layouts of ``x8_motors``, the
+host's codec; the SPEC's worked frames, checked byte for byte in ``tests/test_deploy_codec.py``, keep that codec
+right for both ends.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from __future__ import annotations
 import itertools
 import math
 import os
-import struct
 import threading
 import time
 from typing import Callable, Literal, Optional
@@ -24,27 +23,11 @@ import can
 import numpy as np
 
 from exo_contract import CONTROL_DT_S
-
-
-# --------------------------------------------------------------------------------------------------
-# The X8-25's side of the CAN protocol: request 0x140 + id, reply 0x240 + id, DLC 8, little-endian
-# --------------------------------------------------------------------------------------------------
-REQUEST_BASE_ID = 0x140
-REPLY_BASE_ID = 0x240
-CMD_MOTOR_OFF = 0x80
-CMD_READ_ANGLE = 0x92
-CMD_READ_STATUS1 = 0x9A
-CMD_READ_STATUS2 = 0x9C
-CMD_TORQUE = 0xA1
-CMD_SET_WATCHDOG = 0xB3
-ANGLE_COUNTS_PER_DEG = 100  # 0x92: int32 in 0.01 deg
-INT16_MAX = 32767
-TORQUE_REQUEST = struct.Struct("<B3xh2x")  # 0xA1: int16 iq in 0.01 A
-STATE_REPLY = struct.Struct("<Bbhhh")  # 0xA1 / 0x9C: temp int8 deg C, iq int16 0.01 A, speed int16 deg/s, angle deg
-ANGLE_REPLY = struct.Struct("<B3xi")  # 0x92
-STATUS1_REPLY = struct.Struct("<Bb2xHH")  # 0x9A: temp, voltage uint16 0.1 V, error flags uint16
-U32_FRAME = struct.Struct("<B3xI")  # 0xB3 request and its echo: watchdog uint32 ms
-OVER_CURRENT_FLAG = 0x0010  # what motor_error sets in 0x9A
+from x8_motors import (
+    ANGLE_COUNTS_PER_DEG, CMD_MOTOR_OFF, CMD_READ_ANGLE, CMD_READ_STATUS1, CMD_READ_STATUS2, CMD_SET_WATCHDOG,
+    CMD_TORQUE, FRAME_ANGLE, FRAME_STATE, FRAME_STATUS1, FRAME_TORQUE, FRAME_U32, INT16_MAX, REPLY_BASE_ID,
+    REQUEST_BASE_ID,
+)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -55,6 +38,7 @@ SIM_FAULTS = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window"
 # names, in the same order, as deploy_exo.INJECTABLE_FAULTS (the --inject choices); a test keeps the two equal.
 INJECTABLE_FAULTS = SIM_FAULTS + ("send_failed", "non_finite_output")
 
+OVER_CURRENT_FLAG = 0x0010  # what motor_error sets in 0x9A (one of x8_motors.ERROR_FLAGS)
 SIM_WALK_AFTER = ("start", "torque", "polls")  # what starts the simulated wearer's walk (SimulatedX8Motors)
 
 
@@ -206,24 +190,24 @@ class SimulatedX8Motors:
                 or (self.walk_after == "polls" and self.angle_polls[side] >= self.walk_after_polls)):
             self.walk_from_s = t + self.stand_s  # set before this request is answered: its reply still stands
         if cmd == CMD_TORQUE:
-            self.iq_counts[side] = TORQUE_REQUEST.unpack(data)[1]
+            self.iq_counts[side] = FRAME_TORQUE.unpack(data)[1]
             self.enabled[side] = True
             self.torque_commands[side] += 1
         if cmd in (CMD_TORQUE, CMD_READ_STATUS2):
             angle_deg = self._reported_angle_counts(side, t) / ANGLE_COUNTS_PER_DEG
-            return STATE_REPLY.pack(cmd, temp, self.iq_counts[side] if self.enabled[side] else 0,
+            return FRAME_STATE.pack(cmd, temp, self.iq_counts[side] if self.enabled[side] else 0,
                                      self._speed_dps(side, t), max(-INT16_MAX, min(INT16_MAX, round(angle_deg))))
         if cmd == CMD_READ_ANGLE:
-            return ANGLE_REPLY.pack(cmd, self._reported_angle_counts(side, t))
+            return FRAME_ANGLE.pack(cmd, self._reported_angle_counts(side, t))
         if cmd == CMD_READ_STATUS1:
             flags = OVER_CURRENT_FLAG if "motor_error" in self.faults[side] else 0
-            return STATUS1_REPLY.pack(cmd, temp, round(self.voltage_v * 10), flags)
+            return FRAME_STATUS1.pack(cmd, temp, round(self.voltage_v * 10), flags)
         if cmd == CMD_MOTOR_OFF:
             self.enabled[side], self.iq_counts[side] = False, 0
             self.off_received.append(self.ids[side])
             return data
         if cmd == CMD_SET_WATCHDOG:
-            self.watchdog_ms[side] = U32_FRAME.unpack(data)[1]
+            self.watchdog_ms[side] = FRAME_U32.unpack(data)[1]
             return data
         return None  # commands the X8-25 has but this loop never sends
 

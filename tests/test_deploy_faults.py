@@ -21,6 +21,7 @@ import pytest
 
 import deploy_exo as d
 import deploy_sim
+import x8_motors as x8
 from exo_contract import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
 
 ROOT = Path(d.__file__).resolve().parent
@@ -75,7 +76,7 @@ def assert_switched_off_right_after_last_torque_frame(frames, polls_between_max)
     after = sent[last_a1 + 1:]
     first_off = next(i for i, m in enumerate(after) if m.data[0] == 0x80)
     assert len(after[:first_off]) <= polls_between_max
-    assert all(m.data[0] in d.POLL_COMMANDS for m in after[:first_off])
+    assert all(m.data[0] in x8.POLL_COMMANDS for m in after[:first_off])
     assert {m.arbitration_id for m in after[first_off:first_off + 2]} == {0x141, 0x142}
     assert all(m.data[0] != 0xA1 for m in after)
 
@@ -157,7 +158,7 @@ def test_injected_fault_latches_zero_torque_and_motors_off(fault, tmp_path, caps
     torque_ticks = sum(r["state"] in TORQUE_STATES for r in rows)
     assert requests(frames, 0xA1).count(0x141) == torque_ticks
     assert requests(frames, 0xA1).count(0x142) == torque_ticks
-    assert_switched_off_right_after_last_torque_frame(frames, polls_between_max=2 * len(d.POLL_COMMANDS))
+    assert_switched_off_right_after_last_torque_frame(frames, polls_between_max=2 * len(x8.POLL_COMMANDS))
     # The simulated motors heard it too (set-up's 0x80, the fault's, the exit's) and are off.
     assert result.sim.off_received.count(1) >= 3 and result.sim.off_received.count(2) >= 3
     assert not any(result.sim.enabled)
@@ -200,7 +201,7 @@ def test_fault_stays_latched_until_an_operator_resets(tmp_path):
             loop.tick()
             time.sleep(d.CONTROL_DT_S)
 
-    with sim, d.MotorPair(bus, (1, 2), 0.008) as motors:
+    with sim, x8.MotorPair(bus, (1, 2), 0.008) as motors:
         motors.start(100)
         loop = d.DeployLoop(motors, ConstantController(), d.TorqueShaper(10.0, 2.5, 1e3),
                             d.Calibration([10.0, 20.0], (1, 1), 2.5), settings)
@@ -250,7 +251,7 @@ def test_crashed_computer_motor_watchdog_cuts_torque():
         return condition()
 
     with sim:
-        motors = d.MotorPair(bus, (1, 2), 0.2)
+        motors = x8.MotorPair(bus, (1, 2), 0.2)
         motors.start(watchdog_ms=60)
         motors.command_current([200, 200])
         assert wait_for(lambda: sim.torque_commands == [1, 1])
@@ -283,7 +284,7 @@ def _frozen_run(speed_too, frozen_ticks=25, max_ticks=60):
     settings = d.LoopSettings(zero_ticks=0, ramp_s=0.1, stale_ticks=10, frozen_ticks=frozen_ticks,
                               arm_angle_max_deg=30.0)
     try:
-        with sim, d.MotorPair(bus, (1, 2), 0.2) as motors:  # 0.2 s reply timeout: a stalled VM loses no tick
+        with sim, x8.MotorPair(bus, (1, 2), 0.2) as motors:  # 0.2 s reply timeout: a stalled VM loses no tick
             # two strides into the walk (its 1 s fade-in over), at phase 0: the right hip at its fastest, 141 deg/s
             clock.t = 2.0 / sim.stride_hz
             motors.start(1000)
@@ -386,7 +387,7 @@ def test_sigint_fades_out_then_switches_both_motors_off(sigs, tmp_path, capsys):
         assert int(rows[-1]["tick"]) <= sent_at_tick[1] + 2
         assert len(fade) < n_fade - 1
     # Fade end: 0x80 in the same tick as the last 0xA1; a second Ctrl-C or a stall: at the next tick's poll.
-    polls = 0 if len(sigs) == 1 and not cut_by_stall else 2 * len(d.POLL_COMMANDS)
+    polls = 0 if len(sigs) == 1 and not cut_by_stall else 2 * len(x8.POLL_COMMANDS)
     assert_switched_off_right_after_last_torque_frame(frames, polls_between_max=polls)
     assert set(result.sim.off_received[-4:]) == {1, 2}
     captured = capsys.readouterr()
@@ -497,7 +498,7 @@ def test_zero_controller_is_the_no_assist_condition(tmp_path):
     assert result.exit_code == 0
     assert all(float(r["tau_r_nm"]) == 0 and float(r["tau_l_nm"]) == 0 for r in rows)
     a1 = [m for m in frames if m.arbitration_id in (0x141, 0x142) and m.data[0] == 0xA1]
-    assert a1 and all(bytes(m.data) == d.encode_torque(0.0) for m in a1)
+    assert a1 and all(bytes(m.data) == x8.encode_torque(0.0) for m in a1)
 
 
 def test_calibrate_prints_the_standing_zero(capsys):
@@ -551,7 +552,7 @@ def test_simulated_wearer_stands_until_armed_however_much_time_passes(walk_after
                                        walk_after=walk_after, walk_after_polls=4, clock=clock)
     bus = can.Bus(interface="virtual", channel=sniffer.channel)
     try:
-        with sim, d.MotorPair(bus, (1, 2), 0.2) as motors:
+        with sim, x8.MotorPair(bus, (1, 2), 0.2) as motors:
             motors.start(1000)
             for t in (0.0, 1.0, 60.0):  # three polls, however far apart
                 clock.t = t

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import deploy_exo as d
+import x8_motors as x8
 from test_deploy_safety import FakeMotors, ScriptedController
 
 
@@ -27,7 +28,7 @@ class StandingMotors(FakeMotors):
 
     def poll(self):
         self.k += 1
-        out = [d.MotorSample(angle_counts=self.angle_counts + (self.k % 3), speed_dps=0, iq_a=0.0, temp_c=30,
+        out = [x8.MotorSample(angle_counts=self.angle_counts + (self.k % 3), speed_dps=0, iq_a=0.0, temp_c=30,
                              voltage_v=48.0, error_flags=0) for _ in (0, 1)]
         return [s if ok else None for s, ok in zip(out, self.answering)]
 
@@ -172,7 +173,7 @@ def test_soft_start_comes_before_the_rate_limit():
 # ---- CAN reply handling ------------------------------------------------------------------------------------
 def _pair(channel):
     bus = can.Bus(interface="virtual", channel=channel)
-    return bus, d.MotorPair(bus, (1, 2), 0.004)
+    return bus, x8.MotorPair(bus, (1, 2), 0.004)
 
 
 def test_replies_return_by_their_deadline_on_a_babbling_bus(monkeypatch):
@@ -182,15 +183,15 @@ def test_replies_return_by_their_deadline_on_a_babbling_bus(monkeypatch):
     # the module's clock advances 0.1 ms per reading, whatever the host does: the deadline is counted in
     # frames read, so a stalled test process cannot make it look missed (or kept)
     fake_now = itertools.count()
-    monkeypatch.setattr(d, "time", types.SimpleNamespace(perf_counter=lambda: next(fake_now) * 1e-4))
+    monkeypatch.setattr(x8, "time", types.SimpleNamespace(perf_counter=lambda: next(fake_now) * 1e-4))
     n_queued = 20000
     try:
         # a motor left in active-reply mode (or a second tool on the bus): 20 000 unwanted replies queued
-        frame = can.Message(arbitration_id=d.reply_id(1), data=bytes([0x9A, 0, 0, 0, 0, 0, 0, 0]),
+        frame = can.Message(arbitration_id=x8.reply_id(1), data=bytes([0x9A, 0, 0, 0, 0, 0, 0, 0]),
                             is_extended_id=False)
         for _ in range(n_queued):
             talker.send(frame)
-        got = motors._replies({(0, d.CMD_READ_ANGLE)}, 0.004)
+        got = motors._replies({(0, x8.CMD_READ_ANGLE)}, 0.004)
         left = 0
         while bus.recv(timeout=0.0) is not None:
             left += 1
@@ -207,8 +208,8 @@ def test_a_late_reply_from_an_earlier_tick_is_not_taken_as_fresh():
     other = can.Bus(interface="virtual", channel=channel)
     try:
         # replies of motor 1 to all three polls, arriving before this tick's poll (i.e. late ones)
-        for cmd in d.POLL_COMMANDS:
-            other.send(can.Message(arbitration_id=d.reply_id(1), data=bytes([cmd, 30, 0, 0, 0, 0, 0, 0]),
+        for cmd in x8.POLL_COMMANDS:
+            other.send(can.Message(arbitration_id=x8.reply_id(1), data=bytes([cmd, 30, 0, 0, 0, 0, 0, 0]),
                                    is_extended_id=False))
         time.sleep(0.01)
         samples = motors.poll()  # nobody answers this tick's requests
@@ -227,10 +228,10 @@ def test_a_motor_that_does_not_accept_the_watchdog_value_stops_the_start():
     def answer():
         while not stop.is_set():
             msg = responder.recv(timeout=0.01)
-            if msg is None or msg.arbitration_id not in (d.request_id(1), d.request_id(2)):
+            if msg is None or msg.arbitration_id not in (x8.request_id(1), x8.request_id(2)):
                 continue
             data = bytearray(msg.data)
-            if data[0] == d.CMD_SET_WATCHDOG:
+            if data[0] == x8.CMD_SET_WATCHDOG:
                 data[4:8] = (500).to_bytes(4, "little")  # echoes 500 ms, not what was asked
             responder.send(can.Message(arbitration_id=msg.arbitration_id + 0x100, data=bytes(data),
                                        is_extended_id=False))
@@ -238,7 +239,7 @@ def test_a_motor_that_does_not_accept_the_watchdog_value_stops_the_start():
     th = threading.Thread(target=answer, daemon=True)
     th.start()
     try:
-        with pytest.raises(d.SetupError, match="watchdog to 500 ms"):
+        with pytest.raises(x8.SetupError, match="watchdog to 500 ms"):
             motors.start(100)
     finally:
         stop.set()

@@ -14,6 +14,7 @@ import pytest
 
 import deploy_exo as d
 import deploy_sim
+import x8_motors as x8
 from test_deploy_faults import dry_args, read_log
 
 _channels = itertools.count()
@@ -21,7 +22,7 @@ _channels = itertools.count()
 
 def junk(kind: str, motor_id: int, cmd: int) -> can.Message:
     """One frame of ``kind`` that looks like motor ``motor_id``'s reply to ``cmd`` but is not one."""
-    rid, data = d.reply_id(motor_id), bytes([cmd, 0x32, 0x64, 0, 0xF4, 0x01, 0x2D, 0])
+    rid, data = x8.reply_id(motor_id), bytes([cmd, 0x32, 0x64, 0, 0xF4, 0x01, 0x2D, 0])
     if kind == "remote":  # cansend can0 241#R
         return can.Message(arbitration_id=rid, is_remote_frame=True, dlc=8, is_extended_id=False)
     if kind == "remote_dlc0":
@@ -39,7 +40,7 @@ def junk(kind: str, motor_id: int, cmd: int) -> can.Message:
     if kind == "fd":
         return can.Message(arbitration_id=rid, data=data, is_fd=True, is_extended_id=False)
     if kind == "foreign_id":  # a third motor's reply
-        return can.Message(arbitration_id=d.reply_id(3), data=data, is_extended_id=False)
+        return can.Message(arbitration_id=x8.reply_id(3), data=data, is_extended_id=False)
     raise ValueError(kind)
 
 
@@ -65,10 +66,10 @@ class JunkTalker:
     def _run(self):
         while not self._stop.is_set():
             msg = self.bus.recv(timeout=0.005)
-            if msg is None or msg.arbitration_id not in [d.request_id(m) for m in self.ids] or not msg.data:
+            if msg is None or msg.arbitration_id not in [x8.request_id(m) for m in self.ids] or not msg.data:
                 continue
             cmd = msg.data[0]
-            if cmd in (d.CMD_READ_ANGLE, d.CMD_MOTOR_OFF):  # every tick's poll, and every switch-off
+            if cmd in (x8.CMD_READ_ANGLE, x8.CMD_MOTOR_OFF):  # every tick's poll, and every switch-off
                 self.burst(cmd)
                 self.sent_after[cmd] = self.sent_after.get(cmd, 0) + len(self.ids) * len(self.kinds)
 
@@ -87,7 +88,7 @@ def _with_motors(kind, body):
     loop_bus = can.Bus(interface="virtual", channel=channel)  # no ID filter: every frame reaches _key
     try:
         with deploy_sim.SimulatedX8Motors(channel, (1, 2)) as sim, JunkTalker(channel, [kind]) as talker:
-            motors = d.MotorPair(loop_bus, (1, 2), reply_timeout_s=0.2)  # returns once all replies are in
+            motors = x8.MotorPair(loop_bus, (1, 2), reply_timeout_s=0.2)  # returns once all replies are in
             motors.start(watchdog_ms=200)
             body(motors, sim, talker)
     finally:
@@ -98,7 +99,7 @@ def _with_motors(kind, body):
 def test_polling_ignores_junk(kind):
     def body(motors, sim, talker):
         for _ in range(3):
-            talker.burst(d.CMD_READ_ANGLE)  # queued before the poll: what the poll's drain meets
+            talker.burst(x8.CMD_READ_ANGLE)  # queued before the poll: what the poll's drain meets
             samples = motors.poll()  # junk also answers its requests, racing the real replies
             assert all(s is not None for s in samples)
             assert [s.temp_c for s in samples] == [sim.temp_c] * 2  # the motors' replies, not the junk (0x32)
@@ -110,7 +111,7 @@ def test_polling_ignores_junk(kind):
 def test_switching_off_ignores_junk(kind):
     def body(motors, sim, talker):
         motors.command_current([50, -50])
-        talker.burst(d.CMD_MOTOR_OFF)  # queued ahead of the acknowledgements
+        talker.burst(x8.CMD_MOTOR_OFF)  # queued ahead of the acknowledgements
         acks = motors.motors_off(wait_for_ack_s=0.2)  # junk also answers the 0x80 requests
         assert acks == [True, True] and motors.off_acknowledged == [True, True]
         assert not any(sim.enabled) and sorted(sim.off_received[-2:]) == [1, 2]
@@ -127,15 +128,15 @@ def test_dry_run_with_junk_on_the_bus_runs_and_switches_off_cleanly(tmp_path, ca
     assert result.loop.faults == [] and result.loop.internal_error_traceback is None
     assert result.loop.state is d.LoopState.OFF and result.loop.cause == "duration"
     assert result.summary["off_acknowledged"] == {"right": True, "left": True}
-    assert talker.sent_after[d.CMD_READ_ANGLE] > 0 and talker.sent_after[d.CMD_MOTOR_OFF] > 0
+    assert talker.sent_after[x8.CMD_READ_ANGLE] > 0 and talker.sent_after[x8.CMD_MOTOR_OFF] > 0
     rows = read_log(args.log)
     assert any(r["state"] == "assist" for r in rows) and rows[-1]["state"] == "off"
     assert "Traceback" not in capsys.readouterr().err
 
 
 def test_a_junk_frame_is_never_taken_for_a_reply():
-    motors = d.MotorPair(None, (1, 2), reply_timeout_s=0.01)
+    motors = x8.MotorPair(None, (1, 2), reply_timeout_s=0.01)
     for kind in JUNK_KINDS:
-        assert motors._key(junk(kind, 1, d.CMD_READ_ANGLE)) is None, kind
-    good = can.Message(arbitration_id=d.reply_id(2), data=bytes([d.CMD_READ_ANGLE] + [0] * 7), is_extended_id=False)
-    assert motors._key(good) == (1, d.CMD_READ_ANGLE)
+        assert motors._key(junk(kind, 1, x8.CMD_READ_ANGLE)) is None, kind
+    good = can.Message(arbitration_id=x8.reply_id(2), data=bytes([x8.CMD_READ_ANGLE] + [0] * 7), is_extended_id=False)
+    assert motors._key(good) == (1, x8.CMD_READ_ANGLE)

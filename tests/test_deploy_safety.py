@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import deploy_exo as d
+import x8_motors as x8
 from exo_contract import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
 
 any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
@@ -39,9 +40,9 @@ def test_commanded_torque_never_exceeds_limit(limit, kt, rate, outputs):
 @given(limit=limits, kt=kts)
 def test_largest_current_is_within_limit(limit, kt):
     n = d.max_current_counts(limit, kt)
-    assert 0 <= n <= d.INT16_MAX
+    assert 0 <= n <= x8.INT16_MAX
     assert d.torque_of_counts(n, kt) <= limit
-    assert d.torque_of_counts(n + 1, kt) > limit or n == d.INT16_MAX
+    assert d.torque_of_counts(n + 1, kt) > limit or n == x8.INT16_MAX
 
 
 class FakeMotors:
@@ -50,7 +51,7 @@ class FakeMotors:
     ids = (1, 2)
 
     def __init__(self):
-        self.sample = d.MotorSample(angle_counts=0, speed_dps=10, iq_a=0.0, temp_c=30, voltage_v=48.0, error_flags=0)
+        self.sample = x8.MotorSample(angle_counts=0, speed_dps=10, iq_a=0.0, temp_c=30, voltage_v=48.0, error_flags=0)
         self.commands, self.offs, self.k = [], 0, 0
 
     def poll(self):
@@ -142,7 +143,7 @@ def test_zero_limit_means_zero_torque():
 # ---- the checks ----
 def sample(**kw):
     base = dict(angle_counts=0, speed_dps=0, iq_a=0.0, temp_c=30, voltage_v=48.0, error_flags=0)
-    return d.MotorSample(**{**base, **kw})
+    return x8.MotorSample(**{**base, **kw})
 
 
 def test_stale_replies_after_consecutive_misses_only():
