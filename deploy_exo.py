@@ -1,6 +1,7 @@
 """The device program: the trained SMAT exo policy on the hip exoskeleton, a 50 Hz CAN loop for two MyActuator X8-25.
 
-One tick, every CONTROL_DT_S = 0.02 s on absolute deadlines (``RealTimeLoop``); its body is ``DeployLoop._step``:
+One tick, every CONTROL_DT_S = 0.02 s on absolute deadlines (``RealTimeLoop``); its body is ``DeployLoop._step``
+(a name without a module is this file's):
 
     1. read replies     x8_motors.MotorPair.poll: both motors' multi-turn angle (0x92), speed and current (0x9C),
                         status (0x9A)
@@ -8,36 +9,39 @@ One tick, every CONTROL_DT_S = 0.02 s on absolute deadlines (``RealTimeLoop``); 
                         a frozen encoder; at arming, the standing pose (FAULT_CODES)
     3. observation      Calibration.hip_state: hip angle and velocity, flexion positive; the policy's ExoObsHistory
                         makes the 18 numbers it was trained on (exo_contract, order EXO_OBS_LAYOUT)
-    4. policy           PolicyController (ExoPolicy in NumPy), DofcController (Lim et al. 2019) or ZeroController -> u
+    4. policy           PolicyController (exo_contract.ExoPolicy, NumPy), DofcController (Lim et al. 2019) or
+                        ZeroController -> u
     5. torque shaping   TorqueShaper: reject NaN/inf -> clip to [-1, 1] -> x limit -> soft start / fade -> rate limit
                         -> current = tau / K_T -> clamp, so the torque never exceeds --limit whatever u is
     6. send             x8_motors.MotorPair.command_current: 0xA1 to both motors
-    7. log              TickLog (a CSV row, written and fsynced by a thread), OperatorDisplay (the terminal)
+    7. log              TickLog (a CSV row, written and fsynced by a thread), deploy_operator.OperatorDisplay (the
+                        terminal)
 
 A fault latches (``DeployLoop._latch``): torque zero, 0x80 to both motors (motor off: freewheel, back-drivable;
 never 0x81, which holds), the cause logged and printed, and only an operator re-arms (``DeployLoop.operator_reset``;
 on the command line: start the program again). The motors' own CAN watchdog (0xB3) is set at start so a crashed
-computer also cuts torque. SIGINT/SIGTERM fade the torque out and switch the motors off; a second one stops at once.
-The motors get 0x80 on every exit path (``MotorPair`` is a context manager).
+computer also cuts torque. SIGINT/SIGTERM fade the torque out and switch the motors off; a second one stops at once
+(``deploy_operator.StopSignals``). The motors get 0x80 on every exit path (``MotorPair`` is a context manager).
 
     python deploy_exo.py --limit 10                     # on the Raspberry Pi: policy, can0, motors 1 and 2
     python deploy_exo.py --limit 10 --dry-run --log run.csv --duration 20   # rehearsal on simulated motors
     python deploy_exo.py --calibrate                    # zero while standing, then check the signs
     python deploy_exo.py --export stage4.pt             # on the training machine (forwards to exo_export.py)
 
-The motors and their CAN protocol are ``x8_motors.py``. This file follows the tick: the safety settings
-(``SAFETY_SETTINGS``: every default and the range ``validate`` allows), the checks, calibration, the controllers,
-the torque pipeline, the log, the loop, the operator's terminal, the scheduling, then the command line and
-``run_session`` (set-up, the loop, motors off).
+The motors and their CAN protocol are ``x8_motors.py``; what the operator answers, sees and reads (the arming
+dialogue, the stop signals, the terminal, the summary, and the loop's states they name) is ``deploy_operator.py``.
+This file follows the tick: the safety settings (``SAFETY_SETTINGS``: every default and the range ``validate``
+allows), the checks, calibration, the controllers, the torque pipeline, the log, the loop, the scheduling, then
+the command line, ``run_session`` (set-up, the loop, motors off) and ``run_calibration`` (``--calibrate``).
 
 Exit status: 0 finished (``--duration`` or an operator stop), 2 bad arguments or set-up error, 3 a fault
 latched, 1 an internal error (a bug; the motors are off and the traceback is printed).
 
 On the device this module needs numpy, python-can and tyro only (``requirements-device.txt``) and imports only
-``x8_motors`` and ``exo_contract`` of the project. ``--dry-run`` runs the same loop against simulated motors on python-can's
-in-process ``virtual`` bus, with the device's arming dialogue, and ``--inject FAULT`` makes one of the faults
-happen: both live in ``deploy_sim.py``, imported on that path only. ``--export`` and a ``.pt`` given as
-``--policy`` import ``exo_export.py`` (torch, the training code) inside their code path.
+``x8_motors``, ``deploy_operator`` and ``exo_contract`` of the project. ``--dry-run`` runs the same loop against
+simulated motors on python-can's in-process ``virtual`` bus, with the device's arming dialogue, and ``--inject
+FAULT`` makes one of the faults happen: both live in ``deploy_sim.py``, imported on that path only. ``--export``
+and a ``.pt`` given as ``--policy`` import ``exo_export.py`` (torch, the training code) inside their code path.
 """
 
 from __future__ import annotations
@@ -45,7 +49,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
-import enum
 import gc
 import itertools
 import logging
@@ -66,6 +69,7 @@ import can
 import numpy as np
 import tyro
 
+from deploy_operator import LoopState, OperatorDisplay, StopSignals, confirm_operator, format_summary, summarize
 from exo_contract import CONTROL_DT_S, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy
 from x8_motors import (
     ANGLE_COUNTS_PER_DEG, INT16_MAX, IQ_COUNTS_PER_A, MOTOR_ID_RANGE, SIDES, X8_25_KT_RANGE_NM_PER_A, MotorPair,
@@ -525,17 +529,8 @@ class TickLog:
 
 
 # --------------------------------------------------------------------------------------------------
-# The loop
+# The loop. Its states (LoopState: zeroing, ramp, assist, fade, fault, off) are deploy_operator's, which shows them.
 # --------------------------------------------------------------------------------------------------
-class LoopState(str, enum.Enum):
-    ZEROING = "zeroing"  # motors off, wearer standing, angles averaged
-    RAMP = "ramp"  # armed, soft-start gain rising 0 -> 1
-    ASSIST = "assist"  # full gain
-    FADE = "fade"  # stop requested, gain falling to 0
-    FAULT = "fault"  # latched: torque zero, motors off, until operator_reset()
-    OFF = "off"  # finished, motors off
-
-
 def seconds_to_ticks(seconds: float, dt_s: float = CONTROL_DT_S) -> int:
     """Whole control ticks in ``seconds`` (at least one)."""
     return max(1, round(seconds / dt_s))
@@ -877,104 +872,6 @@ class DeployLoop:
         return self.state in (LoopState.RAMP, LoopState.ASSIST)
 
 # --------------------------------------------------------------------------------------------------
-# What the operator sees while the loop runs
-# --------------------------------------------------------------------------------------------------
-STATUS_EVERY_S = 1.0  # the status line: at most this often, so a terminal can be read while the wearer walks
-
-
-def _fmt_pair(values: Sequence[float], fmt: str) -> str:
-    return " ".join(f"{side} {'--' if not math.isfinite(v) else format(v, fmt)}" for side, v in zip("RL", values))
-
-
-class OperatorDisplay:
-    """Terminal lines for the operator, on the device and in the dry run alike (the log is unchanged by it):
-
-    * a state line on every transition, ``zeroing`` -> ``standing`` (zero taken) -> ``armed`` (standing pose
-      checked) -> ``ramp`` -> ``assist`` -> ``fade`` -> ``off``, or ``FAULT`` with its cause, and a ``ramp``
-      line when a stall restarts the soft start;
-    * a status line at most every ``status_every_s`` seconds of loop time: commanded and measured torque (hip
-      frame, N·m), hip angle (deg), hip speed (deg/s) and the largest period error since the last one (ms).
-
-    Each line starts with the tick's time (s since the loop started, the log's ``t_s``). Inside ``with`` the lines
-    go through a queue to a printing thread: a terminal that blocks (a paused pager, a full pipe) must not stall
-    the 50 Hz loop. Outside ``with`` they are printed at once (tests, embedding programs)."""
-
-    def __init__(self, out=None, status_every_s: float = STATUS_EVERY_S) -> None:
-        self.out = out or sys.stdout
-        self.status_every_s = status_every_s
-        self._shown_state: Optional[LoopState] = None
-        self._last_status_t = 0.0  # the first status line comes a second after the start
-        self._period_error_max_ms = math.nan
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._thread: Optional[threading.Thread] = None
-
-    def __enter__(self) -> "OperatorDisplay":
-        self._thread = threading.Thread(target=self._run, name="operator-display", daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._queue.put(None)
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)  # a blocked terminal must not hold up the exit
-        self._thread = None
-
-    def _run(self) -> None:
-        while (line := self._queue.get()) is not None:
-            print(line, file=self.out, flush=True)
-
-    def _emit(self, t_s: float, text: str) -> None:
-        line = f"{t_s:8.2f} s  {text}"
-        if self._thread is None:
-            print(line, file=self.out, flush=True)
-        else:
-            self._queue.put(line)
-
-    def after_tick(self, loop: DeployLoop) -> None:
-        """Called by the loop at the end of every tick."""
-        t = loop.t_s
-        for name, detail in loop.notes:
-            self._emit(t, f"{name}: {detail}")
-        if loop.state is not self._shown_state or loop.event:
-            self._emit(t, self._state_line(loop))
-            self._shown_state = loop.state
-        err_ms = abs(loop.period_s - loop.settings.dt_s) * 1e3
-        if math.isfinite(err_ms) and not err_ms <= self._period_error_max_ms:  # (a nan maximum: none yet)
-            self._period_error_max_ms = err_ms
-        if t - self._last_status_t >= self.status_every_s - 1e-9:  # 1e-9: float sums of 20 ms ticks
-            self._emit(t, self._status_line(loop))
-            self._last_status_t, self._period_error_max_ms = t, math.nan
-
-    def _state_line(self, loop: DeployLoop) -> str:
-        st, s, limit = loop.state, loop.settings, loop.shaper.limit_nm
-        if st is LoopState.ZEROING:
-            return (f"zeroing: wearer standing still and upright, motors off ({s.zero_ticks * s.dt_s:g} s of "
-                    "standing zero)")
-        if st is LoopState.RAMP:
-            why = loop.event or ("re-armed by the operator" if self._shown_state is LoopState.FAULT else "")
-            return (f"ramp: torque soft-starts over {s.ramp_s:g} s, limit {limit:g} N·m per hip"
-                    + (f" ({why})" if why else ""))
-        if st is LoopState.ASSIST:
-            return f"assist: full gain, limit {limit:g} N·m per hip"
-        if st is LoopState.FADE:
-            return f"fade: stop ({loop.stop_cause}), torque fading out over {s.fade_s:g} s"
-        if st is LoopState.OFF:
-            return f"off: stopped ({loop.cause or 'done'}), both motors off (0x80)"
-        return f"FAULT: {loop.cause} - torque zero, both motors off (0x80)"
-
-    def _status_line(self, loop: DeployLoop) -> str:
-        cal = loop.calibration
-        measured = [cal.sign[s] * smp.iq_a * cal.kt_nm_per_a if smp else math.nan
-                    for s, smp in enumerate(loop.last_samples)]
-        speed = [float(cal.sign[s] * smp.speed_dps) if smp else math.nan for s, smp in enumerate(loop.last_samples)]
-        angle = np.degrees(loop.hip[:2])  # nan until the standing zero is taken
-        return (f"status {loop.state.value}: torque cmd {_fmt_pair(loop.tau_nm, '+.1f')} N·m, measured "
-                f"{_fmt_pair(measured, '+.1f')} N·m | angle {_fmt_pair(angle, '+.1f')} deg | speed "
-                f"{_fmt_pair(speed, '+.0f')} deg/s | period error max "
-                f"{'--' if not math.isfinite(self._period_error_max_ms) else f'{self._period_error_max_ms:.2f}'} ms")
-
-
-# --------------------------------------------------------------------------------------------------
 # Soft real-time scheduling on absolute deadlines
 # --------------------------------------------------------------------------------------------------
 class RealTimeLoop:
@@ -1206,25 +1103,6 @@ class RunResult:
     summary: dict = dataclasses.field(default_factory=dict)
 
 
-class StopSignals:
-    """SIGINT/SIGTERM ask the loop to fade out; a second signal stops at once. Restores the old handlers."""
-
-    def __init__(self, loop: DeployLoop) -> None:
-        self.loop, self.received = loop, 0
-
-    def _handle(self, signum, frame) -> None:
-        self.received += 1
-        self.loop.request_stop(signal.Signals(signum).name, immediate=self.received > 1)
-
-    def __enter__(self) -> "StopSignals":
-        self._old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for s, handler in self._old.items():
-            signal.signal(s, handler)
-
-
 def build_controller(args: Args):
     if args.controller == "policy":
         try:
@@ -1286,26 +1164,6 @@ def _quiet_pcan_uptime_warning() -> None:
     logger = logging.getLogger("can.pcan")
     if not any(isinstance(f, _NotPcanUptimeWarning) for f in logger.filters):
         logger.addFilter(_NotPcanUptimeWarning())
-
-
-def confirm_operator(args: Args, out=None) -> bool:
-    """An operator at the terminal arms the loop: on the device, and in the dry run so it rehearses the same
-    dialogue (``--yes`` skips it in both)."""
-    if args.yes:
-        return True
-    out = out or sys.stdout
-    if not sys.stdin.isatty():
-        raise SetupError("no operator terminal to confirm arming: run from a terminal, or pass --yes")
-    if args.dry_run:
-        print("Dry run: simulated motors and a scripted wearer; nobody wears the device. The dialogue is the "
-              "device's:", file=out)
-    print("Before arming: e-stop in reach, device fitted, wearer standing still and upright.\n"
-          f"Limit {args.limit_nm:g} N·m per hip, controller {args.controller}.", file=out, flush=True)
-    try:
-        answer = input("Type 'arm' and Enter to zero the angles and start (anything else aborts): ")
-    except EOFError:
-        return False
-    return answer.strip() == "arm"
 
 
 def run_session(args: Args, *, channel: Optional[str] = None, install_signals: bool = True,
@@ -1395,37 +1253,6 @@ def _quiet_garbage_collector():
         yield
     finally:
         gc.unfreeze()
-
-
-def summarize(loop: DeployLoop, timing: RealTimeLoop, motors: MotorPair) -> dict:
-    err = timing.period_error_ms()
-    periods = np.array(timing.periods_s) * 1e3
-    compute = np.array(loop.compute_s) * 1e3
-    return dict(
-        ticks=timing.ticks,
-        period_mean_ms=float(periods.mean()) if periods.size else math.nan,
-        period_error_mean_ms=float(err.mean()) if err.size else math.nan,
-        period_error_p50_ms=float(np.percentile(err, 50)) if err.size else math.nan,
-        period_error_p99_ms=float(np.percentile(err, 99)) if err.size else math.nan,
-        overruns=timing.overruns,
-        compute_mean_ms=float(compute.mean()) if compute.size else math.nan,
-        compute_p99_ms=float(np.percentile(compute, 99)) if compute.size else math.nan,
-        tick_busy_mean_ms=float(np.mean(loop.busy_s) * 1e3) if loop.busy_s else math.nan,
-        tick_busy_p99_ms=float(np.percentile(loop.busy_s, 99) * 1e3) if loop.busy_s else math.nan,
-        faults=[str(f) for f in loop.faults],
-        state=loop.state.value,
-        off_acknowledged=dict(zip(SIDES, motors.off_acknowledged)),
-    )
-
-
-def format_summary(summary: dict) -> str:
-    acks = ", ".join(f"{side} {'acknowledged' if ok else 'NOT acknowledged (its watchdog cuts it)'}"
-                     for side, ok in summary["off_acknowledged"].items())
-    return (f"summary: {summary['ticks']} ticks, period mean {summary['period_mean_ms']:.3f} ms, "
-            f"period error mean {summary['period_error_mean_ms']:.3f} ms / p99 {summary['period_error_p99_ms']:.3f} ms, "
-            f"overruns {summary['overruns']}, compute mean {summary['compute_mean_ms']:.3f} ms / "
-            f"p99 {summary['compute_p99_ms']:.3f} ms, faults: {'; '.join(summary['faults']) or 'none'}; "
-            f"motor off: {acks}")
 
 
 def run_calibration(args: Args, *, channel: Optional[str] = None, out=None) -> int:

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 import deploy_exo as d
+import deploy_operator as op
 import deploy_sim
 import x8_motors as x8
 from exo_contract import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
@@ -140,7 +141,7 @@ def test_injected_fault_latches_zero_torque_and_motors_off(fault, tmp_path, caps
     result, frames, rows = run_dry(args)
 
     assert result.exit_code == 3
-    assert result.loop.state is d.LoopState.FAULT and result.loop.fault.code == fault  # latched
+    assert result.loop.state is op.LoopState.FAULT and result.loop.fault.code == fault  # latched
     k = result.injector.injected_at_tick
     lo, hi = expected_detection(fault, rows, k, args)
     last = rows[-1]
@@ -206,7 +207,7 @@ def test_fault_stays_latched_until_an_operator_resets(tmp_path):
         loop = d.DeployLoop(motors, ConstantController(), d.TorqueShaper(10.0, 2.5, 1e3),
                             d.Calibration([10.0, 20.0], (1, 1), 2.5), settings)
         ticks(loop, 10)
-        assert loop.state is d.LoopState.ASSIST and np.allclose(loop.commanded_torque_nm, [5.0, -5.0])
+        assert loop.state is op.LoopState.ASSIST and np.allclose(loop.commanded_torque_nm, [5.0, -5.0])
         with pytest.raises(RuntimeError):
             loop.operator_reset()  # nothing to reset
 
@@ -215,22 +216,22 @@ def test_fault_stays_latched_until_an_operator_resets(tmp_path):
             ticks(loop, 1)
             if loop.fresh[1]:
                 break
-            assert loop.state is d.LoopState.ASSIST
-        assert loop.state is d.LoopState.FAULT and loop.fault.code == "over_temperature"
+            assert loop.state is op.LoopState.ASSIST
+        assert loop.state is op.LoopState.FAULT and loop.fault.code == "over_temperature"
         assert np.all(loop.commanded_torque_nm == 0) and not any(sim.enabled)
         a1_at_fault = list(sim.torque_commands)
         sim.clear_faults()  # the cause goes away ...
         ticks(loop, 10)
-        assert loop.state is d.LoopState.FAULT  # ... and the fault stays: no automatic re-arm
+        assert loop.state is op.LoopState.FAULT  # ... and the fault stays: no automatic re-arm
         assert sim.torque_commands == a1_at_fault and not any(sim.enabled)
 
         loop.operator_reset()
         ticks(loop, 1)
-        assert loop.state is d.LoopState.RAMP  # fresh soft start
+        assert loop.state is op.LoopState.RAMP  # fresh soft start
         assert sim.torque_commands == [n + 1 for n in a1_at_fault] and all(sim.enabled)
         assert 0 < abs(loop.commanded_torque_nm[0]) < 5.0
         ticks(loop, 10)
-        assert loop.state is d.LoopState.ASSIST
+        assert loop.state is op.LoopState.ASSIST
     bus.shutdown()
     frames = sniffer.frames()
     assert requests(frames, 0x80).count(0x141) >= 3 and requests(frames, 0x80).count(0x142) >= 3
@@ -340,13 +341,13 @@ def _signal_when_assisting(sigs, armed_ticks):
 
     def wait_and_signal():
         if not wait_for(lambda: isinstance(getattr(signal.getsignal(signal.SIGINT), "__self__", None),
-                                           d.StopSignals)):
+                                           op.StopSignals)):
             return
         loop = signal.getsignal(signal.SIGINT).__self__.loop
-        if not wait_for(lambda: loop.state is d.LoopState.ASSIST and loop.armed_ticks >= armed_ticks):
+        if not wait_for(lambda: loop.state is op.LoopState.ASSIST and loop.armed_ticks >= armed_ticks):
             return
         for i, sig in enumerate(sigs):
-            if i and not wait_for(lambda: loop.state is d.LoopState.FADE):  # the first one is in effect
+            if i and not wait_for(lambda: loop.state is op.LoopState.FADE):  # the first one is in effect
                 return
             sent_at_tick.append(loop.tick_index)
             os.kill(os.getpid(), sig)
@@ -364,7 +365,7 @@ def test_sigint_fades_out_then_switches_both_motors_off(sigs, tmp_path, capsys):
     thread.join()
     assert len(sent_at_tick) == len(sigs)
 
-    assert result.exit_code == 0 and result.loop.state is d.LoopState.OFF and result.loop.cause == "SIGINT"
+    assert result.exit_code == 0 and result.loop.state is op.LoopState.OFF and result.loop.cause == "SIGINT"
     assert signal.getsignal(signal.SIGINT) is handler_before  # handlers restored
     fade = [r for r in rows if r["state"] == "fade"]
     assert rows[-1]["state"] == "off" and rows[-1]["cause"] == "SIGINT"

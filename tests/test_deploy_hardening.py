@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import deploy_exo as d
+import deploy_operator as op
 import x8_motors as x8
 from test_deploy_safety import FakeMotors, ScriptedController
 
@@ -49,10 +50,10 @@ def test_stall_longer_than_the_motor_watchdog_soft_starts_again():
     loop = constant_loop(motors)
     for _ in range(20):
         assert loop.tick(0.02)
-    assert loop.state is d.LoopState.ASSIST
+    assert loop.state is op.LoopState.ASSIST
     np.testing.assert_allclose(torque(motors.commands[-1]), [8.0, -8.0], atol=0.03)
     assert loop.tick(0.4)  # 400 ms without a tick: the motors' 100 ms watchdog has cut them out
-    assert loop.state is d.LoopState.RAMP
+    assert loop.state is op.LoopState.RAMP
     first = torque(motors.commands[-1])
     assert np.all(np.abs(first) <= 0.2 * 8.0 + 0.03)  # the first ramp step (gain dt/ramp_s = 0.2), not 8 N m
     for _ in range(3):
@@ -67,12 +68,12 @@ def test_stall_within_the_watchdog_keeps_assisting_and_stall_during_fade_switche
     for _ in range(20):
         loop.tick(0.02)
     loop.tick(0.08)  # late, but the motors are still on: no jump is possible, keep going
-    assert loop.state is d.LoopState.ASSIST
+    assert loop.state is op.LoopState.ASSIST
     loop.request_stop("SIGINT")
     loop.tick(0.02)
-    assert loop.state is d.LoopState.FADE
+    assert loop.state is op.LoopState.FADE
     offs = motors.offs
-    assert loop.tick(0.5) is False and loop.state is d.LoopState.OFF and motors.offs == offs + 1
+    assert loop.tick(0.5) is False and loop.state is op.LoopState.OFF and motors.offs == offs + 1
 
 
 # ---- re-arming --------------------------------------------------------------------------------------------
@@ -91,7 +92,7 @@ def test_operator_reset_waits_for_fresh_readings_from_both_motors():
     for _ in range(6):
         loop.tick(0.02)
     assert len(motors.commands) == sent  # no torque from the right hip's pre-fault reading
-    assert loop.state is d.LoopState.FAULT and loop.fault.code == "stale_reply"
+    assert loop.state is op.LoopState.FAULT and loop.fault.code == "stale_reply"
 
 
 # ---- the zero -----------------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import can
 import pytest
 
 import deploy_exo as d
+import deploy_operator as op
 import deploy_sim
 import x8_motors as x8
 from test_deploy_faults import dry_args, read_log
@@ -126,7 +127,7 @@ def test_dry_run_with_junk_on_the_bus_runs_and_switches_off_cleanly(tmp_path, ca
         result = d.run_session(args, channel=channel, install_signals=False)
     assert result.exit_code == 0, result.message
     assert result.loop.faults == [] and result.loop.internal_error_traceback is None
-    assert result.loop.state is d.LoopState.OFF and result.loop.cause == "duration"
+    assert result.loop.state is op.LoopState.OFF and result.loop.cause == "duration"
     assert result.summary["off_acknowledged"] == {"right": True, "left": True}
     assert talker.sent_after[x8.CMD_READ_ANGLE] > 0 and talker.sent_after[x8.CMD_MOTOR_OFF] > 0
     rows = read_log(args.log)

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import deploy_exo as d
+import deploy_operator as op
 from test_deploy_faults import dry_args, read_log, run_dry
 from test_deploy_safety import FakeMotors, ScriptedController
 
@@ -69,7 +70,7 @@ def drive(loop, clock, ticks, *, work_s=0.001, stall_at=None, stall_s=0.0, stop_
 def offline_loop(out, motors=None, clock=None, **settings):
     settings = dict(dict(zero_ticks=10, ramp_s=0.1, fade_s=0.1), **settings)
     motors = motors or FakeMotors()
-    display = d.OperatorDisplay(out)  # outside `with`: lines are printed at once
+    display = op.OperatorDisplay(out)  # outside `with`: lines are printed at once
     return d.DeployLoop(motors, ScriptedController([(0.5, -0.5)] * 10_000), d.TorqueShaper(10.0, 2.5, 150.0),
                         d.Calibration([0.0, 0.0], (1, -1), 2.5), d.LoopSettings(**settings), display=display,
                         clock=clock or SteppedClock())
@@ -80,7 +81,7 @@ def test_every_transition_prints_one_state_line_in_order():
     out, clock = io.StringIO(), SteppedClock()
     loop = offline_loop(out, clock=clock)
     drive(loop, clock, 400, stop_at=150)
-    assert loop.state is d.LoopState.OFF and loop.cause == "SIGINT"
+    assert loop.state is op.LoopState.OFF and loop.cause == "SIGINT"
     lines = parse(out.getvalue())
     states = [(t, what, detail) for t, what, detail in lines if not what.startswith("status")]
     assert [w for _, w, _ in states] == ["zeroing", "standing", "armed", "ramp", "assist", "fade", "off"]
@@ -150,7 +151,7 @@ def test_status_while_zeroing_shows_no_angle_yet():
 
 
 def test_a_failing_display_never_stops_the_loop(capsys):
-    class Broken(d.OperatorDisplay):
+    class Broken(op.OperatorDisplay):
         def after_tick(self, loop):
             raise RuntimeError("terminal gone")
 
@@ -160,7 +161,7 @@ def test_a_failing_display_never_stops_the_loop(capsys):
                         display=Broken())
     for _ in range(20):
         assert loop.tick(0.02)
-    assert loop.faults == [] and loop.state is d.LoopState.ASSIST and len(motors.commands) == 20
+    assert loop.faults == [] and loop.state is op.LoopState.ASSIST and len(motors.commands) == 20
     err = capsys.readouterr().err
     assert err.count("operator display failed (RuntimeError: terminal gone)") == 1
 

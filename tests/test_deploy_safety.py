@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import deploy_exo as d
+import deploy_operator as op
 import x8_motors as x8
 from exo_contract import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
 
@@ -98,7 +99,7 @@ def test_loop_never_sends_more_than_the_limit(limit, kt, signs, outputs):
     for counts in motors.commands:
         assert all(abs(d.torque_of_counts(c, kt)) <= limit for c in counts)
     if any(not (math.isfinite(a) and math.isfinite(b)) for a, b in outputs):
-        assert loop.state is d.LoopState.FAULT and loop.fault.code == "non_finite_output"
+        assert loop.state is op.LoopState.FAULT and loop.fault.code == "non_finite_output"
         assert motors.offs >= 1 and np.all(loop.commanded_torque_nm == 0)
 
 
