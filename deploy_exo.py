@@ -1,7 +1,7 @@
 """The device program: the trained SMAT exo policy on the hip exoskeleton, a 50 Hz CAN loop for two MyActuator X8-25.
 
-One tick, every CONTROL_DT_S = 0.02 s on absolute deadlines (``RealTimeLoop``); its body is ``DeployLoop._step``
-(a name without a module is this file's):
+One tick, every CONTROL_DT_S = 0.02 s on absolute deadlines (``realtime_loop.RealTimeLoop``); its body is
+``DeployLoop._step`` (a name without a module is this file's):
 
     1. read replies     x8_motors.MotorPair.poll: both motors' multi-turn angle (0x92), speed and current (0x9C),
                         status (0x9A)
@@ -31,17 +31,18 @@ computer also cuts torque. SIGINT/SIGTERM fade the torque out and switch the mot
 The motors and their CAN protocol are ``x8_motors.py``; what the operator answers, sees and reads (the arming
 dialogue, the stop signals, the terminal, the summary, and the loop's states they name) is ``deploy_operator.py``.
 This file follows the tick: the safety settings (``SAFETY_SETTINGS``: every default and the range ``validate``
-allows), the checks, calibration, the controllers, the torque pipeline, the log, the loop, the scheduling, then
-the command line, ``run_session`` (set-up, the loop, motors off) and ``run_calibration`` (``--calibrate``).
+allows), the checks, calibration, the controllers, the torque pipeline, the log, the loop, then the command line,
+``run_session`` (set-up, the loop, motors off) and ``run_calibration`` (``--calibrate``).
 
 Exit status: 0 finished (``--duration`` or an operator stop), 2 bad arguments or set-up error, 3 a fault
 latched, 1 an internal error (a bug; the motors are off and the traceback is printed).
 
 On the device this module needs numpy, python-can and tyro only (``requirements-device.txt``) and imports only
-``x8_motors``, ``deploy_operator`` and ``exo_contract`` of the project. ``--dry-run`` runs the same loop against
-simulated motors on python-can's in-process ``virtual`` bus, with the device's arming dialogue, and ``--inject
-FAULT`` makes one of the faults happen: both live in ``deploy_sim.py``, imported on that path only. ``--export``
-and a ``.pt`` given as ``--policy`` import ``exo_export.py`` (torch, the training code) inside their code path.
+``x8_motors``, ``deploy_operator``, ``realtime_loop`` (the scheduling) and ``exo_contract`` of the project.
+``--dry-run`` runs the same loop against simulated motors on python-can's in-process ``virtual`` bus, with the
+device's arming dialogue, and ``--inject FAULT`` makes one of the faults happen: both live in ``deploy_sim.py``,
+imported on that path only. ``--export`` and a ``.pt`` given as ``--policy`` import ``exo_export.py`` (torch, the
+training code) inside their code path.
 """
 
 from __future__ import annotations
@@ -49,9 +50,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
-import gc
 import itertools
-import logging
 import math
 import os
 import queue
@@ -63,7 +62,7 @@ import traceback
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Callable, Literal, Optional, Sequence
+from typing import TYPE_CHECKING, Annotated, Callable, Literal, Optional, Sequence
 
 import can
 import numpy as np
@@ -71,10 +70,14 @@ import tyro
 
 from deploy_operator import LoopState, OperatorDisplay, StopSignals, confirm_operator, format_summary, summarize
 from exo_contract import CONTROL_DT_S, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy
+from realtime_loop import RealTimeLoop, quiet_garbage_collector, realtime_priority
 from x8_motors import (
     ANGLE_COUNTS_PER_DEG, INT16_MAX, IQ_COUNTS_PER_A, MOTOR_ID_RANGE, SIDES, X8_25_KT_RANGE_NM_PER_A, MotorPair,
-    MotorSample, SendFailed, SetupError, describe_error_flags, describe_motor, reply_id,
+    MotorSample, SendFailed, SetupError, describe_error_flags, describe_motor, quiet_pcan_uptime_warning, reply_id,
 )
+
+if TYPE_CHECKING:  # annotations only: the device never imports the simulator
+    import deploy_sim
 
 # --------------------------------------------------------------------------------------------------
 # Safety settings: each default and the range validate() allows, in this one place. ``Args`` (the command
@@ -761,7 +764,8 @@ class DeployLoop:
                 if not abs(off) <= self.settings.zero_tolerance_deg:
                     return Fault("zeroing_failed", f"{SIDES[side]} standing zero {zero[side]:.1f} deg is "
                                  f"{off:+.1f} deg from the calibrated {ref[side]:.1f} deg (tolerance "
-                                 f"{self.settings.zero_tolerance_deg:g} deg): is the wearer upright, the cuff in place?")
+                                 f"{self.settings.zero_tolerance_deg:g} deg): "
+                                 "is the wearer upright, the cuff in place?")
         self.calibration.zero_deg = zero
         self.state, self.armed_ticks, self._needs_reset = LoopState.RAMP, 0, True
         self.notes.append(("standing", f"zero right {zero[0]:.2f} deg, left {zero[1]:.2f} deg (motor angles); "
@@ -870,45 +874,6 @@ class DeployLoop:
     def armed(self) -> bool:
         """Armed and commanding assistance: the soft start or full gain (not zeroing, fading, faulted or off)."""
         return self.state in (LoopState.RAMP, LoopState.ASSIST)
-
-# --------------------------------------------------------------------------------------------------
-# Soft real-time scheduling on absolute deadlines
-# --------------------------------------------------------------------------------------------------
-class RealTimeLoop:
-    """Calls ``tick(period_s)`` at t0 + k*dt; a late tick counts an overrun and skips missed slots (no burst)."""
-
-    def __init__(self, dt_s: float = CONTROL_DT_S, clock: Callable[[], float] = time.perf_counter,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
-        self.dt_s, self.clock, self.sleep = dt_s, clock, sleep
-        self.periods_s: list[float] = []
-        self.overruns = 0
-        self.ticks = 0
-
-    def run(self, tick: Callable[[float], bool]) -> None:
-        t0 = self.clock()
-        k, last_start = 0, None
-        while True:
-            deadline = t0 + k * self.dt_s
-            now = self.clock()
-            if now < deadline:
-                self.sleep(deadline - now)
-                now = self.clock()
-            period = math.nan if last_start is None else now - last_start
-            if last_start is not None:
-                self.periods_s.append(period)
-            last_start = now
-            self.ticks += 1
-            if not tick(period):
-                return
-            k += 1
-            end = self.clock()
-            if end > t0 + k * self.dt_s:
-                self.overruns += 1
-                k = math.floor((end - t0) / self.dt_s) + 1
-
-    def period_error_ms(self) -> np.ndarray:
-        return np.abs(np.array(self.periods_s) - self.dt_s) * 1e3
-
 
 # --------------------------------------------------------------------------------------------------
 # Command line
@@ -1075,8 +1040,12 @@ def validate(args: Args) -> None:
         if not (math.isfinite(args.inject_at_s) and args.inject_at_s >= 0):
             raise ConfigError(f"--inject-at must be a non-negative number of seconds, got {args.inject_at_s}")
     if args.controller == "policy" and running and not args.policy.exists():
-        raise ConfigError(f"exo policy file not found: {args.policy} (export one with "
-                          f"'python deploy_exo.py --export stage4.pt --policy {args.policy}')")
+        # name the main job's outputs (run_smat.sh writes smat_run/), so following the hint does not fail again
+        found = Path("smat_run/exo_policy.npz")
+        hint = (f"the main job's export is {found}: pass --policy {found}" if found.exists() and found != args.policy
+                else f"export one with 'python deploy_exo.py --export smat_run/stage4.pt --policy {args.policy}', "
+                     "smat_run/ being the main job's outputs")
+        raise ConfigError(f"exo policy file not found: {args.policy} ({hint})")
 
 
 def _check_limit(limit_nm: float) -> None:
@@ -1130,7 +1099,7 @@ def open_bus(args: Args,
         import deploy_sim  # the simulated motors: a dry run's only, so the device never loads them
         return deploy_sim.open_dry_run(args, channel, filters)
     if args.interface == "pcan":
-        _quiet_pcan_uptime_warning()
+        quiet_pcan_uptime_warning()
     try:
         bus = can.Bus(interface=args.interface, channel=args.channel, bitrate=args.bitrate, can_filters=filters)
     except (OSError, can.CanError, ValueError, ImportError) as exc:
@@ -1149,21 +1118,6 @@ def open_motors(stack: contextlib.ExitStack, args: Args,
     if sim is not None:
         stack.enter_context(sim)  # entered before the motors, so it still hears their final 0x80
     return stack.enter_context(MotorPair(bus, (args.right_id, args.left_id), args.reply_timeout_ms / 1e3)), sim
-
-
-class _NotPcanUptimeWarning(logging.Filter):
-    """Drops python-can's import-time PCAN warning that, without the optional ``uptime`` package, frame
-    timestamps count from boot rather than from the epoch. This program never reads frame timestamps (it times
-    replies on its own clock), so the warning says nothing about this run and only alarms the operator."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return "uptime library not available" not in record.getMessage()
-
-
-def _quiet_pcan_uptime_warning() -> None:
-    logger = logging.getLogger("can.pcan")
-    if not any(isinstance(f, _NotPcanUptimeWarning) for f in logger.filters):
-        logger.addFilter(_NotPcanUptimeWarning())
 
 
 def run_session(args: Args, *, channel: Optional[str] = None, install_signals: bool = True,
@@ -1214,7 +1168,7 @@ def run_session(args: Args, *, channel: Optional[str] = None, install_signals: b
         print(f"deploy_exo: {'dry run, simulated motors' if sim else args.interface + ' ' + args.channel}, "
               f"controller {args.controller}, limit {args.limit_nm:g} N·m, motors {motors.ids}; "
               f"{'zeroing - stand still' if args.zero_on_start else 'armed'}", file=out, flush=True)
-        with StopSignals(loop) if install_signals else contextlib.nullcontext(), _quiet_garbage_collector():
+        with StopSignals(loop) if install_signals else contextlib.nullcontext(), quiet_garbage_collector():
             timing.run(loop.tick)  # every 20 ms until off or a fault; one tick's body: DeployLoop._step
     # Out of the with block: motors got 0x80 again, the log is closed, the simulated motors stopped.
     result.summary = summarize(loop, timing, motors)
@@ -1224,35 +1178,6 @@ def run_session(args: Args, *, channel: Optional[str] = None, install_signals: b
     else:
         result.message = f"stopped ({loop.cause or 'done'}), both motors off (0x80)"
     return result
-
-
-@contextlib.contextmanager
-def realtime_priority(priority: int):
-    """SCHED_FIFO for the calling thread (the loop) while inside; 0 leaves the scheduling alone."""
-    if priority == 0:
-        yield
-        return
-    try:
-        old = (os.sched_getscheduler(0), os.sched_getparam(0))
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError) as exc:
-        raise SetupError(f"cannot run the loop at SCHED_FIFO priority {priority}: {exc} "
-                         "(run as root or grant CAP_SYS_NICE, or leave --realtime-priority at 0)") from None
-    try:
-        yield
-    finally:
-        os.sched_setscheduler(0, *old)
-
-
-@contextlib.contextmanager
-def _quiet_garbage_collector():
-    """Move what set-up allocated out of the collector's view, so its passes stay short during the loop."""
-    gc.collect()
-    gc.freeze()
-    try:
-        yield
-    finally:
-        gc.unfreeze()
 
 
 def run_calibration(args: Args, *, channel: Optional[str] = None, out=None) -> int:

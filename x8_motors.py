@@ -16,6 +16,7 @@ python-can only and imports nothing of the project.
 
 from __future__ import annotations
 
+import logging
 import math
 import struct
 import time
@@ -328,3 +329,18 @@ class MotorPair:
 
 def describe_motor(side: int, motor_ids: Sequence[int]) -> str:
     return f"{SIDES[side]} motor (id {motor_ids[side]})"
+
+
+class NotPcanUptimeWarning(logging.Filter):
+    """Drops python-can's import-time PCAN warning that, without the optional ``uptime`` package, frame
+    timestamps count from boot rather than from the epoch. This program never reads frame timestamps (it times
+    replies on its own clock), so the warning says nothing about this run and only alarms the operator."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "uptime library not available" not in record.getMessage()
+
+
+def quiet_pcan_uptime_warning() -> None:
+    logger = logging.getLogger("can.pcan")
+    if not any(isinstance(f, NotPcanUptimeWarning) for f in logger.filters):
+        logger.addFilter(NotPcanUptimeWarning())

@@ -57,7 +57,7 @@ def test_the_blocker_blocks(device_env, tmp_path):
     for module in BLOCKED[:5] + ("smat_env", "smat_nets"):
         code, _, err = finish(run(device_env, "-c", f"import {module}", cwd=tmp_path))
         assert code == 1 and "blocked by the test: the device has no" in err, module
-    device_modules = "numpy, can, tyro, exo_contract, x8_motors, deploy_operator, deploy_exo"
+    device_modules = "numpy, can, tyro, exo_contract, x8_motors, realtime_loop, deploy_operator, deploy_exo"
     code, _, err = finish(run(device_env, "-c", f"import {device_modules}", cwd=tmp_path))
     assert code == 0, err
 
@@ -117,7 +117,7 @@ sys.exit(code)
 
 def test_the_device_path_loads_neither_the_simulator_nor_the_export(device_env, tmp_path):
     """A run on the device (here a bus that opens, with no motor answering) parses the command line, builds the
-    controller, opens the bus and starts the motors with deploy_exo, x8_motors, deploy_operator and exo_contract
+    controller, opens the bus and starts the motors with deploy_exo, x8_motors, realtime_loop, deploy_operator and exo_contract
     only: deploy_sim is the dry run's, exo_export the training side's. The dry run beside it shows that the listing
     does see deploy_sim."""
     device = run(device_env, "-c", LOADED_PROJECT_MODULES, "--limit", "5", "--controller", "dofc", "--yes",
@@ -126,10 +126,10 @@ def test_the_device_path_loads_neither_the_simulator_nor_the_export(device_env, 
               "--duration", "0.2", "--zero-s", "0.2", "--ramp-s", "0.2", "--stale-ticks", "10", cwd=tmp_path)
     code, out, err = finish(device)
     assert code == 2 and "right motor (id 1) did not answer 0xB3" in err, err
-    assert "project modules loaded: ['deploy_exo', 'deploy_operator', 'exo_contract', 'x8_motors']" in out, out
+    assert "project modules loaded: ['deploy_exo', 'deploy_operator', 'exo_contract', 'realtime_loop', 'x8_motors']" in out, out
     code, out, err = finish(dry)
     assert code == 0, err
-    assert ("project modules loaded: ['deploy_exo', 'deploy_operator', 'deploy_sim', 'exo_contract', 'x8_motors']"
+    assert ("project modules loaded: ['deploy_exo', 'deploy_operator', 'deploy_sim', 'exo_contract', 'realtime_loop', 'x8_motors']"
             in out), out
 
 

@@ -20,6 +20,7 @@ import pytest
 
 import deploy_exo as d
 import deploy_operator as op
+import x8_motors as x8
 from test_deploy_faults import dry_args, read_log, run_dry
 from test_deploy_safety import FakeMotors, ScriptedController
 
@@ -238,7 +239,7 @@ def test_pcan_uptime_warning_is_dropped_and_nothing_else():
     assert proc.returncode == 2 and "cannot open pcan channel can0" in proc.stderr
     assert "uptime" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     # the filter drops that one message; other warnings of python-can's PCAN backend still come through
-    keep = d._NotPcanUptimeWarning()
+    keep = x8.NotPcanUptimeWarning()
     record = lambda msg: logging.LogRecord("can.pcan", logging.WARNING, __file__, 1, msg, None, None)  # noqa: E731
     assert not keep.filter(record("uptime library not available, timestamps are relative to boot time"))
     assert keep.filter(record("PCAN channel is busy"))

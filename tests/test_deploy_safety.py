@@ -323,6 +323,19 @@ def test_bad_input_is_refused_with_a_clear_message(argv, message, capsys):
     assert message in err and "Traceback" not in err
 
 
+def test_a_missing_policy_hint_names_the_main_jobs_outputs(tmp_path, monkeypatch, capsys):
+    """Following the hint must not give a second error: it names smat_run/ (run_smat.sh's outputs), and the
+    export there when one exists."""
+    monkeypatch.chdir(tmp_path)
+    assert d.main(["--limit", "10"]) == 2
+    assert "--export smat_run/stage4.pt --policy exo_policy.npz" in capsys.readouterr().err
+    (tmp_path / "smat_run").mkdir()
+    (tmp_path / "smat_run" / "exo_policy.npz").write_bytes(b"")
+    assert d.main(["--limit", "10"]) == 2
+    assert "the main job's export is smat_run/exo_policy.npz: pass --policy smat_run/exo_policy.npz" in \
+        capsys.readouterr().err
+
+
 def test_limit_at_the_peak_and_zero_are_accepted():
     for limit in (0.0, 25.0):
         d.validate(d.Args(limit_nm=limit, controller="zero"))
