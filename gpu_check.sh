@@ -2,8 +2,8 @@
 # The GPU check of the MuJoCo Warp backend, for one GPU machine with the project installed
 # (pip install -r requirements.txt -r requirements-gpu.txt, plus a CUDA build of torch; docs/gpu.md):
 # compile Warp's kernels while running the Warp tests on the GPU, then
-#   python bench_env.py --backend warp --num-envs 1024 4096 8192
-#   python bench_train.py throughput --backend warp
+#   python bench/bench_env.py --backend warp --num-envs 1024 4096 8192
+#   python bench/bench_train.py throughput --backend warp
 #   python stage1_gait.py --backend warp ...      (a Stage 1 learning run with the time that is left)
 # writing everything under $OUT (default gpu_out/): gpu_check.log (all output), progress.csv and
 # stage1_curve.png of the learning run, stage1_warp.pt (its checkpoint). The whole run stays inside
@@ -74,10 +74,10 @@ SMAT_WARP_TEST_DEVICE=$DEVICE step "pytest tests/test_warp_env.py on $DEVICE" 30
   python3 -m pytest -q -x -p no:cacheprovider tests/test_warp_env.py
 
 # ---- 2. environment throughput ------------------------------------------------------------------------
-step "bench_env --backend warp" 150 python3 bench_env.py --backend warp --device "$DEVICE" --num-envs "${SIZES[@]}" --warp-steps 100
+step "bench_env --backend warp" 150 python3 bench/bench_env.py --backend warp --device "$DEVICE" --num-envs "${SIZES[@]}" --warp-steps 100
 
 # ---- 3. training throughput: training on the GPU against the Warp env alone, same batch ---------------
-step "bench_train throughput --backend warp" 120 python3 bench_train.py throughput --backend warp --device "$DEVICE"
+step "bench_train throughput --backend warp" 120 python3 bench/bench_train.py throughput --backend warp --device "$DEVICE"
 
 # ---- 4. a Stage 1 learning run with the rest of the budget (checkpoint written every iteration) ----------
 RUN=$(mktemp -d "${TMPDIR:-/tmp}/smat_stage1_warp.XXXXXX")

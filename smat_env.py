@@ -326,7 +326,7 @@ class StageConfig:
     flat where early policies' errors are (1.5-4 rad/s); 1 keeps a gradient out to ~2 rad/s."""
     leg_self_collision: int = 1
     """1: the model's leg-against-leg contacts (25 mesh-mesh pairs femur/tibia/talus/calcaneus, right against
-    left, and their dynamic twins); 0: none, the legs pass through each other (SmatEnv 1.10x the steps/s, bench_env.py [4]; feet,
+    left, and their dynamic twins); 0: none, the legs pass through each other (SmatEnv 1.10x the steps/s, bench/bench_env.py [4]; feet,
     pelvis and trunk still touch the floor). Not in the paper; myolegs26 ships them."""
 
     def __post_init__(self) -> None:
@@ -654,7 +654,7 @@ def build_model(exo_attached: bool, leg_self_collision: bool = True) -> mujoco.M
             act.ctrlrange = [-1.0, 1.0]
             act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
     # Sparse constraint Jacobians: numerically the same solution, measurably faster for this model than
-    # the dense form MuJoCo's "auto" picks below nv = 60 (bench_env.py).
+    # the dense form MuJoCo's "auto" picks below nv = 60 (bench/bench_env.py).
     spec.option.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
     with _quiet_attach_warning():
         return spec.compile()

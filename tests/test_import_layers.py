@@ -1,6 +1,6 @@
 """The project's modules import each other without loops (issue #19, "a ground floor without loops").
 
-Every top-level ``*.py`` of the repository is read with ``ast`` (not imported), and every import of another
+Every top-level ``*.py`` of the repository and of ``bench/`` is read with ``ast`` (not imported), and every import of another
 project module is an edge, those inside functions included: a loop through a function-level import is a
 loop all the same, it only fails later. The one loop allowed is the backend chosen at run time:
 ``smat_env`` hands the vector env to ``smat_warp`` (which builds on smat_env), importing it in one function
@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PROJECT = {p.stem: p for p in sorted(ROOT.glob("*.py"))}
+PROJECT = {p.stem: p for p in sorted(ROOT.glob("*.py")) + sorted(ROOT.glob("bench/*.py"))}
 # (importer, imported) -> the one function that may hold that import; nowhere else, not at module level.
 ALLOWED = {("smat_env", "smat_warp"): "_warp_backend"}
 

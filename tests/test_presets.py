@@ -200,7 +200,7 @@ def test_resume_with_another_preset_is_refused(fast_chain, tmp_path):
 
 
 def test_walks_benchmark_reports_the_goal(fast_chain):
-    out = subprocess.run([sys.executable, str(ROOT / "bench_train.py"), "walks", "--checkpoint",
+    out = subprocess.run([sys.executable, str(ROOT / "bench/bench_train.py"), "walks", "--checkpoint",
                           str(fast_chain / "stage1.pt"), "--episodes", "2", "--seconds", "0.4"],
                          capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=300)
     assert out.returncode == 0, out.stderr

@@ -1,7 +1,7 @@
 """The checkpoints shipped under checkpoints/ (README: a walking human, shipped): each loads with
 ``weights_only``, is the stage its name says, and its deterministic policy walks 1 s from five
 reference-state starts without a fall (the env's own terminations off; a fall = pelvis below 0.70 m). Whether
-it walks 10 s is the benchmark ``python bench_train.py walks --checkpoint checkpoints/stage1.pt``."""
+it walks 10 s is the benchmark ``python bench/bench_train.py walks --checkpoint checkpoints/stage1.pt``."""
 
 from pathlib import Path
 

@@ -1,6 +1,6 @@
 """Environment throughput benchmark (not a test): prints ratios measured in one run on the same model.
 
-    python bench_env.py                  # about 1-2 minutes on 2 cores
+    python bench/bench_env.py                  # about 1-2 minutes on 2 cores
 
 1. Single ``SmatEnv`` steps/s against a bare ``mj_step(nstep=10)`` loop replaying exactly the same
    trajectories (same start states, same controls, resets where the env reset): target ratio >= 0.85.
@@ -13,7 +13,7 @@
 
 Each comparison alternates its two sides ``--repeats`` times and reports the median ratio.
 
-    python bench_env.py --backend warp --num-envs 1024 4096 8192      # on a GPU (device cuda)
+    python bench/bench_env.py --backend warp --num-envs 1024 4096 8192      # on a GPU (device cuda)
 
 The MuJoCo Warp backend (smat_warp.WarpVecEnv): control steps/s per number of worlds (random actions
 drawn on the device, resets included), the share of a step spent outside the 10 physics substeps
@@ -33,7 +33,12 @@ import mujoco.rollout
 import numpy as np
 import tyro
 
-import smat_env
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the project's modules, one folder up
+
+import smat_env  # noqa: E402
 
 
 @dataclass

@@ -1,8 +1,8 @@
 """Benchmark of deploy_exo.py's 50 Hz loop on python-can's virtual bus (simulated X8-25 motors).
 
-    python bench_deploy.py                           # 10 s, the policy controller, random weights
-    python bench_deploy.py --policy exo_policy.npz   # your exported policy
-    python bench_deploy.py --controller dofc --duration-s 30 --realtime-priority 50
+    python bench/bench_deploy.py                           # 10 s, the policy controller, random weights
+    python bench/bench_deploy.py --policy exo_policy.npz   # your exported policy
+    python bench/bench_deploy.py --controller dofc --duration-s 30 --realtime-priority 50
 
 Prints, for the dry-run loop (the same code as on the device, logging to a temporary CSV; the operator's state
 and status lines are made as on the device but not shown, so they cost what they cost there):
@@ -29,8 +29,12 @@ from typing import Literal, Optional
 import numpy as np
 import tyro
 
-import deploy_exo as d
-from exo_contract import EXO_OBS_DIM, ExoPolicy
+import sys
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the project's modules, one folder up
+
+import deploy_exo as d  # noqa: E402
+from exo_contract import EXO_OBS_DIM, ExoPolicy  # noqa: E402
 
 TARGET_PERIOD_P99_MS = 2.0
 TARGET_COMPUTE_MS = 1.0

@@ -1,11 +1,11 @@
 """Training benchmark (not a test): end-to-end PPO throughput and a Stage 1 learning check.
 
-    python bench_train.py throughput      # ~4 min on 2 cores
-    python bench_train.py learning        # ~12 min on 2 cores (8 PPO iterations = 524,288 steps)
-    python bench_train.py fidelity        # ~1 min: the numbers behind the README's fidelity choices
-    python bench_train.py learning --checkpoint stage1.pt   # evaluate a Stage 1 checkpoint instead of training
-    python bench_train.py walks --checkpoint checkpoints/stage1.pt   # does its deterministic policy walk?
-    python bench_train.py compare --run quick=a.pt fast=b.pt           # side-by-side runs as one table
+    python bench/bench_train.py throughput      # ~4 min on 2 cores
+    python bench/bench_train.py learning        # ~12 min on 2 cores (8 PPO iterations = 524,288 steps)
+    python bench/bench_train.py fidelity        # ~1 min: the numbers behind the README's fidelity choices
+    python bench/bench_train.py learning --checkpoint stage1.pt   # evaluate a Stage 1 checkpoint instead of training
+    python bench/bench_train.py walks --checkpoint checkpoints/stage1.pt   # does its deterministic policy walk?
+    python bench/bench_train.py compare --run quick=a.pt fast=b.pt           # side-by-side runs as one table
 
 throughput: stage1_gait.py with the paper's batch (65,536 samples, 4 minibatches of 16384, 20 epochs) for
   ``--iterations`` PPO iterations, its end-to-end steps/s after the first iteration (from progress.csv)
@@ -45,9 +45,11 @@ from typing import Literal, Optional, Union
 import numpy as np
 import tyro
 
-import smat_env
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the project's modules, one folder up
 
-ROOT = Path(__file__).resolve().parent
+import smat_env  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent  # the repository (this file is in bench/)
 
 
 @dataclass
