@@ -27,6 +27,9 @@ import numpy as np
 
 from x8_motors import SIDES, MotorPair, SetupError
 
+# deploy_exo's types (Args, DeployLoop, RealTimeLoop) are named in string annotations only, never imported, not even
+# for type checkers: deploy_exo imports this module, so that would be an import loop (hence the noqa: F821 below).
+
 
 # --------------------------------------------------------------------------------------------------
 # The loop's states: what the operator is shown, and the log's state column
@@ -43,7 +46,7 @@ class LoopState(str, enum.Enum):
 # --------------------------------------------------------------------------------------------------
 # Before the loop: the operator arms it
 # --------------------------------------------------------------------------------------------------
-def confirm_operator(args: "deploy_exo.Args", out=None) -> bool:
+def confirm_operator(args: "deploy_exo.Args", out=None) -> bool:  # noqa: F821 (deploy_exo imports us)
     """An operator at the terminal arms the loop: on the device, and in the dry run so it rehearses the same
     dialogue (``--yes`` skips it in both)."""
     if args.yes:
@@ -69,7 +72,7 @@ def confirm_operator(args: "deploy_exo.Args", out=None) -> bool:
 class StopSignals:
     """SIGINT/SIGTERM ask the loop to fade out; a second signal stops at once. Restores the old handlers."""
 
-    def __init__(self, loop: "deploy_exo.DeployLoop") -> None:
+    def __init__(self, loop: "deploy_exo.DeployLoop") -> None:  # noqa: F821 (deploy_exo imports us)
         self.loop, self.received = loop, 0
 
     def _handle(self, signum, frame) -> None:
@@ -136,7 +139,7 @@ class OperatorDisplay:
         else:
             self._queue.put(line)
 
-    def after_tick(self, loop: "deploy_exo.DeployLoop") -> None:
+    def after_tick(self, loop: "deploy_exo.DeployLoop") -> None:  # noqa: F821 (deploy_exo imports us)
         """Called by the loop at the end of every tick."""
         t = loop.t_s
         for name, detail in loop.notes:
@@ -151,7 +154,7 @@ class OperatorDisplay:
             self._emit(t, self._status_line(loop))
             self._last_status_t, self._period_error_max_ms = t, math.nan
 
-    def _state_line(self, loop: "deploy_exo.DeployLoop") -> str:
+    def _state_line(self, loop: "deploy_exo.DeployLoop") -> str:  # noqa: F821 (deploy_exo imports us)
         st, s, limit = loop.state, loop.settings, loop.shaper.limit_nm
         if st is LoopState.ZEROING:
             return (f"zeroing: wearer standing still and upright, motors off ({s.zero_ticks * s.dt_s:g} s of "
@@ -168,7 +171,7 @@ class OperatorDisplay:
             return f"off: stopped ({loop.cause or 'done'}), both motors off (0x80)"
         return f"FAULT: {loop.cause} - torque zero, both motors off (0x80)"
 
-    def _status_line(self, loop: "deploy_exo.DeployLoop") -> str:
+    def _status_line(self, loop: "deploy_exo.DeployLoop") -> str:  # noqa: F821 (deploy_exo imports us)
         cal = loop.calibration
         measured = [cal.sign[s] * smp.iq_a * cal.kt_nm_per_a if smp else math.nan
                     for s, smp in enumerate(loop.last_samples)]
@@ -183,7 +186,8 @@ class OperatorDisplay:
 # --------------------------------------------------------------------------------------------------
 # After the loop: the summary
 # --------------------------------------------------------------------------------------------------
-def summarize(loop: "deploy_exo.DeployLoop", timing: "deploy_exo.RealTimeLoop", motors: MotorPair) -> dict:
+def summarize(loop: "deploy_exo.DeployLoop",  # noqa: F821 (deploy_exo imports us)
+              timing: "deploy_exo.RealTimeLoop", motors: MotorPair) -> dict:  # noqa: F821 (deploy_exo imports us)
     err = timing.period_error_ms()
     periods = np.array(timing.periods_s) * 1e3
     compute = np.array(loop.compute_s) * 1e3
@@ -208,7 +212,8 @@ def format_summary(summary: dict) -> str:
     acks = ", ".join(f"{side} {'acknowledged' if ok else 'NOT acknowledged (its watchdog cuts it)'}"
                      for side, ok in summary["off_acknowledged"].items())
     return (f"summary: {summary['ticks']} ticks, period mean {summary['period_mean_ms']:.3f} ms, "
-            f"period error mean {summary['period_error_mean_ms']:.3f} ms / p99 {summary['period_error_p99_ms']:.3f} ms, "
+            f"period error mean {summary['period_error_mean_ms']:.3f} ms / "
+            f"p99 {summary['period_error_p99_ms']:.3f} ms, "
             f"overruns {summary['overruns']}, compute mean {summary['compute_mean_ms']:.3f} ms / "
             f"p99 {summary['compute_p99_ms']:.3f} ms, faults: {'; '.join(summary['faults']) or 'none'}; "
             f"motor off: {acks}")

@@ -429,8 +429,8 @@ def velocity_filter_text(settings: Mapping[str, Any]) -> str:
     """One sentence naming the velocity filter (and its settings) ``trial`` used, for tables and captions."""
     method = settings["velocity_filter"]
     if method == "zero-phase":
-        return (f"zero-phase: {ZERO_PHASE_ORDER}nd-order Butterworth low-pass at {settings['zero_phase_cutoff_hz']:g} Hz "
-                "run forward and backward (no lag)")
+        return (f"zero-phase: {ZERO_PHASE_ORDER}nd-order Butterworth low-pass "
+                f"at {settings['zero_phase_cutoff_hz']:g} Hz run forward and backward (no lag)")
     euro = (f"min cutoff {settings['one_euro_min_cutoff_hz']:g} Hz, beta {settings['one_euro_beta']:g}, "
             f"d cutoff {settings['one_euro_d_cutoff_hz']:g} Hz")
     if method == "one-euro-zero-phase":
@@ -442,7 +442,8 @@ def velocity_filter_text(settings: Mapping[str, Any]) -> str:
 
 def _check_trial_args(args: "TrialArgs") -> None:
     if args.velocity_filter not in VELOCITY_FILTERS:
-        raise EvaluationError(f"--velocity-filter {args.velocity_filter!r}: choose one of {', '.join(VELOCITY_FILTERS)}")
+        raise EvaluationError(f"--velocity-filter {args.velocity_filter!r}: "
+                              f"choose one of {', '.join(VELOCITY_FILTERS)}")
     nyquist = 0.5 * LOG_RATE_HZ
     if not (math.isfinite(args.zero_phase_cutoff_hz) and 0 < args.zero_phase_cutoff_hz < nyquist):
         raise EvaluationError(f"--zero-phase-cutoff-hz {args.zero_phase_cutoff_hz}: must lie between 0 and "
@@ -1224,7 +1225,8 @@ def sim_summary(run: dict[str, Any], min_cycles: int) -> dict[str, Any]:
     }
     for side in "rl":
         for mus in SIM_HIP_MUSCLES:
-            out["hip_activation"][f"{mus}_{side}"] = float(run["act"][:, smat_env.MUSCLES.index(f"{mus}_{side}")].mean())
+            name = f"{mus}_{side}"
+            out["hip_activation"][name] = float(run["act"][:, smat_env.MUSCLES.index(name)].mean())
     for side in "rl":
         ok = enough[side]
         out[f"toe_off_pct_{side}"] = stats(toe_off_pcts(cycles[side])) if ok else None
@@ -1329,8 +1331,9 @@ def _gait_axes_plot(ax: Any, runs: dict[str, dict], key: str, ylabel: str, title
         run = res["run"]
         if prof is not None:
             for side, ls in (("r", "-"), ("l", "--")):
-                plot_mean_band(ax, prof[side]["pct"], scale * prof[side][f"{key}_mean"], scale * prof[side][f"{key}_sd"],
-                               color, f"{label} ({side}, {prof[side]['n']} cycles)", linestyle=ls, linewidth=1.5)
+                plot_mean_band(ax, prof[side]["pct"], scale * prof[side][f"{key}_mean"],
+                               scale * prof[side][f"{key}_sd"], color, f"{label} ({side}, {prof[side]['n']} cycles)",
+                               linestyle=ls, linewidth=1.5)
             ax.axvline(prof["r"]["toe_off_pct"], color=color, linestyle=":", linewidth=1)
             ax.set_xlim(0, 100)
             if reference and i == 0 and key in run["reference_cycle"]:
@@ -1431,7 +1434,8 @@ def sim_figures(runs: dict[str, dict]) -> dict[str, Figure]:
         figs["fig3_stage4_profiles"] = fig
     act = {k: v for k, v in runs.items() if k in ("Stage 2", "Stage 4")}
     if act:
-        fig, axes = new_figure(4, 1, size_in=(6.4, 8.0), title=_fig_title("Fig. 4 — hip muscle activation, Stage 2 vs 4", act))
+        fig, axes = new_figure(4, 1, size_in=(6.4, 8.0),
+                               title=_fig_title("Fig. 4 — hip muscle activation, Stage 2 vs 4", act))
         for ax, (letter, mus) in zip(axes[:, 0], zip("abcd", SIM_HIP_MUSCLES)):
             _gait_axes_plot(ax, act, mus, "Activation (–)", f"({letter}) {mus}")
         _xlabel(axes[-1, 0], act)
@@ -1482,13 +1486,15 @@ def sim_markdown(result: dict[str, Any]) -> str:
                      "rollout does not walk; averaged over falls and restarts, the pelvis speed is mostly the "
                      "reference-state start (kept in the JSON as `mean_speed_all_samples_m_s`).\n")
     if "activation_note" in result:
-        lines += ["\n## Right hip muscle activation, Stage 2 → Stage 4 (paper Fig. 4)\n\n", result["activation_note"], "\n"]
+        lines += ["\n## Right hip muscle activation, Stage 2 → Stage 4 (paper Fig. 4)\n\n",
+                  result["activation_note"], "\n"]
     if "activation_change_pct" in result:
         ch = result["activation_change_pct"]
         rows = [[m, fmt_num(runs["Stage 2"]["summary"]["hip_activation"][f"{m}_r"], 3),
                  fmt_num(runs["Stage 4"]["summary"]["hip_activation"][f"{m}_r"], 3), fmt_num(ch[m], 1),
                  fmt_num(PAPER_SIM["hip_activation_change_pct"][m], 1)] for m in SIM_HIP_MUSCLES]
-        rows.append(["mean of the four", "", "", fmt_num(ch["mean"], 1), fmt_num(PAPER_SIM["hip_activation_change_pct"]["mean"], 1)])
+        rows.append(["mean of the four", "", "", fmt_num(ch["mean"], 1),
+                     fmt_num(PAPER_SIM["hip_activation_change_pct"]["mean"], 1)])
         lines += ["\n## Right hip muscle activation, Stage 2 → Stage 4 (paper Fig. 4)\n\n",
                   markdown_table(["muscle", "Stage 2 mean a", "Stage 4 mean a", "change (%)", "paper (%)"], rows)]
     rows = []
@@ -1718,7 +1724,8 @@ def draw_torque_overlay(frame: np.ndarray, info: Mapping[str, Any], label: str, 
     draw.text((pad, pad), f"{label}   t = {info['t_s']:.2f} s   episode {info['episode'] + 1}", fill=(255, 255, 255),
               font=font)
     if info.get("fell"):
-        draw.text((pad, pad + 2 * bar_h), "fell: the episode restarts from the reference", fill=(255, 80, 80), font=font)
+        draw.text((pad, pad + 2 * bar_h), "fell: the episode restarts from the reference",
+                  fill=(255, 80, 80), font=font)
     box_top = h - pad - 2 * (bar_h + pad) - pad
     draw.rectangle([0, box_top, w, h], fill=(0, 0, 0, 150))
     cx, half = w // 2, int(0.3 * w)
@@ -1875,7 +1882,8 @@ def run_curves(args: CurvesArgs) -> dict[str, Any]:
               f" | imitation RMSE {g(sm['episode/imitation_rmse_rad_first'], 3)} -> "
               f"{g(sm['episode/imitation_rmse_rad_last'], 3)} rad")
     print_wrote([args.out])
-    return dict(runs={lbl: str(p) for lbl, p in zip(labels, paths)}, summaries=summaries, outputs={"png": str(args.out)})
+    return dict(runs={lbl: str(p) for lbl, p in zip(labels, paths)}, summaries=summaries,
+                outputs={"png": str(args.out)})
 
 
 # ==================================================================================================

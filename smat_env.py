@@ -326,8 +326,8 @@ class StageConfig:
     flat where early policies' errors are (1.5-4 rad/s); 1 keeps a gradient out to ~2 rad/s."""
     leg_self_collision: int = 1
     """1: the model's leg-against-leg contacts (25 mesh-mesh pairs femur/tibia/talus/calcaneus, right against
-    left, and their dynamic twins); 0: none, the legs pass through each other (SmatEnv 1.10x the steps/s, bench/bench_env.py [4]; feet,
-    pelvis and trunk still touch the floor). Not in the paper; myolegs26 ships them."""
+    left, and their dynamic twins); 0: none, the legs pass through each other (SmatEnv 1.10x the steps/s,
+    bench/bench_env.py [4]; feet, pelvis and trunk still touch the floor). Not in the paper; myolegs26 ships them."""
 
     def __post_init__(self) -> None:
         if self.exo_reward not in ("none", "stage3", "stage4"):

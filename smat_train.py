@@ -105,7 +105,8 @@ def load_checkpoint(path: str | os.PathLike, expected_stage: int | tuple[int, ..
     if missing:
         raise CheckpointError(f"{p}: not a SMAT checkpoint, missing keys {missing}")
     if ckpt["version"] != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{p}: checkpoint version {ckpt['version']}, this code reads version {CHECKPOINT_VERSION}")
+        raise CheckpointError(f"{p}: checkpoint version {ckpt['version']}, "
+                              f"this code reads version {CHECKPOINT_VERSION}")
     if ckpt["stage"] not in expected:
         raise CheckpointError(f"{p}: this is a Stage {ckpt['stage']} checkpoint; expected a {want} checkpoint")
     return ckpt

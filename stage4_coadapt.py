@@ -411,8 +411,8 @@ if __name__ == "__main__":
     if args.resume and not resuming and rank == 0:
         print(f"--resume: no checkpoint at --save {args.save}; starting from --load {args.load}", flush=True)
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
-        ckpt = smat_env.load_checkpoint(args.save if resuming else args.load, expected_stage=(4,) if resuming else (2, 3))
         source = args.save if resuming else args.load
+        ckpt = smat_env.load_checkpoint(source, expected_stage=(4,) if resuming else (2, 3))
         if resuming:
             smat_env.check_resume_args(args, ckpt, source)
         args.human_excitation = smat_env.human_excitation_of(ckpt, args.human_excitation, source)

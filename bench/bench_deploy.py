@@ -112,7 +112,8 @@ def main(bench: BenchArgs) -> int:
             return result.exit_code
         s = result.summary
         ctrl = d.build_controller(args)
-        alone_mean, alone_p99 = compute_alone(ctrl, d.TorqueShaper(bench.limit_nm, args.kt_nm_per_a, args.rate_limit_nm_per_s))
+        shaper = d.TorqueShaper(bench.limit_nm, args.kt_nm_per_a, args.rate_limit_nm_per_s)
+        alone_mean, alone_p99 = compute_alone(ctrl, shaper)
 
     what = "random-weight policy" if bench.controller == "policy" and bench.policy is None else bench.controller
     print(f"deploy_exo dry run on the virtual bus: {what}, {bench.duration_s:g} s armed, {s['ticks']} ticks, "

@@ -116,7 +116,8 @@ class Compare:
     """PPO iterations averaged for the training columns"""
 
 
-def train_stage1(total_steps: int, seed: int, save: str, run_dir: str, extra: tuple[str, ...] = ()) -> list[dict[str, str]]:
+def train_stage1(total_steps: int, seed: int, save: str, run_dir: str,
+                 extra: tuple[str, ...] = ()) -> list[dict[str, str]]:
     cmd = [sys.executable, str(ROOT / "stage1_gait.py"), "--total-timesteps", str(total_steps), "--seed", str(seed),
            "--save", save, "--run-dir", run_dir, "--overwrite", *extra]
     print("$ python", Path(cmd[1]).name, " ".join(cmd[2:]), flush=True)
@@ -233,7 +234,8 @@ def run_learning(args: Learning) -> None:
         print(f"budget: {steps:,} steps of stage1_gait.py at the paper's settings ({args.iterations} PPO "
               f"iterations) on {len(os.sched_getaffinity(0))} cores")
         print(f"training episodes (stochastic policy): length {float(first['charts/episodic_length']) * 0.02:.2f} s "
-              f"in iteration 1 -> {float(last['charts/episodic_length']) * 0.02:.2f} s in iteration {last['iteration']}")
+              f"in iteration 1 -> {float(last['charts/episodic_length']) * 0.02:.2f} s "
+              f"in iteration {last['iteration']}")
     checkpoint = args.checkpoint or args.save
     trained = evaluate.CheckpointPolicy(Path(checkpoint))
     rng = np.random.default_rng(0)

@@ -117,20 +117,21 @@ sys.exit(code)
 
 def test_the_device_path_loads_neither_the_simulator_nor_the_export(device_env, tmp_path):
     """A run on the device (here a bus that opens, with no motor answering) parses the command line, builds the
-    controller, opens the bus and starts the motors with deploy_exo, x8_motors, realtime_loop, deploy_operator and exo_contract
-    only: deploy_sim is the dry run's, exo_export the training side's. The dry run beside it shows that the listing
-    does see deploy_sim."""
+    controller, opens the bus and starts the motors with deploy_exo, x8_motors, realtime_loop, deploy_operator and
+    exo_contract only: deploy_sim is the dry run's, exo_export the training side's. The dry run beside it shows that
+    the listing does see deploy_sim."""
     device = run(device_env, "-c", LOADED_PROJECT_MODULES, "--limit", "5", "--controller", "dofc", "--yes",
                  "--interface", "virtual", "--channel", f"device-imports-{os.getpid()}", cwd=tmp_path)
     dry = run(device_env, "-c", LOADED_PROJECT_MODULES, "--dry-run", "--limit", "5", "--controller", "dofc", "--yes",
               "--duration", "0.2", "--zero-s", "0.2", "--ramp-s", "0.2", "--stale-ticks", "10", cwd=tmp_path)
     code, out, err = finish(device)
     assert code == 2 and "right motor (id 1) did not answer 0xB3" in err, err
-    assert "project modules loaded: ['deploy_exo', 'deploy_operator', 'exo_contract', 'realtime_loop', 'x8_motors']" in out, out
+    assert ("project modules loaded: ['deploy_exo', 'deploy_operator', 'exo_contract', 'realtime_loop', 'x8_motors']"
+            in out), out
     code, out, err = finish(dry)
     assert code == 0, err
-    assert ("project modules loaded: ['deploy_exo', 'deploy_operator', 'deploy_sim', 'exo_contract', 'realtime_loop', 'x8_motors']"
-            in out), out
+    assert ("project modules loaded: ['deploy_exo', 'deploy_operator', 'deploy_sim', 'exo_contract', "
+            "'realtime_loop', 'x8_motors']" in out), out
 
 
 def test_requirements_device_pins_what_the_device_imports_as_requirements_txt_does():

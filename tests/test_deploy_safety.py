@@ -57,7 +57,8 @@ class FakeMotors:
 
     def poll(self):
         self.k += 1  # a moving angle, so the frozen-encoder check stays quiet
-        return [dataclass_replace(self.sample, angle_counts=self.k), dataclass_replace(self.sample, angle_counts=-self.k)]
+        return [dataclass_replace(self.sample, angle_counts=self.k),
+                dataclass_replace(self.sample, angle_counts=-self.k)]
 
     def command_current(self, counts):
         self.commands.append(list(counts))
@@ -426,4 +427,5 @@ def test_deploy_module_does_not_import_torch():
     import sys
     code = "import sys, deploy_exo; sys.exit(1 if 'torch' in sys.modules else 0)"
     root = __import__("pathlib").Path(d.__file__).resolve().parent
-    assert subprocess.run([sys.executable, "-c", code], cwd=root, env={"PYTHONPATH": str(root), "PATH": ""}).returncode == 0
+    env = {"PYTHONPATH": str(root), "PATH": ""}
+    assert subprocess.run([sys.executable, "-c", code], cwd=root, env=env).returncode == 0

@@ -236,7 +236,10 @@ def reads_and_writes(script, args):
     pos, o = _options(args)
     if "--help" in o or "-h" in pos:
         return [], []
-    first = lambda flag, default=None: (o.get(flag) or [default])[0]
+
+    def first(flag, default=None):
+        return (o.get(flag) or [default])[0]
+
     name = Path(script).name
     reads, writes = [], []
     m = re.fullmatch(r"stage([1-4])_\w+\.py", name)

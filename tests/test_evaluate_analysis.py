@@ -75,7 +75,8 @@ def test_closed_forms_hand_values():
     assert mpp_closed(a, b, 0.0) == pytest.approx(a * b / 2) and mnp_closed(a, b, 0.0) == pytest.approx(0.0)
     assert mpp_closed(a, b, np.pi / 2) == pytest.approx(a * b / (2 * np.pi))
     assert mnp_closed(a, b, np.pi / 2) == pytest.approx(-a * b / (2 * np.pi))
-    assert mpp_closed(a, b, np.pi) == pytest.approx(0.0, abs=1e-12) and mnp_closed(a, b, np.pi) == pytest.approx(-a * b / 2)
+    assert mpp_closed(a, b, np.pi) == pytest.approx(0.0, abs=1e-12)
+    assert mnp_closed(a, b, np.pi) == pytest.approx(-a * b / 2)
 
 
 def test_torque_power_metrics_at_control_rate():

@@ -114,14 +114,15 @@ def write_gt_trial(root, subject, speed, seconds=10.0, named=True, drop_column=N
     phi_r = gait_phase(t, stride) + 0.3
     phi_l = phi_r + np.pi
     peak_dq = np.abs(hip_velocity(np.linspace(0, 2 * np.pi, 10000), stride)).max()
+    lead = 2 * np.pi * GT_LAG_S / stride  # the phase by which the moment leads the velocity
     files = {
-        "angle_filt": {"time": t, "hip_flexion_r": np.degrees(hip_angle(phi_r)), "hip_flexion_l": np.degrees(hip_angle(phi_l)),
-                       "knee_angle_r": np.zeros(t.size)},
+        "angle_filt": {"time": t, "hip_flexion_r": np.degrees(hip_angle(phi_r)),
+                       "hip_flexion_l": np.degrees(hip_angle(phi_l)), "knee_angle_r": np.zeros(t.size)},
         "velocity": {"time": t, "hip_flexion_r_velocity": np.degrees(hip_velocity(phi_r, stride)),
                      "hip_flexion_l_velocity": np.degrees(hip_velocity(phi_l, stride))},
         "moment_filt_bio": {"time": t,
-                            "hip_flexion_r_moment": 0.8 * hip_velocity(phi_r + 2 * np.pi * GT_LAG_S / stride, stride) / peak_dq,
-                            "hip_flexion_l_moment": 0.8 * hip_velocity(phi_l + 2 * np.pi * GT_LAG_S / stride, stride) / peak_dq},
+                            "hip_flexion_r_moment": 0.8 * hip_velocity(phi_r + lead, stride) / peak_dq,
+                            "hip_flexion_l_moment": 0.8 * hip_velocity(phi_l + lead, stride) / peak_dq},
     }
     for stem, cols in files.items():
         if stem == skip_file:

@@ -16,7 +16,8 @@ def test_write_outputs_writes_then_prints_warnings_table_wrote_line_and_notes(tm
     paths = ev.write_outputs(out_dir, "job", {"value": np.float64(1.5), "nan": float("nan")}, table,
                              {"figA": fig}, warnings=["w1", "w2"], notes=["note one", "note two"])
 
-    want = {"json": out_dir / "job_metrics.json", "markdown": out_dir / "job_table.md", "figA": out_dir / "job_figA.png"}
+    want = {"json": out_dir / "job_metrics.json", "markdown": out_dir / "job_table.md",
+            "figA": out_dir / "job_figA.png"}
     assert paths == {k: str(v) for k, v in want.items()}
     assert json.loads(want["json"].read_text()) == {"value": 1.5, "nan": None}
     assert want["markdown"].read_text() == table

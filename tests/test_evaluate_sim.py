@@ -190,5 +190,6 @@ def test_sim_bad_input(chain, tmp_path, capsys):
     assert evaluate.main(["ablation", "--checkpoint", f"S2={chain / 'stage2.pt'}", "--out-dir", str(tmp_path)]) == 2
     assert "no exo policy" in capsys.readouterr().err
     assert evaluate.main(["ablation", "--checkpoint", "no-equals-sign", "--out-dir", str(tmp_path)]) == 2
-    assert evaluate.main(["sim", "--stage4", str(chain / "stage4.pt"), "--seconds", "0", "--out-dir", str(tmp_path)]) == 2
+    assert evaluate.main(["sim", "--stage4", str(chain / "stage4.pt"), "--seconds", "0",
+                          "--out-dir", str(tmp_path)]) == 2
     assert "at least 1 s" in capsys.readouterr().err

@@ -1,7 +1,7 @@
 """The project's modules import each other without loops (issue #19, "a ground floor without loops").
 
-Every top-level ``*.py`` of the repository and of ``bench/`` is read with ``ast`` (not imported), and every import of another
-project module is an edge, those inside functions included: a loop through a function-level import is a
+Every top-level ``*.py`` of the repository and of ``bench/`` is read with ``ast`` (not imported), and every import of
+another project module is an edge, those inside functions included: a loop through a function-level import is a
 loop all the same, it only fails later. The one loop allowed is the backend chosen at run time:
 ``smat_env`` hands the vector env to ``smat_warp`` (which builds on smat_env), importing it in one function
 only, so that warp and mujoco_warp stay optional.

@@ -4,7 +4,6 @@ the 18-number observation and the deployment log's columns."""
 import json
 
 import numpy as np
-import pytest
 
 import deploy_exo
 import evaluate

@@ -219,7 +219,8 @@ def test_an_existing_checkpoint_is_not_replaced_silently(tmp_path):
     assert "exists" in lines[0] and "--resume" in lines[0] and "--overwrite" in lines[0]
     assert (tmp_path / "stage1.pt").read_bytes() == before
     run_script("stage1_gait", *common, "--overwrite", cwd=tmp_path)
-    for script, load_from in (("stage2_mass", "stage1.pt"), ("stage3_exo", "stage2.pt"), ("stage4_coadapt", "stage3.pt")):
+    for script, load_from in (("stage2_mass", "stage1.pt"), ("stage3_exo", "stage2.pt"),
+                              ("stage4_coadapt", "stage3.pt")):
         save = tmp_path / load_from.replace(load_from[5], str(int(load_from[5]) + 1))
         args = [*TINY, "--run-dir", tmp_path / "runs", "--load", tmp_path / load_from, "--save", save]
         run_script(script, *args, cwd=tmp_path)

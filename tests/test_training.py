@@ -162,7 +162,8 @@ def test_checkpoint_errors_say_what_was_expected(chain, tmp_path):
     torch.save(ckpt, tmp_path / "shapes.pt")
     shapes = run_script("stage2_mass", *TINY, "--load", tmp_path / "shapes.pt", cwd=tmp_path, check=False)
     assert shapes.returncode == 2
-    assert "human actor weights do not fit" in shapes.stderr and "expected (256, 145), found (256, 100)" in shapes.stderr
+    assert "human actor weights do not fit" in shapes.stderr
+    assert "expected (256, 145), found (256, 100)" in shapes.stderr
 
 
 def test_ablation_checkpoints(chain):
@@ -208,10 +209,9 @@ def test_torchrun_two_processes_end_with_identical_parameters(tmp_path):
 ])
 def test_bad_arguments_are_one_line_errors(tmp_path, script, args, message):
     """Checked before any work (no checkpoint is needed to be refused): status 2, one 'error:' line."""
-    out = run_script(script, "--num-envs", "2", "--num-steps", "32", "--total-timesteps", "64",
-                     "--load", tmp_path / "never_read.pt", *args, cwd=tmp_path, check=False) if script != "stage1_gait" \
-        else run_script(script, "--num-envs", "2", "--num-steps", "32", "--total-timesteps", "64", *args,
-                        cwd=tmp_path, check=False)
+    load = [] if script == "stage1_gait" else ["--load", tmp_path / "never_read.pt"]
+    out = run_script(script, "--num-envs", "2", "--num-steps", "32", "--total-timesteps", "64", *load, *args,
+                     cwd=tmp_path, check=False)
     assert out.returncode == 2, out.stdout + out.stderr
     assert "Traceback" not in out.stderr
     lines = out.stderr.strip().splitlines()
