@@ -119,6 +119,10 @@ class Args:
     """lower bound of pi_h's log std, applied after every optimizer step (None: unbounded)"""
     human_log_std_max: Optional[float] = None
     """upper bound of pi_h's log std (None: unbounded)"""
+    human_effort_coef: float = 0.0
+    """coefficient of an effort penalty on pi_h's mean excitations, added to the PPO loss: coef x the mean of
+    muscle_excitation(mean action) over muscles and samples (0: off, the paper). Not in the paper: r_muscle
+    reaches pi_h only through the sampled noise, which moves a mean in a muscle's saturated range not at all"""
     save: str = "stage2.pt"
     """checkpoint path written by this stage"""
     overwrite: bool = False
@@ -510,6 +514,9 @@ if __name__ == "__main__":
                     v_loss = 0.5 * ((newvalue - b_returns[mb]) ** 2).mean()
                 entropy_loss = entropy.mean()
                 loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+                if args.human_effort_coef:  # not in the paper (see Args): effort on the mean excitations
+                    loss = loss + args.human_effort_coef * smat_env.muscle_excitation(
+                        pi.mean, args.human_excitation).mean()
                 optimizer.zero_grad()
                 loss.backward()
                 average_gradients(params, world)

@@ -364,3 +364,41 @@ def test_sigmoid_mean_init_outside_0_1_is_one_error_line(tmp_path):
                      cwd=tmp_path, check=False)
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(lines) == 1 and "--human-mean-init must be in (0, 1)" in lines[0], out.stderr
+
+
+def test_effort_coef_default_is_bitwise_off_and_its_value_lowers_the_mean_excitations(tmp_path):
+    """--human-effort-coef: 0 (the default) trains the very same weights as leaving it out; a large value pulls
+    every muscle's mean excitation down on the same observations (the penalty reaches the loss)."""
+    import smat_nets
+
+    common = [*TINY, "--preset", "fast", "--lr-schedule", "constant", "--learning-rate", "1e-3",
+              "--update-epochs", "20", "--run-dir", tmp_path / "runs"]
+    for name, extra in (("default", []), ("zero", ["--human-effort-coef", "0"]),
+                        ("effort", ["--human-effort-coef", "100"])):
+        run_script("stage1_gait", *common, *extra, "--save", tmp_path / f"{name}.pt", "--run-name", name,
+                   cwd=tmp_path)
+    default, zero = load(tmp_path / "default.pt")["human"], load(tmp_path / "zero.pt")["human"]
+    assert default.keys() == zero.keys() and all(torch.equal(default[k], zero[k]) for k in default)
+    env = smat_env.SmatEnv(smat_env.stage_config(1, **smat_env.PRESETS["fast"][1]["env"]))
+    obs = torch.from_numpy(np.stack([env.reset(seed=s)[0]["human"] for s in range(16)]))  # what pi_h sees
+    # the one iteration's update saw the observations through the normaliser's initial statistics (the
+    # checkpoint's are updated with that rollout afterwards), so the same here
+    first_normalizer = smat_nets.RunningMeanStd((smat_env.HUMAN_OBS_DIM,))
+    excitation = {}
+    for name in ("zero", "effort"):
+        nets = smat_nets.load_networks(tmp_path / f"{name}.pt", expected_stage=1, parts=("human",))
+        with torch.no_grad():
+            mean = nets.human.mean_net(first_normalizer.normalize(obs).float())
+        excitation[name] = smat_env.muscle_excitation(mean, "sigmoid").mean(0)
+    assert (excitation["effort"] < excitation["zero"]).all(), excitation
+    assert excitation["zero"].mean() - excitation["effort"].mean() > 0.02, excitation
+
+
+def test_effort_coef_runs_in_stages_2_and_4(fast_chain, tmp_path):
+    """The same penalty in the other stages that train pi_h (Stage 3 freezes it): one iteration each runs."""
+    common = ["--preset", "fast", *TINY, "--run-dir", tmp_path / "runs", "--human-effort-coef", "1"]
+    run_script("stage2_mass", *common, "--load", fast_chain / "stage1.pt", "--save", tmp_path / "s2.pt", cwd=tmp_path)
+    run_script("stage4_coadapt", *common, "--load", fast_chain / "stage3.pt", "--save", tmp_path / "s4.pt",
+               cwd=tmp_path)
+    assert load(tmp_path / "s2.pt")["args"]["human_effort_coef"] == 1.0
+    assert load(tmp_path / "s4.pt")["args"]["human_effort_coef"] == 1.0
