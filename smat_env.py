@@ -1560,6 +1560,9 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
         usage_error("--assist-start: the pelvis assist runs on the CPU backend only (not in smat_warp yet)")
     if assist > 0 and not getattr(args, "assist_decay_steps", 0) > 0:
         usage_error(f"--assist-decay-steps must be positive, got {args.assist_decay_steps}")
+    effort = getattr(args, "human_effort_coef", 0.0)  # Stage 3 has none: pi_h is frozen there
+    if not (math.isfinite(effort) and effort >= 0):
+        usage_error(f"--human-effort-coef must be a finite number >= 0 (a negative one rewards effort), got {effort}")
     mean_init = getattr(args, "human_mean_init", None)
     if excitation == "sigmoid" and mean_init is not None and not 0.0 < mean_init < 1.0:
         usage_error(f"--human-mean-init must be in (0, 1) with --human-excitation sigmoid, got {mean_init}")

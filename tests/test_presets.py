@@ -402,3 +402,11 @@ def test_effort_coef_runs_in_stages_2_and_4(fast_chain, tmp_path):
                cwd=tmp_path)
     assert load(tmp_path / "s2.pt")["args"]["human_effort_coef"] == 1.0
     assert load(tmp_path / "s4.pt")["args"]["human_effort_coef"] == 1.0
+
+
+@pytest.mark.parametrize("value", ["-1", "nan"])
+def test_a_negative_or_nan_effort_coef_is_one_error_line(tmp_path, value):
+    proc = run_script("stage1_gait", *TINY, "--human-effort-coef", value, "--save", tmp_path / "s.pt",
+                      "--run-dir", tmp_path / "runs", cwd=tmp_path, check=False)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+        f"error: --human-effort-coef must be a finite number >= 0 (a negative one rewards effort), got {float(value)}"]
