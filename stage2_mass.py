@@ -18,6 +18,7 @@ Run:
     python stage2_mass.py --load stage1.pt --backend warp     # MuJoCo Warp on the GPU
     torchrun --nproc-per-node 2 stage2_mass.py --load stage1.pt ...
     python stage2_mass.py --resume                                # continue an interrupted run from --save
+    python stage2_mass.py --load stage2.pt --weights r_qpos 3.0 --save stage2_b.pt   # a new run from a Stage 2
 Ctrl-C (or SIGTERM) stops at the next safe point and saves the last finished iteration for --resume.
 Next: python stage3_exo.py --load stage2.pt
 
@@ -59,7 +60,8 @@ class Args:
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic algorithms"""
     load: str = "stage1.pt"
-    """checkpoint to start from: Stage 1"""
+    """checkpoint to start from: Stage 1 (Algorithm 1 line 9), or Stage 2 to start a new Stage 2 run from its
+    pi_h and V_psi (a fork with other settings, e.g. --weights, which --resume refuses to change)"""
     total_timesteps: int = 160_000_000
     """total environment (control) steps of this stage, all processes together (paper: ~160 M)"""
     learning_rate: float = 3e-5
@@ -336,8 +338,10 @@ if __name__ == "__main__":
     if args.resume and not resuming and rank == 0:
         print(f"--resume: no checkpoint at --save {args.save}; starting from --load {args.load}", flush=True)
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
-        ckpt = smat_env.load_checkpoint(args.save if resuming else args.load, expected_stage=(2,) if resuming else (1,))
+        ckpt = smat_env.load_checkpoint(args.save if resuming else args.load,
+                                        expected_stage=(2,) if resuming else (1, 2))
         source = args.save if resuming else args.load
+        forked_at = int(ckpt["global_step"]) if not resuming and ckpt["stage"] == 2 else None
         if resuming:
             smat_env.check_resume_args(args, ckpt, source)
         args.human_excitation = smat_env.human_excitation_of(ckpt, args.human_excitation, source)
@@ -351,7 +355,7 @@ if __name__ == "__main__":
         critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
     human.to(device)
     critic.to(device)
-    return_rms = RunningMeanStd((), device=device)  # reward scaling restarts: a new stage
+    return_rms = RunningMeanStd((), device=device)  # reward scaling restarts: a new stage (a fork keeps it, below)
     params = list(human.parameters()) + list(critic.parameters())
     optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5)
     global_step, start_iteration = 0, 1
@@ -367,6 +371,11 @@ if __name__ == "__main__":
         start_iteration = global_step // batch_size + 1
         if rank == 0:
             print(f"resuming {args.save} at global step {global_step} (iteration {start_iteration})")
+    elif forked_at is not None:  # a fork: pi_h, V_psi and the reward scaling (V's scale) go on as trained
+        return_rms.load_state_dict(ckpt["normalizer"]["reward"])
+        if rank == 0:
+            print(f"loaded {args.load}: a Stage 2 checkpoint at {forked_at:,} steps; a new Stage 2 run from its "
+                  f"pi_h, V_psi and reward scaling (a fresh optimizer; steps counted from 0)")
     else:
         revived = revive_constant_critic_inputs(critic, critic_rms)
         if rank == 0:

@@ -166,6 +166,24 @@ def test_checkpoint_errors_say_what_was_expected(chain, tmp_path):
     assert "expected (256, 145), found (256, 100)" in shapes.stderr
 
 
+def test_stage2_forks_from_a_stage2_checkpoint(chain, tmp_path):
+    # --load of a Stage 2 checkpoint: a new Stage 2 run (other --weights, which --resume refuses) that starts
+    # from its pi_h, V_psi, normalizers and reward scaling; steps count from 0
+    out = run_script("stage2_mass", *TINY, "--load", chain / "stage2.pt", "--weights", "r_qpos", "3.0",
+                     "--learning-rate", "1e-12", "--save", tmp_path / "fork.pt", "--run-dir", tmp_path / "runs",
+                     cwd=tmp_path)
+    assert "a Stage 2 checkpoint at 64 steps; a new Stage 2 run" in out.stdout
+    source, fork = load(chain / "stage2.pt"), load(tmp_path / "fork.pt")
+    assert fork["stage"] == 2 and fork["global_step"] == 64 and fork["args"]["weights"]["r_qpos"] == 3.0
+    for k, v in source["human"].items():
+        assert torch.allclose(fork["human"][k], v, atol=1e-6), k  # loaded, not a fresh init
+    for part in ("human", "reward"):
+        assert fork["normalizer"][part]["count"] == pytest.approx(source["normalizer"][part]["count"] + 64)
+    refused = run_script("stage2_mass", *TINY, "--load", chain / "stage2.pt", "--weights", "r_qpos", "2.0",
+                         "--save", tmp_path / "fork.pt", "--resume", cwd=tmp_path, check=False)
+    assert refused.returncode == 2 and "was trained with --weights" in refused.stderr
+
+
 def test_ablation_checkpoints(chain):
     no3, norexo = load(chain / "stage4_no_stage3.pt"), load(chain / "stage4_no_rexo.pt")
     assert no3["stage"] == 4 and no3["exo"] is not None
