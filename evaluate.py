@@ -1452,7 +1452,7 @@ def sim_verdict(result: dict[str, Any]) -> str:
     def facts(label: str) -> str:
         s = runs[label]["summary"]
         return (f"{label} {s['n_cycles']['r']}/{s['n_cycles']['l']} gait cycles r/l, mean episode "
-                f"{s['mean_episode_s']:.1f} s")
+                f"{s['mean_episode_s']:.1f} s, {s['falls']} fall{'' if s['falls'] == 1 else 's'}")
 
     walking = [k for k in runs if runs[k]["summary"]["walking"]]
     falling = [k for k in runs if k not in walking]

@@ -22,7 +22,7 @@ def test_verdict_when_nothing_walks_says_so_with_the_numbers():
     r = result(**{"Stage 1": falling_run(), "Stage 4": falling_run((5, 7))})
     v = evaluate.sim_verdict(r)
     assert v.startswith("Verdict: the human does not walk yet at this training budget")
-    assert "Stage 1 0/0 gait cycles r/l, mean episode 0.4 s" in v  # 4 episodes, 71 steps of 20 ms
+    assert "Stage 1 0/0 gait cycles r/l, mean episode 0.4 s, 3 falls" in v  # 4 episodes, 71 steps of 20 ms
     assert "Stage 4 0/0 gait cycles r/l, mean episode 0.1 s" in v and "train longer" in v
 
 
@@ -31,8 +31,9 @@ def test_verdict_when_all_or_some_walk():
     n = evaluate.sim_summary(walk, 3)["n_cycles"]
     v = evaluate.sim_verdict(result(**{"Stage 1": walk, "Stage 2": walk}))
     assert v == (f"Verdict: the human walks in every rollout (Stage 1 {n['r']}/{n['l']} gait cycles r/l, mean "
-                 f"episode {len(walk['episode']) * 0.02:.1f} s; Stage 2 {n['r']}/{n['l']} gait cycles r/l, mean "
-                 f"episode {len(walk['episode']) * 0.02:.1f} s; in 20 s of simulated time per checkpoint).")
+                 f"episode {len(walk['episode']) * 0.02:.1f} s, 0 falls; Stage 2 {n['r']}/{n['l']} gait cycles r/l, "
+                 f"mean episode {len(walk['episode']) * 0.02:.1f} s, 0 falls; in 20 s of simulated time per "
+                 f"checkpoint).")
     v = evaluate.sim_verdict(result(**{"Stage 2": walk, "Stage 4": falling_run()}))
     assert v.startswith("Verdict: Stage 2 walks (Stage 2 ") and "; Stage 4 not yet (Stage 4 0/0" in v
     assert "train longer" in v
