@@ -16,6 +16,7 @@ Run:
     python stage1_gait.py --backend warp                    # MuJoCo Warp on the GPU, learner on the GPU too
     torchrun --nproc-per-node 2 stage1_gait.py ...          # data-parallel over processes (gloo; nccl on GPUs)
     python stage1_gait.py --resume                          # continue an interrupted run from --save
+    python stage1_gait.py --load stage1.pt --weights r_muscle 2.0 --save fork.pt   # a new run from a Stage 1 one
 Ctrl-C (or SIGTERM) stops at the next safe point and saves the last finished iteration for --resume.
 Next: python stage2_mass.py --load stage1.pt
 
@@ -145,6 +146,10 @@ class Args:
     """write the checkpoint every this many PPO iterations (and at the end)"""
     resume: bool = False
     """continue an interrupted run from the checkpoint at --save"""
+    load: Optional[str] = None
+    """a Stage 1 checkpoint to start a new Stage 1 run from: its pi_h, V_psi, normalisers and reward scaling, a
+    fresh optimizer, steps counted from 0 (a fork with other settings, e.g. --weights, which --resume refuses to
+    change; None: a fresh init, Algorithm 1 line 2)"""
     run_dir: str = "runs"
     """directory for TensorBoard event files and progress.csv"""
     run_name: Optional[str] = None
@@ -343,10 +348,10 @@ if __name__ == "__main__":
     stop = smat_env.StopRequest()  # Ctrl-C / SIGTERM: stop at the next safe point instead of dying mid-write
 
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
-        if args.resume and not os.path.exists(args.save):
+        if args.resume and not os.path.exists(args.save) and args.load is None:
             if rank == 0:
                 print(f"--resume: no checkpoint at --save {args.save}; starting a fresh run", flush=True)
-        elif args.resume:
+        elif args.resume and os.path.exists(args.save):
             ckpt = smat_env.load_checkpoint(args.save, expected_stage=STAGE)
             smat_env.check_resume_args(args, ckpt, args.save)
             smat_env.load_weights(human, ckpt["human"], "human actor", args.save)
@@ -364,6 +369,18 @@ if __name__ == "__main__":
             start_iteration = global_step // batch_size + 1
             if rank == 0:
                 print(f"resuming {args.save} at global step {global_step} (iteration {start_iteration})")
+        elif args.load is not None:  # a fork: pi_h, V_psi and the scales they were trained at go on as trained
+            ckpt = smat_env.load_checkpoint(args.load, expected_stage=STAGE)
+            smat_env.human_excitation_of(ckpt, args.human_excitation, args.load)
+            smat_env.load_weights(human, ckpt["human"], "human actor", args.load)
+            smat_env.load_weights(critic, ckpt["critic"], "critic", args.load)
+            human_rms.load_state_dict(ckpt["normalizer"]["human"])
+            critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
+            return_rms.load_state_dict(ckpt["normalizer"]["reward"])
+            if rank == 0:
+                print(f"loaded {args.load}: a Stage 1 checkpoint at {int(ckpt['global_step']):,} steps; a new Stage 1 "
+                      f"run from its pi_h, V_psi and reward scaling (a fresh optimizer; steps counted from 0)",
+                      flush=True)
     env_overrides = dict(weights=args.weights, max_episode_steps=args.max_episode_steps,
                          reference_path=args.reference, **args.env)
     envs = smat_env.make_vec_env(STAGE, local_envs, seed=args.seed + 1000 * rank, num_workers=env_workers,

@@ -184,6 +184,27 @@ def test_stage2_forks_from_a_stage2_checkpoint(chain, tmp_path):
     assert refused.returncode == 2 and "was trained with --weights" in refused.stderr
 
 
+def test_stage1_forks_from_a_stage1_checkpoint(chain, tmp_path):
+    # --load of a Stage 1 checkpoint: a new Stage 1 run with other --weights (which --resume refuses), from
+    # its pi_h, V_psi, normalisers and reward scaling; steps count from 0
+    out = run_script("stage1_gait", *TINY, "--load", chain / "stage1.pt", "--weights", "r_muscle", "2.0",
+                     "--learning-rate", "1e-12", "--save", tmp_path / "fork.pt", "--run-dir", tmp_path / "runs",
+                     cwd=tmp_path)
+    assert "a Stage 1 checkpoint at 64 steps; a new Stage 1 run" in out.stdout
+    source, fork = load(chain / "stage1.pt"), load(tmp_path / "fork.pt")
+    assert fork["stage"] == 1 and fork["global_step"] == 64 and fork["args"]["weights"]["r_muscle"] == 2.0
+    for k, v in source["human"].items():
+        assert torch.allclose(fork["human"][k], v, atol=1e-6), k  # loaded, not a fresh init
+    for part in ("human", "critic", "reward"):
+        assert fork["normalizer"][part]["count"] == pytest.approx(source["normalizer"][part]["count"] + 64)
+    wrong = run_script("stage1_gait", *TINY, "--load", chain / "stage2.pt", "--save", tmp_path / "w.pt",
+                       cwd=tmp_path, check=False)
+    assert wrong.returncode == 2 and "Stage 2 checkpoint; expected a Stage 1" in wrong.stderr
+    sigmoid = run_script("stage1_gait", *TINY, "--load", chain / "stage1.pt", "--human-excitation", "sigmoid",
+                         "--save", tmp_path / "s.pt", cwd=tmp_path, check=False)
+    assert sigmoid.returncode == 2 and "trained with --human-excitation clip" in sigmoid.stderr
+
+
 def test_ablation_checkpoints(chain):
     no3, norexo = load(chain / "stage4_no_stage3.pt"), load(chain / "stage4_no_rexo.pt")
     assert no3["stage"] == 4 and no3["exo"] is not None
