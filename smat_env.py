@@ -69,7 +69,7 @@ from smat_spec import (  # noqa: F401  (re-exported, as above)
 from smat_train import (  # noqa: F401  (re-exported: the stage scripts call them as smat_env.<name>)
     BATCH_DEFAULTS, CHECKPOINT_KEYS, CHECKPOINT_OPTIONAL_KEYS, CHECKPOINT_VERSION, PRESETS, RESUME_MUST_MATCH,
     STAGE_SCRIPTS, CheckpointError, EpisodeLog, RunLogger, StopRequest, check_preset, check_resume_args,
-    episode_statistics, exit_on_checkpoint_error, human_excitation_of, load_checkpoint, load_weights,
+    episode_statistics, exit_on_checkpoint_error, human_excitation_of, load_checkpoint, load_weights, loaded_from,
     preset_args, preset_summary, resolve_device, save_checkpoint, signal_name, usage_error,
 )
 

@@ -38,9 +38,10 @@ from smat_spec import METRICS, REWARD_TERMS
 # --------------------------------------------------------------------------------------------------
 CHECKPOINT_VERSION = 1
 CHECKPOINT_KEYS = ("version", "stage", "human", "exo", "critic", "normalizer", "args", "global_step", "optimizer")
-# Written by the stage scripts, not required of a checkpoint (older ones lack it): "rng", the torch RNG state,
-# so that --resume samples actions and minibatches where the run left off.
-CHECKPOINT_OPTIONAL_KEYS = ("rng",)
+# Written by the stage scripts, not required of a checkpoint (older ones lack them): "rng", the torch RNG state,
+# so that --resume samples actions and minibatches where the run left off; "loaded_from", the checkpoint the run
+# started from (``loaded_from`` below).
+CHECKPOINT_OPTIONAL_KEYS = ("rng", "loaded_from")
 STAGE_SCRIPTS = {1: "stage1_gait.py", 2: "stage2_mass.py", 3: "stage3_exo.py", 4: "stage4_coadapt.py"}
 
 
@@ -110,6 +111,18 @@ def load_checkpoint(path: str | os.PathLike, expected_stage: int | tuple[int, ..
     if ckpt["stage"] not in expected:
         raise CheckpointError(f"{p}: this is a Stage {ckpt['stage']} checkpoint; expected a {want} checkpoint")
     return ckpt
+
+
+def loaded_from(ckpt: Optional[dict], path: Optional[str | os.PathLike], resuming: bool) -> Optional[dict]:
+    """The checkpoint a run started from, as every checkpoint of the run records it: {"path", "stage",
+    "global_step"} of the one given to --load (None: a fresh Stage 1). --resume keeps what the resumed checkpoint
+    records (None for one written before this record existed), so a run continued many times still names its
+    source and the source's step."""
+    if resuming:
+        return (ckpt or {}).get("loaded_from")
+    if ckpt is None:
+        return None
+    return {"path": str(path), "stage": int(ckpt["stage"]), "global_step": int(ckpt["global_step"])}
 
 
 def human_excitation_of(ckpt: dict, requested: Optional[str], path: str | os.PathLike) -> str:

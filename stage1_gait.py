@@ -345,6 +345,7 @@ if __name__ == "__main__":
     params = list(human.parameters()) + list(critic.parameters())
     optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5)
     global_step, start_iteration = 0, 1
+    loaded_from = None  # the checkpoint this run started from (--load), recorded in its checkpoints
     stop = smat_env.StopRequest()  # Ctrl-C / SIGTERM: stop at the next safe point instead of dying mid-write
 
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
@@ -366,6 +367,8 @@ if __name__ == "__main__":
                     torch.cuda.set_rng_state(ckpt["rng"]["cuda"], device)
             global_step = int(ckpt["global_step"])
             args.run_name = args.run_name or ckpt["args"].get("run_name")
+            args.load = ckpt["args"].get("load")  # the resumed run's own --load, not this invocation's
+            loaded_from = smat_env.loaded_from(ckpt, None, resuming=True)
             start_iteration = global_step // batch_size + 1
             if rank == 0:
                 print(f"resuming {args.save} at global step {global_step} (iteration {start_iteration})")
@@ -377,6 +380,7 @@ if __name__ == "__main__":
             human_rms.load_state_dict(ckpt["normalizer"]["human"])
             critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
             return_rms.load_state_dict(ckpt["normalizer"]["reward"])
+            loaded_from = smat_env.loaded_from(ckpt, args.load, resuming=False)
             if rank == 0:
                 print(f"loaded {args.load}: a Stage 1 checkpoint at {int(ckpt['global_step']):,} steps; a new Stage 1 "
                       f"run from its pi_h, V_psi and reward scaling (a fresh optimizer; steps counted from 0)",
@@ -402,6 +406,7 @@ if __name__ == "__main__":
             "normalizer": {"human": human_rms.state_dict(), "human_exo_torque": None, "exo": None,
                            "critic": critic_rms.state_dict(), "reward": return_rms.state_dict()},
             "args": dataclasses.asdict(args), "global_step": global_step, "optimizer": optimizer.state_dict(),
+            "loaded_from": loaded_from,
             "rng": {"torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None},
         })

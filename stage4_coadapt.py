@@ -417,6 +417,7 @@ if __name__ == "__main__":
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
         source = args.save if resuming else args.load
         ckpt = smat_env.load_checkpoint(source, expected_stage=(4,) if resuming else (2, 3))
+        loaded_from = smat_env.loaded_from(ckpt, args.load, resuming)  # recorded in this run's checkpoints
         if resuming:
             smat_env.check_resume_args(args, ckpt, source)
         args.human_excitation = smat_env.human_excitation_of(ckpt, args.human_excitation, source)
@@ -474,6 +475,7 @@ if __name__ == "__main__":
             if ckpt["rng"].get("cuda") is not None and device.type == "cuda":
                 torch.cuda.set_rng_state(ckpt["rng"]["cuda"], device)
         args.run_name = args.run_name or ckpt["args"].get("run_name")
+        args.load = ckpt["args"].get("load", args.load)  # the resumed run's own --load, not this invocation's
         global_step = int(ckpt["global_step"])
         start_iteration = global_step // batch_size + 1
         if rank == 0:
@@ -503,6 +505,7 @@ if __name__ == "__main__":
                            "exo": exo_rms.state_dict(), "critic": critic_rms.state_dict(),
                            "reward": return_rms.state_dict()},
             "args": dataclasses.asdict(args), "global_step": global_step, "optimizer": optimizer.state_dict(),
+            "loaded_from": loaded_from,
             "rng": {"torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None},
         })

@@ -182,6 +182,16 @@ def test_stage2_forks_from_a_stage2_checkpoint(chain, tmp_path):
     refused = run_script("stage2_mass", *TINY, "--load", chain / "stage2.pt", "--weights", "r_qpos", "2.0",
                          "--save", tmp_path / "fork.pt", "--resume", cwd=tmp_path, check=False)
     assert refused.returncode == 2 and "was trained with --weights" in refused.stderr
+    # the fork records its source and the source's step; --resume keeps both, whatever --load it is given
+    assert fork["loaded_from"] == {"path": str(chain / "stage2.pt"), "stage": 2, "global_step": 64}
+    assert load(chain / "stage2.pt")["loaded_from"] == {"path": str(chain / "stage1.pt"), "stage": 1,
+                                                        "global_step": 64}
+    run_script("stage2_mass", *TINY[:4], "--total-timesteps", "128", "--env-workers", "0", "--load", "stage1.pt",
+               "--weights", "r_qpos", "3.0", "--save", tmp_path / "fork.pt", "--run-dir", tmp_path / "runs",
+               "--resume", cwd=tmp_path)
+    resumed = load(tmp_path / "fork.pt")
+    assert resumed["global_step"] == 128 and resumed["args"]["load"] == str(chain / "stage2.pt")
+    assert resumed["loaded_from"] == fork["loaded_from"]
 
 
 def test_stage1_forks_from_a_stage1_checkpoint(chain, tmp_path):
@@ -193,6 +203,8 @@ def test_stage1_forks_from_a_stage1_checkpoint(chain, tmp_path):
     assert "a Stage 1 checkpoint at 64 steps; a new Stage 1 run" in out.stdout
     source, fork = load(chain / "stage1.pt"), load(tmp_path / "fork.pt")
     assert fork["stage"] == 1 and fork["global_step"] == 64 and fork["args"]["weights"]["r_muscle"] == 2.0
+    assert fork["loaded_from"] == {"path": str(chain / "stage1.pt"), "stage": 1, "global_step": 64}
+    assert load(chain / "stage1.pt")["loaded_from"] is None  # a fresh Stage 1
     for k, v in source["human"].items():
         assert torch.allclose(fork["human"][k], v, atol=1e-6), k  # loaded, not a fresh init
     for part in ("human", "critic", "reward"):
