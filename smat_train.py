@@ -139,7 +139,7 @@ def human_excitation_of(ckpt: dict, requested: Optional[str], path: str | os.Pat
 # The settings that define a run, with the value a checkpoint from before the setting existed was trained with
 # (None: every checkpoint records it).
 RESUME_MUST_MATCH = {"preset": "paper", "human_excitation": "clip", "lr_schedule": "constant", "num_envs": None,
-                     "num_steps": None, "env": None, "weights": None}
+                     "num_steps": None, "env": None, "weights": None, "human_effort_coef": 0.0}
 
 
 def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
@@ -296,8 +296,9 @@ BATCH_DEFAULTS = {"cpu": (32, 2048), "warp": (4096, 16)}
 # Named settings of the stage scripts' Args (``--preset``). "paper" is every script's own defaults (Tables I
 # and II). "fast" bundles the choices measured side by side to learn more per sample on a CPU (README, "The
 # fast preset"): small rollouts with many small PPO steps (an adaptive learning rate, at its 1e-5 floor in
-# the measured runs), squashed excitations with a bounded std, effort that costs something, a wider r_qvel
-# kernel and no leg-against-leg contacts. A preset sets the fields a script has; explicit flags override its
+# the measured runs), squashed excitations with a bounded std, effort that costs something (in the reward and,
+# --human-effort-coef, on pi_h's mean excitations in the loss), a wider r_qvel kernel and no leg-against-leg
+# contacts. A preset sets the fields a script has; explicit flags override its
 # values; ``--env`` / ``--weights`` entries merge into the preset's (key by key).
 _FAST_PPO = dict(num_steps=32, minibatch_size=256, update_epochs=5, clip_coef=0.2, target_kl=None,
                  lr_schedule="adaptive", desired_kl=0.01, learning_rate=3e-4)
@@ -307,10 +308,11 @@ PRESETS: dict[str, dict[int, dict[str, Any]]] = {
     "paper": {1: {}, 2: {}, 3: {}, 4: {}},
     "fast": {
         1: dict(_FAST_PPO, **_FAST_HUMAN_STD, human_excitation="sigmoid", human_log_std_init=-1.4,
-                env=dict(_FAST_ENV), weights=dict(r_muscle=0.5)),
-        2: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=2e-4, env=dict(_FAST_ENV), weights=dict(r_muscle=0.5)),
+                human_effort_coef=0.2, env=dict(_FAST_ENV), weights=dict(r_muscle=0.5)),
+        2: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=2e-4, human_effort_coef=0.2, env=dict(_FAST_ENV),
+                weights=dict(r_muscle=0.5)),
         3: dict(_FAST_PPO, learning_rate=2e-4, env=dict(_FAST_ENV)),
-        4: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=2e-4, env=dict(_FAST_ENV)),
+        4: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=2e-4, human_effort_coef=0.2, env=dict(_FAST_ENV)),
     },
 }
 

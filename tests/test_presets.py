@@ -340,10 +340,10 @@ def test_resume_checks_treat_old_checkpoints_as_the_paper_setting():
 
     old = {"args": {"num_envs": 32, "num_steps": 2048}}  # a checkpoint from before presets existed
     paper = SimpleNamespace(preset="paper", human_excitation="clip", lr_schedule="constant", num_envs=32,
-                            num_steps=2048, env={}, weights={})
+                            num_steps=2048, env={}, weights={}, human_effort_coef=0.0)
     smat_env.check_resume_args(paper, old, "old.pt")  # the same run: accepted
     for change in (dict(preset="fast"), dict(human_excitation="sigmoid"), dict(lr_schedule="adaptive"),
-                   dict(num_steps=32)):
+                   dict(num_steps=32), dict(human_effort_coef=0.2)):
         with pytest.raises(smat_env.CheckpointError, match="was trained with"):
             smat_env.check_resume_args(SimpleNamespace(**{**vars(paper), **change}), old, "old.pt")
 
@@ -367,18 +367,29 @@ def test_sigmoid_mean_init_outside_0_1_is_one_error_line(tmp_path):
 
 
 def test_effort_coef_default_is_bitwise_off_and_its_value_lowers_the_mean_excitations(tmp_path):
-    """--human-effort-coef: 0 (the default) trains the very same weights as leaving it out; a large value pulls
-    every muscle's mean excitation down on the same observations (the penalty reaches the loss)."""
+    """--human-effort-coef: the paper's default 0 trains the very same weights as an explicit 0; --preset fast's
+    0.2 the same as an explicit 0.2, and not the same as 0; a large value pulls every muscle's mean excitation
+    down on the same observations (the penalty reaches the loss)."""
     import smat_nets
 
-    common = [*TINY, "--preset", "fast", "--lr-schedule", "constant", "--learning-rate", "1e-3",
-              "--update-epochs", "20", "--run-dir", tmp_path / "runs"]
-    for name, extra in (("default", []), ("zero", ["--human-effort-coef", "0"]),
-                        ("effort", ["--human-effort-coef", "100"])):
+    assert smat_env.PRESETS["fast"][1]["human_effort_coef"] == 0.2
+    assert "human_effort_coef" not in smat_env.PRESETS["paper"][1]
+    common = [*TINY, "--lr-schedule", "constant", "--learning-rate", "1e-3", "--update-epochs", "20",
+              "--run-dir", tmp_path / "runs"]
+    fast = ["--preset", "fast"]
+    for name, extra in (("paper", []), ("paper_zero", ["--human-effort-coef", "0"]),
+                        ("fast", fast), ("fast_02", [*fast, "--human-effort-coef", "0.2"]),
+                        ("zero", [*fast, "--human-effort-coef", "0"]),
+                        ("effort", [*fast, "--human-effort-coef", "100"])):
         run_script("stage1_gait", *common, *extra, "--save", tmp_path / f"{name}.pt", "--run-name", name,
                    cwd=tmp_path)
-    default, zero = load(tmp_path / "default.pt")["human"], load(tmp_path / "zero.pt")["human"]
-    assert default.keys() == zero.keys() and all(torch.equal(default[k], zero[k]) for k in default)
+
+    def same(a, b):
+        a, b = load(tmp_path / f"{a}.pt")["human"], load(tmp_path / f"{b}.pt")["human"]
+        return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+    assert same("paper", "paper_zero") and same("fast", "fast_02") and not same("fast", "zero")
+    assert load(tmp_path / "fast.pt")["args"]["human_effort_coef"] == 0.2
     env = smat_env.SmatEnv(smat_env.stage_config(1, **smat_env.PRESETS["fast"][1]["env"]))
     obs = torch.from_numpy(np.stack([env.reset(seed=s)[0]["human"] for s in range(16)]))  # what pi_h sees
     # the one iteration's update saw the observations through the normaliser's initial statistics (the
