@@ -41,6 +41,9 @@ MAIN_JOB = "smat_run"  # run_smat.sh's default OUT
 # Commands that record a measurement on a file of their own, not one a reader has: (file, text in the command).
 RECORDED = {
     ("docs/evaluation.md", "evaluate.py video --checkpoint stage4.pt"),  # the 85 s timing, on a tiny checkpoint
+    # Stage 1's third stretch as it was run: its source is in git history, which the `git show` line before it
+    # extracts
+    ("docs/walking_run.md", "--load stage1_fast_effort02_8888320.pt"),
 }
 
 
