@@ -36,3 +36,19 @@ def test_shipped_checkpoint_loads_and_walks_one_second(path: Path):
         for step in range(int(round(1.0 / smat_env.CONTROL_DT_S))):
             obs, *_ = env.step(policy(obs))
             assert env.data.qpos[2] >= 0.70, f"{path.name}: seed {seed} fell after {step + 1} steps"
+
+
+def test_each_shipped_stage_was_trained_from_the_shipped_stage_before():
+    """The shipped checkpoints are one chain: Stage N+1 records (``loaded_from``) that it started from the shipped
+    Stage N at that checkpoint's step, and a Stage 3 kept that human frozen (bitwise)."""
+    def load(stage):
+        return torch.load(ROOT / "checkpoints" / f"stage{stage}.pt", map_location="cpu", weights_only=True)
+
+    stages = [int(p.stem[-1]) for p in SHIPPED]
+    assert stages == list(range(1, len(stages) + 1)), stages  # no gap in the chain
+    for stage in stages[1:]:
+        ckpt, before = load(stage), load(stage - 1)
+        assert ckpt.get("loaded_from") == {"path": f"checkpoints/stage{stage - 1}.pt", "stage": stage - 1,
+                                           "global_step": before["global_step"]}, (stage, ckpt.get("loaded_from"))
+        if stage == 3:
+            assert all(torch.equal(v, before["human"][k]) for k, v in ckpt["human"].items())
