@@ -166,26 +166,33 @@ def test_checkpoint_errors_say_what_was_expected(chain, tmp_path):
     assert "expected (256, 145), found (256, 100)" in shapes.stderr
 
 
-def test_stage2_forks_from_a_stage2_checkpoint(chain, tmp_path):
-    # --load of a Stage 2 checkpoint: a new Stage 2 run (other --weights, which --resume refuses) that starts
-    # from its pi_h, V_psi, normalizers and reward scaling; steps count from 0
-    out = run_script("stage2_mass", *TINY, "--load", chain / "stage2.pt", "--weights", "r_qpos", "3.0",
+def fork_of(chain, tmp_path, stage, weights):
+    """--load of a Stage ``stage`` checkpoint into the same stage's script: a new run with other --weights
+    (which --resume refuses) that starts from its pi_h, V_psi, normalisers and reward scaling, steps from 0.
+    Checks what every fork shares; returns (source, fork) checkpoints."""
+    script = {1: "stage1_gait", 2: "stage2_mass"}[stage]
+    out = run_script(script, *TINY, "--load", chain / f"stage{stage}.pt", "--weights", *weights,
                      "--learning-rate", "1e-12", "--save", tmp_path / "fork.pt", "--run-dir", tmp_path / "runs",
                      cwd=tmp_path)
-    assert "a Stage 2 checkpoint at 64 steps; a new Stage 2 run" in out.stdout
-    source, fork = load(chain / "stage2.pt"), load(tmp_path / "fork.pt")
-    assert fork["stage"] == 2 and fork["global_step"] == 64 and fork["args"]["weights"]["r_qpos"] == 3.0
+    assert f"a Stage {stage} checkpoint at 64 steps; a new Stage {stage} run" in out.stdout
+    source, fork = load(chain / f"stage{stage}.pt"), load(tmp_path / "fork.pt")
+    assert fork["stage"] == stage and fork["global_step"] == 64
+    assert fork["args"]["weights"][weights[0]] == float(weights[1])
+    assert fork["loaded_from"] == {"path": str(chain / f"stage{stage}.pt"), "stage": stage, "global_step": 64}
     for k, v in source["human"].items():
         assert torch.allclose(fork["human"][k], v, atol=1e-6), k  # loaded, not a fresh init
-    for part in ("human", "reward"):
+    for part in ("human", "critic", "reward"):
         assert fork["normalizer"][part]["count"] == pytest.approx(source["normalizer"][part]["count"] + 64)
+    return source, fork
+
+
+def test_stage2_forks_from_a_stage2_checkpoint(chain, tmp_path):
+    source, fork = fork_of(chain, tmp_path, 2, ["r_qpos", "3.0"])
     refused = run_script("stage2_mass", *TINY, "--load", chain / "stage2.pt", "--weights", "r_qpos", "2.0",
                          "--save", tmp_path / "fork.pt", "--resume", cwd=tmp_path, check=False)
     assert refused.returncode == 2 and "was trained with --weights" in refused.stderr
     # the fork records its source and the source's step; --resume keeps both, whatever --load it is given
-    assert fork["loaded_from"] == {"path": str(chain / "stage2.pt"), "stage": 2, "global_step": 64}
-    assert load(chain / "stage2.pt")["loaded_from"] == {"path": str(chain / "stage1.pt"), "stage": 1,
-                                                        "global_step": 64}
+    assert source["loaded_from"] == {"path": str(chain / "stage1.pt"), "stage": 1, "global_step": 64}
     run_script("stage2_mass", *TINY[:4], "--total-timesteps", "128", "--env-workers", "0", "--load", "stage1.pt",
                "--weights", "r_qpos", "3.0", "--save", tmp_path / "fork.pt", "--run-dir", tmp_path / "runs",
                "--resume", cwd=tmp_path)
@@ -195,20 +202,8 @@ def test_stage2_forks_from_a_stage2_checkpoint(chain, tmp_path):
 
 
 def test_stage1_forks_from_a_stage1_checkpoint(chain, tmp_path):
-    # --load of a Stage 1 checkpoint: a new Stage 1 run with other --weights (which --resume refuses), from
-    # its pi_h, V_psi, normalisers and reward scaling; steps count from 0
-    out = run_script("stage1_gait", *TINY, "--load", chain / "stage1.pt", "--weights", "r_muscle", "2.0",
-                     "--learning-rate", "1e-12", "--save", tmp_path / "fork.pt", "--run-dir", tmp_path / "runs",
-                     cwd=tmp_path)
-    assert "a Stage 1 checkpoint at 64 steps; a new Stage 1 run" in out.stdout
-    source, fork = load(chain / "stage1.pt"), load(tmp_path / "fork.pt")
-    assert fork["stage"] == 1 and fork["global_step"] == 64 and fork["args"]["weights"]["r_muscle"] == 2.0
-    assert fork["loaded_from"] == {"path": str(chain / "stage1.pt"), "stage": 1, "global_step": 64}
-    assert load(chain / "stage1.pt")["loaded_from"] is None  # a fresh Stage 1
-    for k, v in source["human"].items():
-        assert torch.allclose(fork["human"][k], v, atol=1e-6), k  # loaded, not a fresh init
-    for part in ("human", "critic", "reward"):
-        assert fork["normalizer"][part]["count"] == pytest.approx(source["normalizer"][part]["count"] + 64)
+    source, fork = fork_of(chain, tmp_path, 1, ["r_muscle", "2.0"])
+    assert source["loaded_from"] is None  # a fresh Stage 1
     wrong = run_script("stage1_gait", *TINY, "--load", chain / "stage2.pt", "--save", tmp_path / "w.pt",
                        cwd=tmp_path, check=False)
     assert wrong.returncode == 2 and "Stage 2 checkpoint; expected a Stage 1" in wrong.stderr
