@@ -113,15 +113,13 @@ def load_checkpoint(path: str | os.PathLike, expected_stage: int | tuple[int, ..
     return ckpt
 
 
-def loaded_from(ckpt: Optional[dict], path: Optional[str | os.PathLike], resuming: bool) -> Optional[dict]:
+def loaded_from(ckpt: dict, path: Optional[str | os.PathLike], resuming: bool) -> Optional[dict]:
     """The checkpoint a run started from, as every checkpoint of the run records it: {"path", "stage",
-    "global_step"} of the one given to --load (None: a fresh Stage 1). --resume keeps what the resumed checkpoint
-    records (None for one written before this record existed), so a run continued many times still names its
-    source and the source's step."""
+    "global_step"} of ``ckpt``, the one given to --load at ``path`` (a fresh Stage 1 records None). --resume
+    keeps what the resumed checkpoint ``ckpt`` records (None for one written before this record existed), so a
+    run continued many times still names its source and the source's step."""
     if resuming:
-        return (ckpt or {}).get("loaded_from")
-    if ckpt is None:
-        return None
+        return ckpt.get("loaded_from")
     return {"path": str(path), "stage": int(ckpt["stage"]), "global_step": int(ckpt["global_step"])}
 
 

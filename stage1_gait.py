@@ -348,18 +348,24 @@ if __name__ == "__main__":
     loaded_from = None  # the checkpoint this run started from (--load), recorded in its checkpoints
     stop = smat_env.StopRequest()  # Ctrl-C / SIGTERM: stop at the next safe point instead of dying mid-write
 
+    resuming = args.resume and os.path.exists(args.save)
+    source = args.save if resuming else args.load  # None: a fresh init
+    if args.resume and not resuming and rank == 0:
+        print(f"--resume: no checkpoint at --save {args.save}; starting "
+              + (f"from --load {args.load}" if args.load else "a fresh run"), flush=True)
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
-        if args.resume and not os.path.exists(args.save) and args.load is None:
-            if rank == 0:
-                print(f"--resume: no checkpoint at --save {args.save}; starting a fresh run", flush=True)
-        elif args.resume and os.path.exists(args.save):
-            ckpt = smat_env.load_checkpoint(args.save, expected_stage=STAGE)
-            smat_env.check_resume_args(args, ckpt, args.save)
-            smat_env.load_weights(human, ckpt["human"], "human actor", args.save)
-            smat_env.load_weights(critic, ckpt["critic"], "critic", args.save)
+        if source is not None:  # --resume, or a fork (--load): pi_h, V_psi and their scales go on as trained
+            ckpt = smat_env.load_checkpoint(source, expected_stage=STAGE)
+            if resuming:
+                smat_env.check_resume_args(args, ckpt, source)
+            smat_env.human_excitation_of(ckpt, args.human_excitation, source)
+            smat_env.load_weights(human, ckpt["human"], "human actor", source)
+            smat_env.load_weights(critic, ckpt["critic"], "critic", source)
             human_rms.load_state_dict(ckpt["normalizer"]["human"])
             critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
             return_rms.load_state_dict(ckpt["normalizer"]["reward"])
+            loaded_from = smat_env.loaded_from(ckpt, args.load, resuming)
+        if resuming:
             optimizer.load_state_dict(ckpt["optimizer"])
             if ckpt.get("rng") is not None:  # sampling and minibatch order continue where they were
                 torch.set_rng_state(ckpt["rng"]["torch"])
@@ -368,23 +374,12 @@ if __name__ == "__main__":
             global_step = int(ckpt["global_step"])
             args.run_name = args.run_name or ckpt["args"].get("run_name")
             args.load = ckpt["args"].get("load")  # the resumed run's own --load, not this invocation's
-            loaded_from = smat_env.loaded_from(ckpt, None, resuming=True)
             start_iteration = global_step // batch_size + 1
             if rank == 0:
                 print(f"resuming {args.save} at global step {global_step} (iteration {start_iteration})")
-        elif args.load is not None:  # a fork: pi_h, V_psi and the scales they were trained at go on as trained
-            ckpt = smat_env.load_checkpoint(args.load, expected_stage=STAGE)
-            smat_env.human_excitation_of(ckpt, args.human_excitation, args.load)
-            smat_env.load_weights(human, ckpt["human"], "human actor", args.load)
-            smat_env.load_weights(critic, ckpt["critic"], "critic", args.load)
-            human_rms.load_state_dict(ckpt["normalizer"]["human"])
-            critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
-            return_rms.load_state_dict(ckpt["normalizer"]["reward"])
-            loaded_from = smat_env.loaded_from(ckpt, args.load, resuming=False)
-            if rank == 0:
-                print(f"loaded {args.load}: a Stage 1 checkpoint at {int(ckpt['global_step']):,} steps; a new Stage 1 "
-                      f"run from its pi_h, V_psi and reward scaling (a fresh optimizer; steps counted from 0)",
-                      flush=True)
+        elif source is not None and rank == 0:
+            print(f"loaded {args.load}: a Stage 1 checkpoint at {int(ckpt['global_step']):,} steps; a new Stage 1 "
+                  f"run from its pi_h, V_psi and reward scaling (a fresh optimizer; steps counted from 0)", flush=True)
     env_overrides = dict(weights=args.weights, max_episode_steps=args.max_episode_steps,
                          reference_path=args.reference, **args.env)
     envs = smat_env.make_vec_env(STAGE, local_envs, seed=args.seed + 1000 * rank, num_workers=env_workers,
