@@ -911,6 +911,8 @@ class SmatEnv(gym.Env):
         self._t = 0
         self._pelvis = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "pelvis")
         self.assist_level = 0.0  # the pelvis assist (set_assist); 0: none, as in the paper
+        # the pose-deviation termination threshold (rad); a curriculum moves it (set_max_joint_error)
+        self.max_joint_error_rad = config.max_joint_error_rad
         self._assist_clear = False
         self._x0 = np.zeros(2)  # start of the assist's forward target (world x, y)
         # forward root position (world -y, m) over the last speed window, for the slow-walking termination
@@ -961,6 +963,13 @@ class SmatEnv(gym.Env):
         # (xfrc_applied included) in and out, so only the env's own step sees its own state
         self._assist_clear = self.assist_level > 0 and level == 0
         self.assist_level = float(level)
+
+    def set_max_joint_error(self, rad: float) -> None:
+        """The pose-deviation termination threshold (rad) from the next step on: an episode ends when any
+        imitated angle is further than this from the reference. Starts at the config's ``max_joint_error_rad``."""
+        if not (math.isfinite(rad) and rad > 0):
+            raise ValueError(f"max joint error must be a finite number of radians > 0, got {rad}")
+        self.max_joint_error_rad = float(rad)
 
     def _apply_assist(self) -> None:
         """Write the pelvis assist's force and torque (world frame) for the coming control step."""
@@ -1032,7 +1041,7 @@ class SmatEnv(gym.Env):
                 and (self._fwd_pos[self._t % (w + 1)] - self._fwd_pos[(self._t - w) % (w + 1)]) / (w * CONTROL_DT_S)
                 < self.config.min_mean_speed_m_s)
         terminated = bool(qpos[2] < self.config.fall_height_m
-                          or np.abs(angle_error).max() > self.config.max_joint_error_rad or slow)
+                          or np.abs(angle_error).max() > self.max_joint_error_rad or slow)
         truncated = self._t >= self.config.max_episode_steps
         metrics = {"forward_speed_m_s": float(-qvel[1]),
                    "imitation_rmse_rad": math.sqrt(float(angle_error @ angle_error) / angle_error.size)}
@@ -1232,6 +1241,10 @@ class _EnvBatch:
         for env in self.envs:
             env.set_assist(level)
 
+    def set_max_joint_error(self, rad: float) -> None:
+        for env in self.envs:
+            env.set_max_joint_error(rad)
+
     def close(self) -> None:
         for env in self.envs:
             env.close()
@@ -1288,8 +1301,8 @@ def _worker(config: StageConfig, lo: int, hi: int, shm_name: str, specs, conn) -
                 batch.step()
             elif cmd == "reset":
                 batch.reset(arg)
-            elif cmd == "set_assist":
-                batch.set_assist(arg)
+            elif cmd in ("set_assist", "set_max_joint_error"):  # curriculum settings, one value for all
+                getattr(batch, cmd)(arg)
             elif cmd == "close":
                 break
             conn.send(("ok", None))
@@ -1401,6 +1414,10 @@ class SmatVecEnv(VectorEnv):
     def set_assist(self, level: float) -> None:
         """Every sub-env's pelvis assist (``SmatEnv.set_assist``) from the next step on."""
         self._broadcast("set_assist", lambda w: float(level))
+
+    def set_max_joint_error(self, rad: float) -> None:
+        """Every sub-env's pose-deviation termination threshold (``SmatEnv.set_max_joint_error``), rad."""
+        self._broadcast("set_max_joint_error", lambda w: float(rad))
 
     def reset(self, *, seed: Optional[int | list] = None, options: Optional[dict] = None):
         if options:
@@ -1560,6 +1577,15 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
         usage_error("--assist-start: the pelvis assist runs on the CPU backend only (not in smat_warp yet)")
     if assist > 0 and not getattr(args, "assist_decay_steps", 0) > 0:
         usage_error(f"--assist-decay-steps must be positive, got {args.assist_decay_steps}")
+    pose_error = getattr(args, "pose_error_start", None)
+    if pose_error is not None:
+        if not (math.isfinite(pose_error) and pose_error > 0):
+            usage_error(f"--pose-error-start must be a finite number of radians > 0, got {pose_error}")
+        if getattr(args, "backend", "cpu") == "warp":
+            usage_error("--pose-error-start: the termination curriculum runs on the CPU backend only "
+                        "(not in smat_warp yet)")
+        if not args.pose_error_steps > 0:
+            usage_error(f"--pose-error-steps must be positive, got {args.pose_error_steps}")
     effort = getattr(args, "human_effort_coef", 0.0)  # Stage 3 has none: pi_h is frozen there
     if not (math.isfinite(effort) and effort >= 0):
         usage_error(f"--human-effort-coef must be a finite number >= 0 (a negative one rewards effort), got {effort}")

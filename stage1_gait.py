@@ -126,6 +126,12 @@ class Args:
     (smat_env.ASSIST_*; Yu et al. 2018), lowered linearly to 0 over --assist-decay-steps (0: off, the paper)"""
     assist_decay_steps: int = 4_000_000
     """global steps over which the pelvis assist falls from --assist-start to 0"""
+    pose_error_start: Optional[float] = None
+    """curriculum (DeepMimic-style pose-deviation termination): the threshold of the joint-error termination
+    (rad) at step 0, moved linearly to the env's max_joint_error_rad (--env max_joint_error_rad, default 1.0)
+    over --pose-error-steps; e.g. 1.0 with --env max_joint_error_rad 0.6 tightens it. None: off (the paper)"""
+    pose_error_steps: int = 2_000_000
+    """global steps over which the termination threshold moves from --pose-error-start to max_joint_error_rad"""
     weights: dict[str, float] = field(default_factory=dict)
     """reward activation: Table I weight overrides, e.g. --weights r_qvel 0.5"""
     reference: Optional[str] = None
@@ -442,6 +448,10 @@ if __name__ == "__main__":
         assist = args.assist_start * max(0.0, 1.0 - global_step / args.assist_decay_steps)
         if args.assist_start > 0:  # the curriculum's pelvis assist for this iteration's rollout
             envs.set_assist(assist)
+        pose_error = envs.config.max_joint_error_rad  # the joint-error termination threshold of this rollout (rad)
+        if args.pose_error_start is not None:  # the curriculum's, from --pose-error-start to max_joint_error_rad
+            pose_error += (args.pose_error_start - pose_error) * max(0.0, 1.0 - global_step / args.pose_error_steps)
+            envs.set_max_joint_error(pose_error)
         final_values.zero_()
         t_rollout = time.time()
         # Algorithm 1 line 5 (first half): roll out with pi_h
@@ -560,7 +570,7 @@ if __name__ == "__main__":
                 "losses/entropy": entropy_loss.item(), "losses/old_approx_kl": old_approx_kl.item(),
                 "losses/approx_kl": approx_kl.item(), "losses/clipfrac": torch.stack(clipfracs).mean().item(),
                 "losses/explained_variance": explained_var, "losses/epochs": epochs_done,
-                "charts/assist_level": assist,
+                "charts/assist_level": assist, "charts/max_joint_error_rad": pose_error,
             }
             stats.update(episode_log.pop_statistics())
             logger.log(global_step, iteration, stats)

@@ -335,6 +335,77 @@ def test_assist_on_the_warp_backend_is_refused(tmp_path):
     assert out.returncode == 2 and len(lines) == 1 and "CPU backend only" in lines[0], out.stderr
 
 
+# ---- the pose-deviation termination curriculum (issue candidate 4; stage1_gait.py --pose-error-start) -------
+def _steps_to_termination(env, a, limit=60):
+    for t in range(1, limit + 1):
+        if env.step(a)[2]:
+            return t
+    return None
+
+
+def test_max_joint_error_threshold_ends_episodes_and_defaults_to_the_config():
+    a = np.full(smat_env.N_MUSCLES, 0.25)
+    loose = dict(NO_TERMINATION, max_joint_error_rad=1.0)
+    env = smat_env.make_env(1, **loose)
+    assert env.max_joint_error_rad == 1.0  # the config's threshold until a curriculum moves it
+    env.reset(seed=0, options={"phase": 0.3})
+    at_default = _steps_to_termination(env, a)
+    env.reset(seed=0, options={"phase": 0.3})
+    env.set_max_joint_error(0.05)  # a few hundredths of a radian of drift end it
+    tight = _steps_to_termination(env, a)
+    assert tight is not None and (at_default is None or tight < at_default), (tight, at_default)
+    env.set_max_joint_error(1e9)
+    env.reset(seed=0, options={"phase": 0.3})
+    assert _steps_to_termination(env, a) is None  # the height and speed terminations are off here
+    for bad in (0.0, -0.5, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="max joint error must be"):
+            env.set_max_joint_error(bad)
+
+
+def test_max_joint_error_reaches_the_worker_processes():
+    cfg = smat_env.stage_config(1, leg_self_collision=0, **NO_TERMINATION)
+    vec = smat_env.SmatVecEnv(cfg, 2, seed=0, num_workers=2)
+    try:
+        vec.reset(seed=0)
+        a = np.full((2, smat_env.N_MUSCLES), 0.25)
+        assert not any(vec.step(a)[2].any() for _ in range(5))  # 1e9 rad: never
+        vec.set_max_joint_error(1e-4)
+        assert vec.step(a)[2].all()  # both workers' sub-envs end at the tightened threshold
+        vec.set_max_joint_error(1e9)
+        assert not vec.step(a)[2].any()
+    finally:
+        vec.close()
+
+
+def test_pose_error_curriculum_moves_the_threshold_in_the_training_env(tmp_path):
+    """stage1_gait.py --pose-error-start moves the threshold linearly to --env max_joint_error_rad; the
+    rollouts (in a worker process) feel it: at 0.05 rad episodes last a few steps."""
+    common = ["--num-envs", "2", "--num-steps", "32", "--total-timesteps", "192", "--env-workers", "1",
+              "--run-dir", tmp_path / "runs"]
+    run_script("stage1_gait", *common, "--run-name", "curr", "--save", tmp_path / "curr.pt",
+               "--pose-error-start", "0.05", "--pose-error-steps", "128", cwd=tmp_path)
+    run_script("stage1_gait", *common, "--run-name", "off", "--save", tmp_path / "off.pt", cwd=tmp_path)
+    curr, off = ([{k: float(v) for k, v in r.items()} for r in csv.DictReader(open(tmp_path / "runs" / n /
+                  "progress.csv"))] for n in ("curr", "off"))
+    # iterations start at global steps 0, 64, 128: 1.0 + (0.05 - 1.0) * (1 - step / 128)
+    assert [r["charts/max_joint_error_rad"] for r in curr] == pytest.approx([0.05, 0.525, 1.0])
+    assert [r["charts/max_joint_error_rad"] for r in off] == [1.0, 1.0, 1.0]
+    assert curr[0]["charts/episodes"] > 4 * max(1.0, off[0]["charts/episodes"])
+    assert curr[0]["charts/episodic_length"] < 10
+    assert load(tmp_path / "curr.pt")["args"]["pose_error_start"] == 0.05
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--pose-error-start", "0"], "--pose-error-start must be a finite number of radians > 0"),
+    (["--pose-error-start", "0.8", "--pose-error-steps", "0"], "--pose-error-steps must be positive"),
+    (["--pose-error-start", "0.8", "--backend", "warp"], "CPU backend only"),
+])
+def test_pose_error_curriculum_bad_values_are_one_error_line(tmp_path, flags, message):
+    out = run_script("stage1_gait", *TINY, *flags, cwd=tmp_path, check=False)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and message in lines[0], out.stderr
+
+
 def test_resume_checks_treat_old_checkpoints_as_the_paper_setting():
     from types import SimpleNamespace
 
