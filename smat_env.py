@@ -785,6 +785,14 @@ def muscle_excitation(action, human_excitation: str):
     raise ValueError(f"human_excitation must be one of {HUMAN_EXCITATION_MAPS}, got {human_excitation!r}")
 
 
+def exo_bound_loss(mean):
+    """The bound loss on π_e's mean (a torch tensor, last axis [u_r, u_l]): the mean over samples and both hips
+    of max(|mean| - 1, 0)^2 (rl_games' bounds loss, with the bound at the clip). The exo action is clipped to
+    [-1, 1], so a mean past the clip sends its samples to the same torque and the advantage cannot move it;
+    this pulls it back to where the reward can. 0 while |mean| <= 1."""
+    return (mean.abs() - 1.0).clamp(min=0.0).square().mean()
+
+
 def action_for_excitation(excitation: float, human_excitation: str) -> float:
     """The action that ``muscle_excitation`` maps to ``excitation`` (in (0, 1)): π_h's initial output bias."""
     if human_excitation == "clip":
@@ -1586,6 +1594,9 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
                         "(not in smat_warp yet)")
         if not args.pose_error_steps > 0:
             usage_error(f"--pose-error-steps must be positive, got {args.pose_error_steps}")
+    bound = getattr(args, "exo_bound_coef", 0.0)  # Stages 3 and 4, which train pi_e
+    if not (math.isfinite(bound) and bound >= 0):
+        usage_error(f"--exo-bound-coef must be a finite number >= 0, got {bound}")
     effort = getattr(args, "human_effort_coef", 0.0)  # Stage 3 has none: pi_h is frozen there
     if not (math.isfinite(effort) and effort >= 0):
         usage_error(f"--human-effort-coef must be a finite number >= 0 (a negative one rewards effort), got {effort}")

@@ -137,7 +137,8 @@ def human_excitation_of(ckpt: dict, requested: Optional[str], path: str | os.Pat
 # The settings that define a run, with the value a checkpoint from before the setting existed was trained with
 # (None: every checkpoint records it).
 RESUME_MUST_MATCH = {"preset": "paper", "human_excitation": "clip", "lr_schedule": "constant", "num_envs": None,
-                     "num_steps": None, "env": None, "weights": None, "human_effort_coef": 0.0}
+                     "num_steps": None, "env": None, "weights": None, "human_effort_coef": 0.0,
+                     "exo_bound_coef": 0.0}
 
 
 def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:

@@ -139,6 +139,10 @@ class Args:
     human_excitation: Optional[str] = None
     """pi_h's action-to-excitation map (clip or sigmoid, smat_env.muscle_excitation); None: the loaded
     checkpoint's, which is the only valid choice (a different one is refused)"""
+    exo_bound_coef: float = 0.0
+    """coefficient of a bound loss on pi_e's mean, added to the PPO loss: coef x smat_env.exo_bound_loss, the
+    mean of max(|mean| - 1, 0)^2 (0: off, the paper). Not in the paper: the exo action is clipped to [-1, 1],
+    and a mean far past the clip (Stage 3's reached a median |mean| of 2.75) gets no gradient from the reward"""
     save: str = "stage3.pt"
     """checkpoint path written by this stage"""
     overwrite: bool = False
@@ -592,6 +596,8 @@ if __name__ == "__main__":
                     v_loss = 0.5 * ((newvalue - b_returns[mb]) ** 2).mean()
                 entropy_loss = entropy.mean()
                 loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+                if args.learn_exo and args.exo_bound_coef:  # not in the paper (see Args): pi_e's mean inside the clip
+                    loss = loss + args.exo_bound_coef * smat_env.exo_bound_loss(pi_e.mean)
                 optimizer.zero_grad()
                 loss.backward()
                 average_gradients(params, world)
@@ -623,6 +629,10 @@ if __name__ == "__main__":
                 "losses/explained_variance": explained_var, "losses/epochs": epochs_done,
                 "exo/mean_abs_u": actions_exo.clamp(-1, 1).abs().mean().item(),
             }
+            with torch.no_grad():  # where pi_e's mean sits: past |mean| 1 the clip hides it from the reward
+                exo_mean = exo.dist(b_obs_exo).mean
+            stats.update({"exo/mean_abs_mean": exo_mean.abs().mean().item(),
+                          "exo/bound_loss": smat_env.exo_bound_loss(exo_mean).item()})
             stats.update(episode_log.pop_statistics())
             logger.log(global_step, iteration, stats)
         # Algorithm 1 line 20: save pi_e^(3) (with pi_h^(2) unchanged), also when stopped

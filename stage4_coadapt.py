@@ -164,6 +164,10 @@ class Args:
     """coefficient of an effort penalty on pi_h's mean excitations, added to the PPO loss: coef x the mean of
     muscle_excitation(mean action) over muscles and samples (0: off, the paper). Not in the paper: r_muscle
     reaches pi_h only through the sampled noise, which moves a mean in a muscle's saturated range not at all"""
+    exo_bound_coef: float = 0.0
+    """coefficient of a bound loss on pi_e's mean, added to the PPO loss: coef x smat_env.exo_bound_loss, the
+    mean of max(|mean| - 1, 0)^2 (0: off, the paper). Not in the paper: the exo action is clipped to [-1, 1],
+    and a mean far past the clip (Stage 3's reached a median |mean| of 2.75) gets no gradient from the reward"""
     save: str = "stage4.pt"
     """checkpoint path written by this stage"""
     overwrite: bool = False
@@ -659,6 +663,8 @@ if __name__ == "__main__":
                     v_loss = 0.5 * ((newvalue - b_returns[mb]) ** 2).mean()
                 entropy_loss = entropy.mean()
                 loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+                if args.learn_exo and args.exo_bound_coef:  # not in the paper (see Args): pi_e's mean inside the clip
+                    loss = loss + args.exo_bound_coef * smat_env.exo_bound_loss(pi_e.mean)
                 if args.learn_human and args.human_effort_coef:  # not in the paper (see Args): effort on the means
                     loss = loss + args.human_effort_coef * smat_env.muscle_excitation(
                         pi_h.mean, args.human_excitation).mean()
@@ -695,6 +701,10 @@ if __name__ == "__main__":
                 "losses/explained_variance": explained_var, "losses/epochs": epochs_done,
                 "exo/mean_abs_u": actions_exo.clamp(-1, 1).abs().mean().item(),
             }
+            with torch.no_grad():  # where pi_e's mean sits: past |mean| 1 the clip hides it from the reward
+                exo_mean = exo.dist(b_obs_exo).mean
+            stats.update({"exo/mean_abs_mean": exo_mean.abs().mean().item(),
+                          "exo/bound_loss": smat_env.exo_bound_loss(exo_mean).item()})
             stats.update(episode_log.pop_statistics())
             logger.log(global_step, iteration, stats)
         # save pi_h and pi_e of Stage 4 (Algorithm 1 ends with the loop), also when stopped

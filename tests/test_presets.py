@@ -476,7 +476,7 @@ def test_effort_coef_default_is_bitwise_off_and_its_value_lowers_the_mean_excita
     assert excitation["zero"].mean() - excitation["effort"].mean() > 0.02, excitation
 
 
-def test_effort_coef_runs_in_stages_2_and_4(fast_chain, tmp_path):
+def test_effort_coef_runs_in_stages_2_and_4_and_the_exo_bound_in_stage_3(fast_chain, tmp_path):
     """The same penalty in the other stages that train pi_h (Stage 3 freezes it): one iteration each runs."""
     common = ["--preset", "fast", *TINY, "--run-dir", tmp_path / "runs", "--human-effort-coef", "1"]
     run_script("stage2_mass", *common, "--load", fast_chain / "stage1.pt", "--save", tmp_path / "s2.pt", cwd=tmp_path)
@@ -484,6 +484,44 @@ def test_effort_coef_runs_in_stages_2_and_4(fast_chain, tmp_path):
                cwd=tmp_path)
     assert load(tmp_path / "s2.pt")["args"]["human_effort_coef"] == 1.0
     assert load(tmp_path / "s4.pt")["args"]["human_effort_coef"] == 1.0
+    run_script("stage3_exo", *common[:-2], "--exo-bound-coef", "1", "--load", fast_chain / "stage2.pt", "--save",
+               tmp_path / "s3.pt", cwd=tmp_path)  # the exo bound loss in the other stage that trains pi_e
+    assert load(tmp_path / "s3.pt")["args"]["exo_bound_coef"] == 1.0
+
+
+# ---- the bound loss on pi_e's mean (stage3_exo.py, stage4_coadapt.py --exo-bound-coef) ------------------------
+def test_exo_bound_loss_is_zero_inside_the_clip_and_quadratic_past_it():
+    mean = torch.tensor([[0.5, -2.0], [1.0, 3.0]], requires_grad=True)
+    loss = smat_env.exo_bound_loss(mean)
+    assert loss.item() == pytest.approx((0 + 1.0 + 0 + 4.0) / 4)
+    loss.backward()
+    assert mean.grad.tolist() == [[0.0, -0.5], [0.0, 1.0]]  # 2 (|m| - 1) sign(m) / 4: inwards, 0 inside
+
+
+def test_exo_bound_coef_default_is_bitwise_off_and_its_value_pulls_the_exo_mean_inside(tmp_path):
+    """Stage 4 from the shipped Stage 3, whose pi_e's mean sits far past the clip (median |mean| 2.75): the
+    default trains the very same weights as an explicit 0, and a large coefficient lowers the bound loss of
+    the updated pi_e on the same rollout (the penalty reaches the loss); Stage 3 records it too."""
+    common = ["--preset", "fast", *TINY, "--lr-schedule", "constant", "--learning-rate", "1e-3", "--update-epochs",
+              "20", "--run-dir", tmp_path / "runs", "--load", ROOT / "checkpoints" / "stage3.pt"]
+    for name, extra in (("default", []), ("zero", ["--exo-bound-coef", "0"]), ("bound", ["--exo-bound-coef", "100"])):
+        run_script("stage4_coadapt", *common, *extra, "--save", tmp_path / f"{name}.pt", "--run-name", name,
+                   cwd=tmp_path)
+    ckpt = {n: load(tmp_path / f"{n}.pt") for n in ("default", "zero", "bound")}
+    assert all(torch.equal(ckpt["default"]["exo"][k], ckpt["zero"]["exo"][k]) for k in ckpt["zero"]["exo"])
+    assert ckpt["default"]["args"]["exo_bound_coef"] == 0.0 and ckpt["bound"]["args"]["exo_bound_coef"] == 100.0
+    logged = {n: next(csv.DictReader(open(tmp_path / "runs" / n / "progress.csv"))) for n in ("zero", "bound")}
+    before = float(logged["zero"]["exo/bound_loss"])
+    assert float(logged["zero"]["exo/mean_abs_mean"]) > 1.5 and before > 0.5  # where the shipped Stage 3 left it
+    assert float(logged["bound"]["exo/bound_loss"]) < 0.5 * before, logged
+
+
+@pytest.mark.parametrize("value", ["-1", "nan"])
+def test_a_negative_or_nan_exo_bound_coef_is_one_error_line(tmp_path, value):
+    proc = run_script("stage3_exo", *TINY, "--exo-bound-coef", value, "--save", tmp_path / "s.pt",
+                      "--run-dir", tmp_path / "runs", cwd=tmp_path, check=False)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+        f"error: --exo-bound-coef must be a finite number >= 0, got {float(value)}"]
 
 
 @pytest.mark.parametrize("value", ["-1", "nan"])
