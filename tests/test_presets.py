@@ -516,17 +516,12 @@ def test_exo_bound_coef_default_is_bitwise_off_and_its_value_pulls_the_exo_mean_
     assert float(logged["bound"]["exo/bound_loss"]) < 0.5 * before, logged
 
 
+@pytest.mark.parametrize("script, flag, message", [
+    ("stage1_gait", "--human-effort-coef", "must be a finite number >= 0 (a negative one rewards effort)"),
+    ("stage3_exo", "--exo-bound-coef", "must be a finite number >= 0"),
+])
 @pytest.mark.parametrize("value", ["-1", "nan"])
-def test_a_negative_or_nan_exo_bound_coef_is_one_error_line(tmp_path, value):
-    proc = run_script("stage3_exo", *TINY, "--exo-bound-coef", value, "--save", tmp_path / "s.pt",
-                      "--run-dir", tmp_path / "runs", cwd=tmp_path, check=False)
-    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
-        f"error: --exo-bound-coef must be a finite number >= 0, got {float(value)}"]
-
-
-@pytest.mark.parametrize("value", ["-1", "nan"])
-def test_a_negative_or_nan_effort_coef_is_one_error_line(tmp_path, value):
-    proc = run_script("stage1_gait", *TINY, "--human-effort-coef", value, "--save", tmp_path / "s.pt",
-                      "--run-dir", tmp_path / "runs", cwd=tmp_path, check=False)
-    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
-        f"error: --human-effort-coef must be a finite number >= 0 (a negative one rewards effort), got {float(value)}"]
+def test_a_negative_or_nan_loss_coef_is_one_error_line(tmp_path, script, flag, message, value):
+    proc = run_script(script, *TINY, flag, value, "--save", tmp_path / "s.pt", "--run-dir", tmp_path / "runs",
+                      cwd=tmp_path, check=False)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [f"error: {flag} {message}, got {float(value)}"]
