@@ -908,6 +908,7 @@ class SmatEnv(gym.Env):
         self._obs_c = np.zeros(CRITIC_OBS_DIM)
         self._critic_const = {"tau_max_frac": config.tau_max_nm / TAU_MAX_PEAK_NM,
                               "exo_attached": float(config.exo_attached)}
+        self._exo_scale = 1.0  # effective tau_max / config tau_max (set_tau_max; a curriculum's ramp)
         self._no_abduction = np.zeros(2)
         self.exo_history = ExoObsHistory()
         self._u = np.zeros(2)
@@ -972,6 +973,16 @@ class SmatEnv(gym.Env):
         self._assist_clear = self.assist_level > 0 and level == 0
         self.assist_level = float(level)
 
+    def set_tau_max(self, nm: float) -> None:
+        """The effective exo torque limit (N m) from the next step on: torque = u x ``nm``, in (0, the config's
+        ``tau_max_nm``]; the critic's tau_max input follows it. The model's gear stays the config's (it is
+        shared by the envs of a process); the command is scaled instead. The rewards see u, as before."""
+        top = self.config.tau_max_nm
+        if not (self.n_exo and math.isfinite(nm) and 0 < nm <= top):
+            raise ValueError(f"effective tau_max must be in (0, {top:g}] N m (the stage's tau_max_nm), got {nm}")
+        self._exo_scale = nm / top
+        self._critic_const["tau_max_frac"] = nm / TAU_MAX_PEAK_NM
+
     def set_max_joint_error(self, rad: float) -> None:
         """The pose-deviation termination threshold (rad) from the next step on: an episode ends when any
         imitated angle is further than this from the reference. Starts at the config's ``max_joint_error_rad``."""
@@ -1024,6 +1035,8 @@ class SmatEnv(gym.Env):
         if self.n_exo:
             self._u[:] = ctrl[N_MUSCLES:]
         d.ctrl[:] = ctrl
+        if self._exo_scale != 1.0:  # a ramped tau_max: the torque is u x the effective limit
+            d.ctrl[N_MUSCLES:] *= self._exo_scale
         self._act_prev[:] = d.act
         if self.assist_level > 0:
             self._apply_assist()
@@ -1253,6 +1266,10 @@ class _EnvBatch:
         for env in self.envs:
             env.set_max_joint_error(rad)
 
+    def set_tau_max(self, nm: float) -> None:
+        for env in self.envs:
+            env.set_tau_max(nm)
+
     def close(self) -> None:
         for env in self.envs:
             env.close()
@@ -1309,7 +1326,7 @@ def _worker(config: StageConfig, lo: int, hi: int, shm_name: str, specs, conn) -
                 batch.step()
             elif cmd == "reset":
                 batch.reset(arg)
-            elif cmd in ("set_assist", "set_max_joint_error"):  # curriculum settings, one value for all
+            elif cmd in ("set_assist", "set_max_joint_error", "set_tau_max"):  # curricula: one value for all
                 getattr(batch, cmd)(arg)
             elif cmd == "close":
                 break
@@ -1426,6 +1443,10 @@ class SmatVecEnv(VectorEnv):
     def set_max_joint_error(self, rad: float) -> None:
         """Every sub-env's pose-deviation termination threshold (``SmatEnv.set_max_joint_error``), rad."""
         self._broadcast("set_max_joint_error", lambda w: float(rad))
+
+    def set_tau_max(self, nm: float) -> None:
+        """Every sub-env's effective exo torque limit (``SmatEnv.set_tau_max``), N m."""
+        self._broadcast("set_tau_max", lambda w: float(nm))
 
     def reset(self, *, seed: Optional[int | list] = None, options: Optional[dict] = None):
         if options:
@@ -1585,6 +1606,14 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
         usage_error("--assist-start: the pelvis assist runs on the CPU backend only (not in smat_warp yet)")
     if assist > 0 and not getattr(args, "assist_decay_steps", 0) > 0:
         usage_error(f"--assist-decay-steps must be positive, got {args.assist_decay_steps}")
+    tau_start = getattr(args, "tau_max_start", None)  # Stage 4's ramp
+    if tau_start is not None:
+        if not (math.isfinite(tau_start) and 0 < tau_start <= args.tau_max_nm):
+            usage_error(f"--tau-max-start must be in (0, --tau-max-nm {args.tau_max_nm:g}] N m, got {tau_start}")
+        if getattr(args, "backend", "cpu") == "warp":
+            usage_error("--tau-max-start: the tau_max ramp runs on the CPU backend only (not in smat_warp yet)")
+        if not args.tau_max_ramp_steps > 0:
+            usage_error(f"--tau-max-ramp-steps must be positive, got {args.tau_max_ramp_steps}")
     pose_error = getattr(args, "pose_error_start", None)
     if pose_error is not None:
         if not (math.isfinite(pose_error) and pose_error > 0):

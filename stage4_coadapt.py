@@ -145,6 +145,13 @@ class Args:
     """episode truncation (control steps, 50 Hz)"""
     tau_max_nm: float = 25.0
     """exo torque limit tau_max (N m): torque = u * tau_max (Algorithm 1 line 22: the X8-25 peak, 25 N m)"""
+    tau_max_start: Optional[float] = None
+    """curriculum: the effective tau_max (N m) at step 0, raised linearly to --tau-max-nm over
+    --tau-max-ramp-steps (e.g. 6, Stage 3's limit), so that the human meets the full torque gradually; the
+    command u is scaled (torque = u x the effective limit) and the critic sees the effective limit. None: off
+    (the paper: 25 N m from the first step). Not in the paper"""
+    tau_max_ramp_steps: int = 1_000_000
+    """global steps over which the effective tau_max rises from --tau-max-start to --tau-max-nm"""
     exo_reward: Literal["stage3", "stage4"] = "stage4"
     """which exo reward fills the r_exo slot: stage3 (Eq. 4) or stage4 (Eq. 5); this stage: Eq. 5, r_exo^(4)"""
     env: dict[str, float] = field(default_factory=dict)
@@ -556,6 +563,10 @@ if __name__ == "__main__":
         torch.set_num_threads(1)  # small inference batches; idle OpenMP threads would steal the env workers' CPU
         episode_log = smat_env.EpisodeLog()
         reward_scale = 1.0 / torch.sqrt(return_rms.var + return_rms.epsilon).float()
+        tau_max = args.tau_max_nm  # the effective exo torque limit of this rollout (N m)
+        if args.tau_max_start is not None:  # the curriculum's ramp from --tau-max-start to --tau-max-nm
+            tau_max += (args.tau_max_start - tau_max) * max(0.0, 1.0 - global_step / args.tau_max_ramp_steps)
+            envs.set_tau_max(tau_max)
         final_values.zero_()
         t_rollout = time.time()
         # Algorithm 1 line 27 (first half): roll out with (pi_h, pi_e)
@@ -700,6 +711,7 @@ if __name__ == "__main__":
                 "losses/approx_kl_exo": kl_exo.item(), "losses/clipfrac": torch.stack(clipfracs).mean().item(),
                 "losses/explained_variance": explained_var, "losses/epochs": epochs_done,
                 "exo/mean_abs_u": actions_exo.clamp(-1, 1).abs().mean().item(),
+                "exo/tau_max_nm": tau_max,
             }
             with torch.no_grad():  # where pi_e's mean sits: past |mean| 1 the clip hides it from the reward
                 exo_mean = exo.dist(b_obs_exo).mean

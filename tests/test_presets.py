@@ -516,6 +516,54 @@ def test_exo_bound_coef_default_is_bitwise_off_and_its_value_pulls_the_exo_mean_
     assert float(logged["bound"]["exo/bound_loss"]) < 0.5 * before, logged
 
 
+# ---- the tau_max ramp (stage4_coadapt.py --tau-max-start) ------------------------------------------------------
+def test_effective_tau_max_scales_the_exo_torque_and_the_critic_input():
+    env = smat_env.make_env(4, **NO_TERMINATION)
+    exo_ids = [mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in smat_env.EXO_ACTUATORS]
+    frac = smat_env.layout_slices(smat_env.CRITIC_OBS_LAYOUT)["tau_max_frac"]
+    a = np.r_[np.full(smat_env.N_MUSCLES, 0.2), 1.0, -0.5]
+    torques = {}
+    for nm in (None, 6.0, 25.0):
+        obs, _ = env.reset(seed=0)
+        if nm is not None:
+            env.set_tau_max(nm)
+        obs = env.step(a)[0]
+        torques[nm] = env.data.actuator_force[exo_ids] * env.model.actuator_gear[exo_ids, 0]  # N m at the hips
+        assert obs["critic"][frac] == pytest.approx((nm or 25.0) / smat_env.TAU_MAX_PEAK_NM)
+    assert torques[None] == pytest.approx([25.0, -12.5]) and torques[6.0] == pytest.approx([6.0, -3.0])
+    assert np.array_equal(torques[25.0], torques[None])
+    for bad in (0.0, 25.5, float("nan")):
+        with pytest.raises(ValueError, match="effective tau_max must be in"):
+            env.set_tau_max(bad)
+    with pytest.raises(ValueError, match="effective tau_max must be in"):
+        smat_env.make_env(1).set_tau_max(6.0)  # no exo: nothing to limit
+
+
+def test_tau_max_ramp_rises_in_the_training_env(fast_chain, tmp_path):
+    """stage4_coadapt.py --tau-max-start raises the effective limit linearly to --tau-max-nm; the worker
+    process's envs get it (the critic's tau_max input, recorded by the rollout, follows)."""
+    run_script("stage4_coadapt", "--preset", "fast", "--num-envs", "2", "--num-steps", "32", "--total-timesteps",
+               "192", "--env-workers", "1", "--run-dir", tmp_path / "runs", "--run-name", "ramp", "--load",
+               fast_chain / "stage3.pt", "--save", tmp_path / "ramp.pt", "--tau-max-start", "6",
+               "--tau-max-ramp-steps", "128", cwd=tmp_path)
+    rows = list(csv.DictReader(open(tmp_path / "runs" / "ramp" / "progress.csv")))
+    # iterations start at global steps 0, 64, 128: 25 + (6 - 25) * (1 - step / 128)
+    assert [float(r["exo/tau_max_nm"]) for r in rows] == pytest.approx([6.0, 15.5, 25.0])
+    assert load(tmp_path / "ramp.pt")["args"]["tau_max_start"] == 6.0
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--tau-max-start", "30"], "--tau-max-start must be in (0, --tau-max-nm 25]"),
+    (["--tau-max-start", "0"], "--tau-max-start must be in (0, --tau-max-nm 25]"),
+    (["--tau-max-start", "6", "--tau-max-ramp-steps", "0"], "--tau-max-ramp-steps must be positive"),
+    (["--tau-max-start", "6", "--backend", "warp"], "CPU backend only"),
+])
+def test_tau_max_ramp_bad_values_are_one_error_line(tmp_path, flags, message):
+    out = run_script("stage4_coadapt", *TINY, *flags, cwd=tmp_path, check=False)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and message in lines[0], out.stderr
+
+
 @pytest.mark.parametrize("script, flag, message", [
     ("stage1_gait", "--human-effort-coef", "must be a finite number >= 0 (a negative one rewards effort)"),
     ("stage3_exo", "--exo-bound-coef", "must be a finite number >= 0"),
