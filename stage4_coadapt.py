@@ -174,7 +174,7 @@ class Args:
     exo_bound_coef: float = 0.0
     """coefficient of a bound loss on pi_e's mean, added to the PPO loss: coef x smat_env.exo_bound_loss, the
     mean of max(|mean| - 1, 0)^2 (0: off, the paper). Not in the paper: the exo action is clipped to [-1, 1],
-    and a mean far past the clip (Stage 3's reached a median |mean| of 2.75) gets no gradient from the reward"""
+    and a mean far past the clip (the shipped Stage 3's: a mean |mean| of 3.6) gets no gradient from the reward"""
     save: str = "stage4.pt"
     """checkpoint path written by this stage"""
     overwrite: bool = False

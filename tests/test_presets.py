@@ -499,7 +499,7 @@ def test_exo_bound_loss_is_zero_inside_the_clip_and_quadratic_past_it():
 
 
 def test_exo_bound_coef_default_is_bitwise_off_and_its_value_pulls_the_exo_mean_inside(tmp_path):
-    """Stage 4 from the shipped Stage 3, whose pi_e's mean sits far past the clip (median |mean| 2.75): the
+    """Stage 4 from the shipped Stage 3, whose pi_e's mean sits far past the clip (mean |mean| 3.6): the
     default trains the very same weights as an explicit 0, and a large coefficient lowers the bound loss of
     the updated pi_e on the same rollout (the penalty reaches the loss); Stage 3 records it too."""
     common = ["--preset", "fast", *TINY, "--lr-schedule", "constant", "--learning-rate", "1e-3", "--update-epochs",
