@@ -1458,7 +1458,11 @@ def sim_verdict(result: dict[str, Any]) -> str:
     falling = [k for k in runs if k not in walking]
     seconds = f"in {result['seconds']:g} s of simulated time per checkpoint"
     if not falling:
-        return f"Verdict: the human walks in every rollout ({'; '.join(map(facts, walking))}; {seconds})."
+        fell = [k for k in walking if runs[k]["summary"]["falls"]]
+        head = ("the human walks in every rollout" if not fell else
+                f"the human walks ({need}+ gait cycles per leg) in every run, but {' and '.join(fell)} "
+                f"fall{'s' if len(fell) == 1 else ''} too")
+        return f"Verdict: {head} ({'; '.join(map(facts, walking))}; {seconds})."
     train = (f"fewer than {need} complete gait cycles per leg: train longer (the paper: ~320 M + 160 M + 1.1 M "
              "+ 66 M steps)")
     if not walking:

@@ -34,6 +34,14 @@ def test_verdict_when_all_or_some_walk():
                  f"episode {len(walk['episode']) * 0.02:.1f} s, 0 falls; Stage 2 {n['r']}/{n['l']} gait cycles r/l, "
                  f"mean episode {len(walk['episode']) * 0.02:.1f} s, 0 falls; in 20 s of simulated time per "
                  f"checkpoint).")
+    stumbling = synthetic_run(cycles=8)
+    n, half = len(stumbling["episode"]), len(stumbling["episode"]) // 2  # a fall half-way, then a second episode
+    stumbling["episode"][half:] += 1
+    stumbling["episode_lengths"], stumbling["episode_ended"] = [half, n - half], [True, False]
+    assert evaluate.sim_summary(stumbling, 3)["falls"] == 1
+    v = evaluate.sim_verdict(result(**{"Stage 2": walk, "Stage 4": stumbling}))
+    assert v.startswith("Verdict: the human walks (3+ gait cycles per leg) in every run, but Stage 4 falls too (")
+    assert "Stage 4 " in v and ", 1 fall;" in v
     v = evaluate.sim_verdict(result(**{"Stage 2": walk, "Stage 4": falling_run()}))
     assert v.startswith("Verdict: Stage 2 walks (Stage 2 ") and "; Stage 4 not yet (Stage 4 0/0" in v
     assert "train longer" in v
