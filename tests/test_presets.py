@@ -395,13 +395,18 @@ def test_pose_error_curriculum_moves_the_threshold_in_the_training_env(tmp_path)
     assert load(tmp_path / "curr.pt")["args"]["pose_error_start"] == 0.05
 
 
-@pytest.mark.parametrize("flags, message", [
-    (["--pose-error-start", "0"], "--pose-error-start must be a finite number of radians > 0"),
-    (["--pose-error-start", "0.8", "--pose-error-steps", "0"], "--pose-error-steps must be positive"),
-    (["--pose-error-start", "0.8", "--backend", "warp"], "CPU backend only"),
+@pytest.mark.parametrize("script, flags, message", [
+    ("stage1_gait", ["--pose-error-start", "0"], "--pose-error-start must be a finite number of radians > 0"),
+    ("stage1_gait", ["--pose-error-start", "0.8", "--pose-error-steps", "0"], "--pose-error-steps must be positive"),
+    ("stage1_gait", ["--pose-error-start", "0.8", "--backend", "warp"], "CPU backend only"),
+    ("stage4_coadapt", ["--tau-max-start", "30"], "--tau-max-start must be in (0, --tau-max-nm 25]"),
+    ("stage4_coadapt", ["--tau-max-start", "0"], "--tau-max-start must be in (0, --tau-max-nm 25]"),
+    ("stage4_coadapt", ["--tau-max-start", "6", "--tau-max-ramp-steps", "0"], "--tau-max-ramp-steps must be positive"),
+    ("stage4_coadapt", ["--tau-max-start", "6", "--backend", "warp"], "CPU backend only"),
 ])
-def test_pose_error_curriculum_bad_values_are_one_error_line(tmp_path, flags, message):
-    out = run_script("stage1_gait", *TINY, *flags, cwd=tmp_path, check=False)
+def test_curriculum_bad_values_are_one_error_line(tmp_path, script, flags, message):
+    """The termination curriculum (Stage 1) and the tau_max ramp (Stage 4)."""
+    out = run_script(script, *TINY, *flags, cwd=tmp_path, check=False)
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(lines) == 1 and message in lines[0], out.stderr
 
@@ -550,18 +555,6 @@ def test_tau_max_ramp_rises_in_the_training_env(fast_chain, tmp_path):
     # iterations start at global steps 0, 64, 128: 25 + (6 - 25) * (1 - step / 128)
     assert [float(r["exo/tau_max_nm"]) for r in rows] == pytest.approx([6.0, 15.5, 25.0])
     assert load(tmp_path / "ramp.pt")["args"]["tau_max_start"] == 6.0
-
-
-@pytest.mark.parametrize("flags, message", [
-    (["--tau-max-start", "30"], "--tau-max-start must be in (0, --tau-max-nm 25]"),
-    (["--tau-max-start", "0"], "--tau-max-start must be in (0, --tau-max-nm 25]"),
-    (["--tau-max-start", "6", "--tau-max-ramp-steps", "0"], "--tau-max-ramp-steps must be positive"),
-    (["--tau-max-start", "6", "--backend", "warp"], "CPU backend only"),
-])
-def test_tau_max_ramp_bad_values_are_one_error_line(tmp_path, flags, message):
-    out = run_script("stage4_coadapt", *TINY, *flags, cwd=tmp_path, check=False)
-    lines = out.stderr.strip().splitlines()
-    assert out.returncode == 2 and len(lines) == 1 and message in lines[0], out.stderr
 
 
 @pytest.mark.parametrize("script, flag, message", [
