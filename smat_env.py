@@ -1599,36 +1599,34 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
             usage_error("--anneal-lr and --lr-schedule adaptive both set the learning rate: choose one")
         if not getattr(args, "desired_kl", 0) > 0:
             usage_error(f"--desired-kl must be positive, got {args.desired_kl}")
+    def curriculum_runs(flag: str, what: str, steps_name: str) -> None:  # a curriculum switched on: where, how long
+        if getattr(args, "backend", "cpu") == "warp":
+            usage_error(f"{flag}: {what} runs on the CPU backend only (not in smat_warp yet)")
+        steps = getattr(args, steps_name, 0)
+        if not steps > 0:
+            usage_error(f"--{steps_name.replace('_', '-')} must be positive, got {steps}")
+
     assist = getattr(args, "assist_start", 0.0)
     if not 0 <= assist <= ASSIST_MAX_LEVEL:
         usage_error(f"--assist-start must be in [0, {ASSIST_MAX_LEVEL}], got {assist}")
-    if assist > 0 and getattr(args, "backend", "cpu") == "warp":
-        usage_error("--assist-start: the pelvis assist runs on the CPU backend only (not in smat_warp yet)")
-    if assist > 0 and not getattr(args, "assist_decay_steps", 0) > 0:
-        usage_error(f"--assist-decay-steps must be positive, got {args.assist_decay_steps}")
+    if assist > 0:
+        curriculum_runs("--assist-start", "the pelvis assist", "assist_decay_steps")
     tau_start = getattr(args, "tau_max_start", None)  # Stage 4's ramp
     if tau_start is not None:
         if not (math.isfinite(tau_start) and 0 < tau_start <= args.tau_max_nm):
             usage_error(f"--tau-max-start must be in (0, --tau-max-nm {args.tau_max_nm:g}] N m, got {tau_start}")
-        if getattr(args, "backend", "cpu") == "warp":
-            usage_error("--tau-max-start: the tau_max ramp runs on the CPU backend only (not in smat_warp yet)")
-        if not args.tau_max_ramp_steps > 0:
-            usage_error(f"--tau-max-ramp-steps must be positive, got {args.tau_max_ramp_steps}")
+        curriculum_runs("--tau-max-start", "the tau_max ramp", "tau_max_ramp_steps")
     pose_error = getattr(args, "pose_error_start", None)
     if pose_error is not None:
         if not (math.isfinite(pose_error) and pose_error > 0):
             usage_error(f"--pose-error-start must be a finite number of radians > 0, got {pose_error}")
-        if getattr(args, "backend", "cpu") == "warp":
-            usage_error("--pose-error-start: the termination curriculum runs on the CPU backend only "
-                        "(not in smat_warp yet)")
-        if not args.pose_error_steps > 0:
-            usage_error(f"--pose-error-steps must be positive, got {args.pose_error_steps}")
-    bound = getattr(args, "exo_bound_coef", 0.0)  # Stages 3 and 4, which train pi_e
-    if not (math.isfinite(bound) and bound >= 0):
-        usage_error(f"--exo-bound-coef must be a finite number >= 0, got {bound}")
-    effort = getattr(args, "human_effort_coef", 0.0)  # Stage 3 has none: pi_h is frozen there
-    if not (math.isfinite(effort) and effort >= 0):
-        usage_error(f"--human-effort-coef must be a finite number >= 0 (a negative one rewards effort), got {effort}")
+        curriculum_runs("--pose-error-start", "the termination curriculum", "pose_error_steps")
+    # loss terms that are not in the paper: exo_bound_coef in Stages 3-4 (they train pi_e), human_effort_coef
+    # in Stages 1, 2 and 4 (Stage 3 freezes pi_h)
+    for name, why in (("exo_bound_coef", ""), ("human_effort_coef", " (a negative one rewards effort)")):
+        coef = getattr(args, name, 0.0)
+        if not (math.isfinite(coef) and coef >= 0):
+            usage_error(f"--{name.replace('_', '-')} must be a finite number >= 0{why}, got {coef}")
     mean_init = getattr(args, "human_mean_init", None)
     if excitation == "sigmoid" and mean_init is not None and not 0.0 < mean_init < 1.0:
         usage_error(f"--human-mean-init must be in (0, 1) with --human-excitation sigmoid, got {mean_init}")
