@@ -68,9 +68,10 @@ from smat_spec import (  # noqa: F401  (re-exported, as above)
 )
 from smat_train import (  # noqa: F401  (re-exported: the stage scripts call them as smat_env.<name>)
     BATCH_DEFAULTS, CHECKPOINT_KEYS, CHECKPOINT_OPTIONAL_KEYS, CHECKPOINT_VERSION, PRESETS, RESUME_MUST_MATCH,
-    STAGE_SCRIPTS, CheckpointError, EpisodeLog, RunLogger, StopRequest, check_preset, check_resume_args,
-    episode_statistics, exit_on_checkpoint_error, human_excitation_of, load_checkpoint, load_weights, loaded_from,
-    preset_args, preset_summary, resolve_device, save_checkpoint, signal_name, usage_error,
+    SATURATED_U, STAGE_SCRIPTS, CheckpointError, EpisodeLog, RunLogger, StopRequest, check_preset, check_resume_args,
+    episode_statistics, exit_on_checkpoint_error, exo_saturation, human_excitation_of, keep_checkpoint,
+    load_checkpoint, load_weights, loaded_from, preset_args, preset_summary, resolve_device, save_checkpoint,
+    signal_name, usage_error,
 )
 
 # Offscreen rendering needs a GL backend chosen before mujoco is imported; EGL works headless.
@@ -324,6 +325,11 @@ class StageConfig:
     qvel_kernel: float = 8.0
     """k of r_qvel's kernel exp(-k e^2), e the joint-rate error (rad/s): the paper's 8 is ~0 beyond 0.75 rad/s,
     flat where early policies' errors are (1.5-4 rad/s); 1 keeps a gradient out to ~2 rad/s."""
+    exo_torque_scale: float = 1.0
+    """Fraction of the commanded exo torque applied, in [0, 1]: torque = scale x u x tau_max. 1 = the device as
+    commanded; 0 = the device worn and commanded (its policy runs, the rewards and observations see u) but no
+    torque reaches the hips: the torque-zero and reward-neutral controls of the device effect (docs/effect.md).
+    Not in the paper."""
     leg_self_collision: int = 1
     """1: the model's leg-against-leg contacts (25 mesh-mesh pairs femur/tibia/talus/calcaneus, right against
     left, and their dynamic twins); 0: none, the legs pass through each other (SmatEnv 1.10x the steps/s,
@@ -339,6 +345,10 @@ class StageConfig:
             raise ValueError(f"tau_max_nm={self.tau_max_nm} outside [0, {TAU_MAX_PEAK_NM}] N m (X8-25 peak)")
         if not self.exo_attached and (self.tau_max_nm != 0 or self.human_obs_exo_torque):
             raise ValueError("tau_max_nm and human_obs_exo_torque need exo_attached=True")
+        if not (math.isfinite(self.exo_torque_scale) and 0.0 <= self.exo_torque_scale <= 1.0):
+            raise ValueError(f"exo_torque_scale must be in [0, 1], got {self.exo_torque_scale}")
+        if self.exo_torque_scale != 1.0 and not self.exo_attached:
+            raise ValueError("exo_torque_scale needs exo_attached=True")
         if not self.qvel_kernel > 0:
             raise ValueError(f"qvel_kernel must be positive, got {self.qvel_kernel}")
         if self.leg_self_collision not in (0, 1):
@@ -908,7 +918,11 @@ class SmatEnv(gym.Env):
         self._obs_c = np.zeros(CRITIC_OBS_DIM)
         self._critic_const = {"tau_max_frac": config.tau_max_nm / TAU_MAX_PEAK_NM,
                               "exo_attached": float(config.exo_attached)}
-        self._exo_scale = 1.0  # effective tau_max / config tau_max (set_tau_max; a curriculum's ramp)
+        # applied torque / (u x config tau_max): a tau_max ramp's effective limit (set_tau_max) times the config's
+        # exo_torque_scale (the zero-torque controls) and the device switch (set_exo_torque_scale)
+        self._tau_scale = 1.0
+        self._torque_scale = float(config.exo_torque_scale)
+        self._exo_scale = self._torque_scale
         self._no_abduction = np.zeros(2)
         self.exo_history = ExoObsHistory()
         self._u = np.zeros(2)
@@ -980,8 +994,18 @@ class SmatEnv(gym.Env):
         top = self.config.tau_max_nm
         if not (self.n_exo and math.isfinite(nm) and 0 < nm <= top):
             raise ValueError(f"effective tau_max must be in (0, {top:g}] N m (the stage's tau_max_nm), got {nm}")
-        self._exo_scale = nm / top
+        self._tau_scale = nm / top
+        self._exo_scale = self._tau_scale * self._torque_scale
         self._critic_const["tau_max_frac"] = nm / TAU_MAX_PEAK_NM
+
+    def set_exo_torque_scale(self, scale: float) -> None:
+        """The fraction of the commanded exo torque applied from the next step on, in [0, 1] (0: the device
+        switched off while worn, as after a fault; the observations and rewards still see u). Starts at the
+        config's ``exo_torque_scale``; a tau_max ramp multiplies in."""
+        if not (self.n_exo and math.isfinite(scale) and 0.0 <= scale <= 1.0):
+            raise ValueError(f"exo torque scale must be in [0, 1] with the exo attached, got {scale}")
+        self._torque_scale = float(scale)
+        self._exo_scale = self._tau_scale * self._torque_scale
 
     def set_max_joint_error(self, rad: float) -> None:
         """The pose-deviation termination threshold (rad) from the next step on: an episode ends when any
@@ -1035,7 +1059,7 @@ class SmatEnv(gym.Env):
         if self.n_exo:
             self._u[:] = ctrl[N_MUSCLES:]
         d.ctrl[:] = ctrl
-        if self._exo_scale != 1.0:  # a ramped tau_max: the torque is u x the effective limit
+        if self._exo_scale != 1.0:  # a ramped tau_max or a scaled torque: torque = u x scale x tau_max
             d.ctrl[N_MUSCLES:] *= self._exo_scale
         self._act_prev[:] = d.act
         if self.assist_level > 0:
@@ -1572,16 +1596,41 @@ ENV_OVERRIDE_FIELDS = tuple(f.name for f in dataclasses.fields(StageConfig)
                             if f.type in ("float", "int", float, int) and f.name not in ("stage", "max_episode_steps"))
 
 
+# The --env settings a preset changes (leg-against-leg contacts, r_qvel's kernel): Stages 2-4 take them from the
+# checkpoint they load (inherit_env_settings), so that a loaded human keeps the physics and reward it learned in.
+INHERITED_ENV_SETTINGS = tuple(sorted({k for stages in PRESETS.values() for cfg in stages.values()
+                                       for k in cfg.get("env", {})}))
+
+
+def inherit_env_settings(args: Any, ckpt: dict, path: str | os.PathLike, env_flags: dict[str, float]) -> dict:
+    """Set ``args.env``'s ``INHERITED_ENV_SETTINGS`` to the values the checkpoint ``ckpt`` (read from ``path``)
+    was trained with (its recorded ``--env``, else StageConfig's defaults), over whatever a preset put there.
+    ``env_flags``: the --env entries given on the command line (``check_training_args`` returns them); one
+    that differs from the checkpoint's is a usage error. Returns the inherited settings."""
+    recorded = (ckpt.get("args") or {}).get("env") or {}
+    defaults = {f.name: f.default for f in dataclasses.fields(StageConfig)}
+    inherited = {}
+    for name in INHERITED_ENV_SETTINGS:
+        value = float(recorded.get(name, defaults[name]))
+        if name in env_flags and float(env_flags[name]) != value:
+            usage_error(f"--env {name} {env_flags[name]:g}: {path} was trained with {name} {value:g}; a loaded "
+                        f"policy keeps its environment (leave the flag out to use {value:g})")
+        inherited[name] = value
+    args.env = {**args.env, **inherited}
+    return inherited
+
+
 def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]:
     """Validate a stage script's arguments in one place, before any slow work, and derive the batch sizes.
 
     Every problem is reported by ``usage_error`` naming the flag. ``num_envs`` / ``num_steps`` left None get
     the backend's defaults (``BATCH_DEFAULTS``: the paper's 65,536-sample batch either way). Returns
-    ``batch_size`` (all processes), ``minibatch_size``, ``local_envs``, ``local_minibatch`` and
-    ``num_iterations``.
+    ``batch_size`` (all processes), ``minibatch_size``, ``local_envs``, ``local_minibatch``,
+    ``num_iterations`` and ``env_flags`` (the --env entries as given, for ``inherit_env_settings``).
     """
     preset = getattr(args, "preset", "paper")
     check_preset(preset)
+    env_flags = dict(getattr(args, "env", {}))  # as given, before the preset's entries merge in
     for name in ("env", "weights"):  # explicit --env / --weights entries merge into the preset's
         if hasattr(args, name):
             setattr(args, name, {**PRESETS[preset][stage].get(name, {}), **getattr(args, name)})
@@ -1675,13 +1724,21 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
     if args.reference is not None and not Path(args.reference).is_file():
         usage_error(f"--reference: no such file {args.reference}")
     settings = dict(env)
-    for name in ("tau_max_nm", "exo_reward"):  # Stage 3/4 flags that go straight into StageConfig
+    keep_every = getattr(args, "keep_every", 0)
+    if not keep_every >= 0:
+        usage_error(f"--keep-every must be >= 0 (0: keep no copies), got {keep_every}")
+    saturation = getattr(args, "saturation_frac", 0.0)
+    if not (math.isfinite(saturation) and 0.0 <= saturation < 1.0):
+        usage_error(f"--saturation-frac must be in [0, 1), got {saturation}")
+    for name in ("tau_max_nm", "exo_reward", "exo_torque_scale"):  # Stage 3/4 flags that go straight into StageConfig
         if hasattr(args, name):
             settings[name] = getattr(args, name)
     try:  # the environment settings themselves (e.g. tau_max above the motor's peak)
         stage_config(stage, weights=args.weights, **settings)
     except (ValueError, TypeError) as exc:
-        usage_error(f"{'--tau-max-nm' if 'tau_max' in str(exc) else '--env/--weights'}: {exc}")
+        flag = ("--exo-torque-scale" if "exo_torque_scale" in str(exc) and hasattr(args, "exo_torque_scale")
+                else "--tau-max-nm" if "tau_max" in str(exc) else "--env/--weights")
+        usage_error(f"{flag}: {exc}")
     if args.num_envs % world or args.minibatch_size % world:
         usage_error(f"--num-envs {args.num_envs} and --minibatch-size {args.minibatch_size} must divide by the "
                     f"{world} processes")
@@ -1695,4 +1752,4 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
         usage_error(f"--total-timesteps {args.total_timesteps} is less than one PPO batch ({batch_size} = "
                     f"--num-envs {args.num_envs} x --num-steps {args.num_steps})")
     return dict(batch_size=batch_size, minibatch_size=minibatch_size, local_envs=args.num_envs // world,
-                local_minibatch=minibatch_size // world, num_iterations=num_iterations)
+                local_minibatch=minibatch_size // world, num_iterations=num_iterations, env_flags=env_flags)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import math
 import os
 import signal
@@ -138,7 +139,7 @@ def human_excitation_of(ckpt: dict, requested: Optional[str], path: str | os.Pat
 # (None: every checkpoint records it).
 RESUME_MUST_MATCH = {"preset": "paper", "human_excitation": "clip", "lr_schedule": "constant", "num_envs": None,
                      "num_steps": None, "env": None, "weights": None, "human_effort_coef": 0.0,
-                     "exo_bound_coef": 0.0}
+                     "exo_bound_coef": 0.0, "exo_torque_scale": 1.0}
 
 
 def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
@@ -366,6 +367,63 @@ def resolve_device(backend: str, device: Optional[str], local_rank: int = 0) -> 
     if backend == "cpu" and dev.type != "cpu":
         print(f"note: --backend cpu steps the environment on the CPU; the learner runs on {device}", flush=True)
     return str(dev)
+
+
+# --------------------------------------------------------------------------------------------------
+# Exo saturation and the authors' checkpoint rule (Stages 3-4)
+# --------------------------------------------------------------------------------------------------
+# The authors' README (SMAT-Exo): "the exo torque saturates if training runs too long; use the last checkpoint
+# before it saturates". A command counts as saturated at |u| >= SATURATED_U; a checkpoint counts as saturated
+# when more than --saturation-frac of its deterministic commands on its last rollout's states are.
+SATURATED_U = 0.95
+CYCLE_BINS = 20  # phase bins of the training-time cycle profile (5 % each)
+
+
+def exo_saturation(u_mean: Any, phase_sin_cos: Any) -> dict[str, float]:
+    """The exo's saturation and its cycle peaks on one rollout: ``u_mean`` (..., 2) pi_e's deterministic commands
+    [u_r, u_l] (clipped to [-1, 1] here), ``phase_sin_cos`` (..., 2) the env's gait-phase clock of the same steps
+    (the human observation's ``phase_sin_cos``; 0 = the reference's right heel strike). Returns
+    ``exo/saturated_frac`` (the fraction of |u| >= SATURATED_U) and ``exo/cycle_flexion_peak`` /
+    ``exo/cycle_extension_peak`` (the largest and smallest phase-binned mean u, both legs, the left leg's
+    phase shifted by half a cycle) with their ``_pct`` (% of the cycle, bin centre). Torch tensors or arrays."""
+    u = np.clip(np.asarray(u_mean, dtype=np.float64).reshape(-1, 2), -1.0, 1.0)
+    sc = np.asarray(phase_sin_cos, dtype=np.float64).reshape(-1, 2)
+    phase = (np.arctan2(sc[:, 0], sc[:, 1]) / (2 * math.pi)) % 1.0
+    phases = np.concatenate([phase, (phase + 0.5) % 1.0])
+    bins = np.minimum((phases * CYCLE_BINS).astype(int), CYCLE_BINS - 1)
+    values = np.concatenate([u[:, 0], u[:, 1]])
+    counts = np.bincount(bins, minlength=CYCLE_BINS)
+    profile = np.bincount(bins, weights=values, minlength=CYCLE_BINS) / np.maximum(counts, 1)
+    profile[counts == 0] = np.nan
+    hi, lo = int(np.nanargmax(profile)), int(np.nanargmin(profile))
+    centre = lambda k: 100.0 * (k + 0.5) / CYCLE_BINS  # noqa: E731
+    return {"exo/saturated_frac": float(np.mean(np.abs(u) >= SATURATED_U)),
+            "exo/cycle_flexion_peak": float(profile[hi]), "exo/cycle_flexion_peak_pct": centre(hi),
+            "exo/cycle_extension_peak": float(profile[lo]), "exo/cycle_extension_peak_pct": centre(lo)}
+
+
+def keep_checkpoint(save: str | os.PathLike, global_step: int, saturated_frac: float, threshold: float) -> dict:
+    """Keep a copy of the checkpoint just written at ``save`` as ``<stem>_<global_step>.pt`` beside it and record
+    it in ``<stem>_kept.json``: every kept copy with its step and ``exo/saturated_frac``, the ``threshold``, and
+    ``last_unsaturated``, the last kept copy before the first saturated one (saturated_frac > threshold), as the
+    authors' rule picks it (None while the first kept copy is already saturated). A resumed run drops the
+    entries past its step. Both files are written atomically. Returns the index."""
+    save = Path(save)
+    copy = save.with_name(f"{save.stem}_{global_step}{save.suffix}")
+    data = save.read_bytes()
+    atomic_write(copy, lambda f: f.write(data))
+    index_path = save.with_name(f"{save.stem}_kept.json")
+    kept = json.loads(index_path.read_text())["kept"] if index_path.exists() else []
+    kept = [k for k in kept if k["global_step"] < global_step]
+    kept.append({"path": copy.name, "global_step": int(global_step), "saturated_frac": float(saturated_frac)})
+    last = None
+    for k in kept:
+        if k["saturated_frac"] > threshold:
+            break
+        last = k["path"]
+    index = {"threshold": float(threshold), "saturated_u": SATURATED_U, "last_unsaturated": last, "kept": kept}
+    atomic_write(index_path, lambda f: f.write(json.dumps(index, indent=1) + "\n"), mode="w")
+    return index
 
 
 class RunLogger:

@@ -504,6 +504,8 @@ class WarpVecEnv(VectorEnv):
         if self.n_exo:
             self._u = ctrl[:, N_MUSCLES:].clone()
         self._ctrl.copy_(ctrl)
+        if self.n_exo and self.config.exo_torque_scale != 1.0:  # the zero-torque controls: u seen, not applied
+            self._ctrl[:, N_MUSCLES:] *= self.config.exo_torque_scale
         act_prev = self._act[:, :N_MUSCLES].clone()
         self._launch("physics")
         self._t += 1

@@ -343,9 +343,11 @@ if __name__ == "__main__":
         source = args.save if resuming else args.load
         loaded_from = smat_env.loaded_from(ckpt, args.load, resuming)  # recorded in this run's checkpoints
         forked_at = int(ckpt["global_step"]) if not resuming and ckpt["stage"] == 2 else None
+        # the loaded policy's environment: its excitation map and the --env settings a preset changes
+        args.human_excitation = smat_env.human_excitation_of(ckpt, args.human_excitation, source)
+        smat_env.inherit_env_settings(args, ckpt, source, sizes["env_flags"])
         if resuming:
             smat_env.check_resume_args(args, ckpt, source)
-        args.human_excitation = smat_env.human_excitation_of(ckpt, args.human_excitation, source)
         human = HumanActor(human_dim)
         smat_env.load_weights(human, ckpt["human"], "human actor", source)
         human_rms = RunningMeanStd((human_dim,), clip=args.obs_clip, device=device)

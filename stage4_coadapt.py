@@ -152,6 +152,11 @@ class Args:
     (the paper: 25 N m from the first step). Not in the paper"""
     tau_max_ramp_steps: int = 1_000_000
     """global steps over which the effective tau_max rises from --tau-max-start to --tau-max-nm"""
+    exo_torque_scale: float = 1.0
+    """fraction of the commanded exo torque applied, in [0, 1] (1: the paper). 0 = the torque-zero control: the
+    device worn, pi_e run, observed and rewarded on its command u, no torque at the hips; with --weights r_exo 0
+    r_delta_tau 0 as well, the reward-neutral control. The device effect is SMAT minus a control (docs/effect.md).
+    Not in the paper"""
     exo_reward: Literal["stage3", "stage4"] = "stage4"
     """which exo reward fills the r_exo slot: stage3 (Eq. 4) or stage4 (Eq. 5); this stage: Eq. 5, r_exo^(4)"""
     env: dict[str, float] = field(default_factory=dict)
@@ -181,6 +186,12 @@ class Args:
     """replace an existing --save with a fresh run (otherwise an existing one needs --resume)"""
     save_every: int = 1
     """write the checkpoint every this many PPO iterations (and at the end)"""
+    keep_every: int = 5
+    """also keep a copy <save stem>_<step>.pt every this many iterations, listed in <save stem>_kept.json with
+    its exo saturation and the last copy before saturation (the authors' rule; 0: keep none)"""
+    saturation_frac: float = 0.2
+    """a kept checkpoint counts as saturated when more than this fraction of pi_e's deterministic commands on its
+    rollout's states have |u| >= 0.95 (smat_env.SATURATED_U)"""
     resume: bool = False
     """continue an interrupted run from the checkpoint at --save"""
     run_dir: str = "runs"
@@ -429,9 +440,11 @@ if __name__ == "__main__":
         source = args.save if resuming else args.load
         ckpt = smat_env.load_checkpoint(source, expected_stage=(4,) if resuming else (2, 3))
         loaded_from = smat_env.loaded_from(ckpt, args.load, resuming)  # recorded in this run's checkpoints
+        # the loaded policy's environment: its excitation map and the --env settings a preset changes
+        args.human_excitation = smat_env.human_excitation_of(ckpt, args.human_excitation, source)
+        smat_env.inherit_env_settings(args, ckpt, source, sizes["env_flags"])
         if resuming:
             smat_env.check_resume_args(args, ckpt, source)
-        args.human_excitation = smat_env.human_excitation_of(ckpt, args.human_excitation, source)
         human = HumanActor(human_dim if resuming else body_dim)
         smat_env.load_weights(human, ckpt["human"], "human actor", source)
         human_rms = RunningMeanStd((body_dim,), clip=args.obs_clip, device=device)
@@ -495,7 +508,8 @@ if __name__ == "__main__":
     # r_exo^(3), r_delta_tau (Eq. 6) is added
     env_overrides = dict(weights=args.weights, max_episode_steps=args.max_episode_steps,
                          reference_path=args.reference, tau_max_nm=args.tau_max_nm, exo_reward=args.exo_reward,
-                         human_obs_exo_torque=args.widen_human_obs, **args.env)
+                         exo_torque_scale=args.exo_torque_scale, human_obs_exo_torque=args.widen_human_obs,
+                         **args.env)
     envs = smat_env.make_vec_env(STAGE, local_envs, seed=args.seed + 1000 * rank, num_workers=env_workers,
                                  backend=args.backend, device=device, **env_overrides)
     if envs.single_observation_space["human"].shape[0] != human_dim:
@@ -551,6 +565,7 @@ if __name__ == "__main__":
     discounted_return = torch.zeros(N, dtype=torch.float64, device=device)
     raw_returns = torch.zeros((T, N), dtype=torch.float64, device=device)
 
+    phase_cols = smat_env.layout_slices(smat_env.HUMAN_OBS_LAYOUT)["phase_sin_cos"]  # the gait clock in pi_h's input
     saved_step = global_step  # the step count of the checkpoint on disk
     next_obs, _ = envs.reset(seed=args.seed + 1000 * rank + global_step)  # a resumed run: new start states
     next_obs = {k: to_torch(v) for k, v in next_obs.items()}
@@ -717,6 +732,8 @@ if __name__ == "__main__":
                 exo_mean = exo.dist(b_obs_exo).mean
             stats.update({"exo/mean_abs_mean": exo_mean.abs().mean().item(),
                           "exo/bound_loss": smat_env.exo_bound_loss(exo_mean).item()})
+            # saturation made visible (the authors' rule: keep the last checkpoint before the exo saturates)
+            stats.update(smat_env.exo_saturation(exo_mean.cpu(), raw_human[..., phase_cols].reshape(-1, 2).cpu()))
             stats.update(episode_log.pop_statistics())
             logger.log(global_step, iteration, stats)
         # save pi_h and pi_e of Stage 4 (Algorithm 1 ends with the loop), also when stopped
@@ -724,6 +741,11 @@ if __name__ == "__main__":
         if rank == 0 and (iteration % args.save_every == 0 or iteration == num_iterations or stopping):
             save_checkpoint(args.save)
             saved_step = global_step
+            if args.keep_every and (iteration % args.keep_every == 0 or iteration == num_iterations):
+                kept = smat_env.keep_checkpoint(args.save, global_step, stats["exo/saturated_frac"],
+                                                args.saturation_frac)
+                print(f"kept a copy at {global_step:,} steps (saturated fraction {stats['exo/saturated_frac']:.3f}); "
+                      f"last before saturation: {kept['last_unsaturated']}", flush=True)
         if stopping:
             break
 
