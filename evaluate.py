@@ -68,15 +68,15 @@ from __future__ import annotations
 
 import csv
 import fnmatch
-import json
 import math
 import os
 import re
 import sys
 import textwrap
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Callable, Collection, Iterable, Literal, Mapping, Optional, Sequence
+from typing import Annotated, Any, Callable, Collection, Literal, Mapping, Optional, Sequence
 
 if __name__ == "__main__" and not os.environ.get("DISPLAY"):
     # headless command line: offscreen rendering (video) needs EGL, and mujoco reads this at import
@@ -86,7 +86,6 @@ import numpy as np
 import tyro
 # Figures are drawn on the Agg canvas directly (no pyplot): files only, headless, and importing this
 # module does not change the backend of the caller (e.g. a notebook).
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from exo_contract import CONTROL_DT_S, EXO_OBS_LAYOUT, ExoPolicy, atomic_write
@@ -101,6 +100,12 @@ from gait_analysis import (  # noqa: F401
     zero_phase_lowpass,
 )
 
+# Rollouts of stage checkpoints and their measures (the assistance peaks' one definition included); importable
+# from here as before.
+from smat.rollouts import (  # noqa: E402, F401
+    PEAK_KEYS, SIM_HIP_MUSCLES, SIM_JOINTS, CheckpointPolicy, _joint_rmse, _series, _side_cycles, assistance_peaks,
+    cycle_profiles, positive_power_fraction, sim_summary, simulate,
+)
 
 # ==================================================================================================
 # The paper's numbers (for the side-by-side tables)
@@ -184,133 +189,12 @@ GT_MAX_GAP_S = 0.1  # interior NaN runs up to this long are linearly interpolate
 # ==================================================================================================
 # Output helpers (shared by every subcommand)
 # ==================================================================================================
-FIG_DPI = 150
-FIG7_SIZE_IN = (6.4, 7.2)  # 960 x 1080 px
-FIG6_SIZE_IN = (6.4, 6.0)  # 960 x 900 px
-CONDITION_COLORS = {0.0: "tab:blue", 10.0: "tab:green", 15.0: "tab:red"}  # the paper's Fig. 7
-SPEED_COLORS = {0.6: "tab:blue", 1.2: "tab:green", 1.8: "tab:red"}  # the paper's Fig. 6
-CYCLE_XLABEL = "Gait cycle (%, 0 = peak hip flexion)"
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        # JSON has no NaN; 7 significant digits are far below any measurement error here
-        return float(f"{obj:.7g}") if math.isfinite(obj) else None
-    if isinstance(obj, (np.integer, np.bool_)):
-        return obj.item()
-    if isinstance(obj, (Path, frozenset, set)):
-        return str(obj) if isinstance(obj, Path) else sorted(obj)
-    return obj
-
-
-def write_json(path: Path, data: Any) -> None:
-    """Write ``data`` as indented JSON atomically (NumPy types converted, floats to 7 significant digits,
-    NaN/inf written as null)."""
-    text = json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n"
-    atomic_write(path, lambda f: f.write(text), mode="w")
-
-
-def write_text(path: Path, text: str) -> None:
-    """Write a text file atomically (UTF-8)."""
-    atomic_write(path, lambda f: f.write(text), mode="w")
-
-
-def fmt_num(x: Optional[float], nd: int = 2) -> str:
-    """A number with ``nd`` decimals, or an em dash when missing."""
-    if x is None or not np.isfinite(x):
-        return "—"
-    return f"{x:.{nd}f}"
-
-
-def fmt_mean_sd(mean: Optional[float], sd: Optional[float], nd: int = 2) -> str:
-    """"mean ± sd" (just the mean when sd is missing)."""
-    if sd is None or not np.isfinite(sd):
-        return fmt_num(mean, nd)
-    return f"{fmt_num(mean, nd)} ± {fmt_num(sd, nd)}"
-
-
-def fmt_range(lo_hi: tuple[float, float], nd: int = 1) -> str:
-    return f"{lo_hi[0]:.{nd}f}–{lo_hi[1]:.{nd}f}"
-
-
-def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    """A GitHub Markdown table (first column left-aligned, the others right-aligned)."""
-    def cell(v: Any) -> str:
-        return fmt_num(v) if isinstance(v, (float, np.floating)) else str(v).replace("|", "\\|")
-    lines = ["| " + " | ".join(cell(h) for h in headers) + " |",
-             "|" + "|".join([":---"] + ["---:"] * (len(headers) - 1)) + "|"]
-    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
-
-
-def new_figure(nrows: int, ncols: int = 1, size_in: tuple[float, float] = FIG7_SIZE_IN, title: str = "",
-               sharex: bool = True) -> tuple[Figure, np.ndarray]:
-    """A pyplot-free Agg Figure (no global state) of ``size_in`` inches at ``FIG_DPI``, and its axes."""
-    fig = Figure(figsize=size_in, dpi=FIG_DPI, layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(nrows, ncols, sharex=sharex, squeeze=False)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    return fig, axes
-
-
-def plot_mean_band(ax: Any, pct: np.ndarray, mean: np.ndarray, sd: Optional[np.ndarray], color: str, label: str,
-                   linestyle: str = "-", linewidth: float = 2.0) -> None:
-    """A mean curve with a ±1 SD shaded band over the gait cycle."""
-    ax.plot(pct, mean, color=color, linestyle=linestyle, linewidth=linewidth, label=label)
-    if sd is not None and np.any(sd):
-        ax.fill_between(pct, mean - sd, mean + sd, color=color, alpha=0.2, linewidth=0)
-
-
-def style_cycle_axis(ax: Any, ylabel: str, title: str = "", xlabel: bool = False) -> None:
-    """Label a gait-cycle axis (units in the label), 0-100 %, grid and a zero line."""
-    ax.set_ylabel(ylabel)
-    if title:
-        ax.set_title(title, fontsize=9)
-    if xlabel:
-        ax.set_xlabel(CYCLE_XLABEL)
-    ax.set_xlim(0, 100)
-    ax.axhline(0.0, color="0.6", linewidth=0.6)
-    ax.grid(True, alpha=0.3)
-
-
-def save_figure(fig: Figure, path: Path) -> None:
-    """Save a Figure as PNG at ``FIG_DPI`` atomically (pixel size = figure inches × FIG_DPI)."""
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=FIG_DPI))
-
-
-def print_wrote(paths: Iterable[Path | str]) -> None:
-    """The line every job ends its report with: ``wrote`` and the files it wrote, in order."""
-    print("wrote " + ", ".join(str(p) for p in paths))
-
-
-def write_outputs(out_dir: Path, job: str, numbers: Mapping[str, Any], markdown: str, figures: Mapping[str, Figure],
-                  *, warnings: Sequence[str] = (), notes: Sequence[str] = ()) -> dict[str, str]:
-    """The one ending of the table jobs (sim, ablation, trial, dataset): write ``<job>_metrics.json``
-    (``numbers``), ``<job>_table.md`` (``markdown``) and ``<job>_<name>.png`` per entry of ``figures`` into
-    ``out_dir``, each atomically; then print each of ``warnings`` to stderr (``warning: ...``), the table,
-    the ``wrote`` line and each of ``notes``. Returns the paths written, by kind (``json``, ``markdown``, the
-    figure names), as strings: the job's ``outputs``."""
-    out_dir = Path(out_dir)
-    paths = {"json": out_dir / f"{job}_metrics.json", "markdown": out_dir / f"{job}_table.md"}
-    write_json(paths["json"], numbers)
-    write_text(paths["markdown"], markdown)
-    for name, fig in figures.items():
-        paths[name] = out_dir / f"{job}_{name}.png"
-        save_figure(fig, paths[name])
-    for w in warnings:
-        print(f"warning: {w}", file=sys.stderr)
-    print(markdown)
-    print_wrote(paths.values())
-    for line in notes:
-        print(line)
-    return {k: str(v) for k, v in paths.items()}
+# smat.report holds them; importable from here as before
+from smat.report import (  # noqa: E402, F401
+    CONDITION_COLORS, CYCLE_XLABEL, FIG6_SIZE_IN, FIG7_SIZE_IN, FIG_DPI, SPEED_COLORS, _jsonable, fmt_mean_sd,
+    fmt_num, fmt_range, markdown_table, new_figure, plot_mean_band, print_wrote, save_figure, style_cycle_axis,
+    write_json, write_outputs, write_text,
+)
 
 
 def read_csv_columns(path: Path, columns: Mapping[str, str], *, text: Collection[str] = (),
@@ -1055,233 +939,16 @@ def run_dataset(args: DatasetArgs) -> dict[str, Any]:
 # The paper's simulation results (Sec. III-A, III-B, Figs. 2-5).
 PAPER_SIM = dict(
     hip_activation_change_pct=dict(rectfem=-13.5, iliopsoas=-10.5, hamstrings=-9.7, glutmax=-6.6, mean=-10.1),
-    peak_normalized_torque=0.83, peak_torque_pct=75.0, negative_work_fraction=0.10,
+    flexion_peak=0.83, flexion_peak_pct=75.0, negative_work_fraction=0.10,
     toe_off_pct=dict(r=(57.8, 1.1), l=(58.5, 0.9)), symmetry_r_min=0.92, rmse_stage1_2_deg_max=3.6,
 )
 PAPER_ABLATION = {  # Fig. 5 and its text
-    "SMAT (Stage 3 + Stage 4)": dict(peak_normalized_torque=0.84, opposing_fraction=0.10),
-    "Stage 4 only (no Stage 3)": dict(peak_normalized_torque=0.14, opposing_fraction=0.32),
+    "SMAT (Stage 3 + Stage 4)": dict(flexion_peak=0.84, opposing_fraction=0.10),
+    "Stage 4 only (no Stage 3)": dict(flexion_peak=0.14, opposing_fraction=0.32),
     "Stage 4 only w/o r_exo(4)": dict(negative_power_fraction=0.40),
     "Stage 3 only": dict(note="saturates at ±1 most of the cycle"),
 }
-SIM_JOINTS = ("hip_flexion", "knee_angle", "ankle_angle")
-SIM_HIP_MUSCLES = ("iliopsoas", "glutmax", "rectfem", "hamstrings")
 SIM_XLABEL = "Gait cycle (%, 0 = heel strike)"
-
-
-class CheckpointPolicy:
-    """The deterministic policy of a stage checkpoint: the means of pi_h (and pi_e) on normalised inputs.
-
-    The networks are read by ``smat_nets.load_networks`` (the canonical copies of the stage scripts' own
-    classes). Call with the env's observation dict; returns the env action.
-    """
-
-    def __init__(self, path: Path) -> None:
-        import torch
-
-        import smat_nets
-
-        try:
-            nets = smat_nets.load_networks(path, expected_stage=(1, 2, 3, 4), parts=("human", "exo"))
-        except smat_nets.CheckpointError as exc:
-            raise EvaluationError(str(exc)) from None
-        self.path, self.stage, self.args = Path(path), nets.stage, nets.args
-        self._torch = torch
-        self.human, self.human_rms, self.torque_rms = nets.human, nets.human_rms, nets.human_exo_torque_rms
-        self.exo, self.exo_rms = nets.exo, nets.exo_rms
-        if self.human is None:
-            raise EvaluationError(f"{path}: the checkpoint has no human actor")
-        human_dim = self.human.mean_net[0].in_features
-        self.body_dim = self.human_rms.mean.shape[0]
-        # the env this checkpoint was trained in: its stage, reward weights, --env settings, reference, input
-        # widening; and the map from pi_h's action to excitations it was trained with
-        self.env_overrides = dict(weights=self.args.get("weights") or {}, reference_path=self.args.get("reference"),
-                                  **(self.args.get("env") or {}))
-        self.human_excitation = self.args.get("human_excitation") or "clip"
-        import smat_env
-
-        self._excitation = smat_env.muscle_excitation
-        if self.stage == 4:
-            self.env_overrides["human_obs_exo_torque"] = human_dim > self.body_dim
-
-    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        torch = self._torch
-        with torch.no_grad():
-            x = torch.as_tensor(obs["human"][None], dtype=torch.float32)
-            h = self.human_rms.normalize(x[:, :self.body_dim])
-            if self.torque_rms is not None:
-                h = torch.cat([h, self.torque_rms.normalize(x[:, self.body_dim:])], -1)
-            action = [self._excitation(self.human.mean_net(h)[0], self.human_excitation).numpy()]
-            if self.stage >= 2:
-                if self.exo is not None:
-                    e = self.exo_rms.normalize(torch.as_tensor(obs["exo"][None], dtype=torch.float32))
-                    action.append(self.exo.mean_net(e)[0].clamp(-1.0, 1.0).numpy())
-                else:
-                    action.append(np.zeros(2, np.float32))
-        return np.concatenate(action).astype(np.float64)
-
-
-def simulate(policy: Callable[[dict], np.ndarray], stage: int, seconds: float, seed: int,
-             env_overrides: Optional[dict] = None, *, progress: Optional[str] = None,
-             render_size: Optional[tuple[int, int]] = None,
-             on_step: Optional[Callable[[int, Any, dict], None]] = None) -> dict[str, Any]:
-    """Roll ``policy`` out in the stage-``stage`` env for ``seconds`` of simulated time (50 Hz), restarting
-    (reference-state initialisation, seeds ``seed``, ``seed`` + 1, ...) after each fall.
-
-    Returns per control step: ``q`` (N, 6) hip/knee/ankle angles r then l (rad, model signs), ``dq_hip``
-    (N, 2) hip flexion velocities (rad/s), ``u`` (N, 2) exo commands in [-1, 1], ``tau`` (N, 2) exo torque
-    (N m), ``act`` (N, 26) muscle activations, ``foot_bw`` (N, 2) right/left ground contact force (body
-    weights), ``speed`` (N,) forward pelvis speed (m/s), ``episode`` (N,) episode index; plus ``tau_max_nm``,
-    ``episode_lengths`` (steps) and ``episode_ended`` (True where the episode terminated, not truncated);
-    ``q_ref`` (N, 6) the reference gait's angles at the env's phase (rad, same joints and order as ``q``) and
-    ``reference_cycle``: per joint of SIM_JOINTS the reference over its own cycle, 0-100 % from heel strike
-    in N_CYCLE_POINTS points (rad; the left leg's is the right's half a cycle later, so one curve serves both).
-    ``progress``: a label; prints how far the rollout is every ~5 s of simulated time. ``render_size``
-    (height, width) px: the env renders (``render_mode="rgb_array"``, side view tracking the pelvis).
-    ``on_step(step, env, info)`` is called after every step, before a reset, with ``info`` = {``t_s``,
-    ``episode``, ``fell`` (the step ended the episode by a fall), ``u`` (2,), ``tau_nm`` (2,), ``tau_max_nm``}.
-    """
-    import smat_env
-
-    n = int(round(seconds / CONTROL_DT_S))
-    overrides = dict(env_overrides or {})
-    overrides["max_episode_steps"] = n
-    env = smat_env.SmatEnv(smat_env.stage_config(stage, **overrides),
-                           render_mode="rgb_array" if render_size else None, render_size=render_size or (480, 640))
-    ref = env.reference
-    ref_cols = [smat_env.IMITATION_COORDS.index(j) for j in (f"{j}_{s}" for s in "rl" for j in SIM_JOINTS)]
-    d, m = env.data, env.model
-    joints = [f"{j}_{s}" for s in "rl" for j in SIM_JOINTS]
-    qadr = [env.kin.qadr(j) for j in joints]
-    sens = lambda name: int(m.sensor_adr[m.sensor(name).id])  # noqa: E731
-    feet = [(sens(f"{s}_foot"), sens(f"{s}_toes")) for s in "rl"]
-    rec = {k: [] for k in ("q", "q_ref", "dq_hip", "u", "act", "foot_bw", "speed", "episode")}
-    lengths, ended = [], []
-    episode, obs = 0, env.reset(seed=seed)[0]
-    length = 0
-    report_every = max(1, int(round(5.0 / CONTROL_DT_S)))
-    for step in range(n):
-        obs, _, term, trunc, _ = env.step(policy(obs))
-        length += 1
-        if progress and (step + 1) % report_every == 0 and step + 1 < n:
-            print(f"  {progress}: {(step + 1) * CONTROL_DT_S:.0f} / {n * CONTROL_DT_S:.0f} s simulated, "
-                  f"{episode + 1} episode(s)", flush=True)
-        rec["q"].append(d.qpos[qadr].copy())
-        rec["q_ref"].append(ref.q(env.phase)[ref_cols])
-        rec["dq_hip"].append(d.qvel[env.hip_dadr].copy())
-        rec["u"].append(env.exo_history.last_action.copy())
-        rec["act"].append(d.act[:smat_env.N_MUSCLES].copy())
-        rec["foot_bw"].append([(d.sensordata[a] + d.sensordata[b]) / env.body_weight_n for a, b in feet])
-        rec["speed"].append(-d.qvel[1])
-        rec["episode"].append(episode)
-        if on_step is not None:
-            u = env.exo_history.last_action.copy()
-            on_step(step, env, dict(t_s=(step + 1) * CONTROL_DT_S, episode=episode, fell=bool(term), u=u,
-                                    tau_nm=u * env.config.tau_max_nm, tau_max_nm=env.config.tau_max_nm))
-        if term or trunc:
-            lengths.append(length)
-            ended.append(bool(term))
-            episode, length = episode + 1, 0
-            obs = env.reset(seed=seed + episode)[0]
-    if length:
-        lengths.append(length)
-        ended.append(False)
-    out = {k: np.asarray(v, dtype=np.float64) for k, v in rec.items()}
-    out["tau_max_nm"] = env.config.tau_max_nm
-    out["tau"] = out["u"] * env.config.tau_max_nm
-    out["episode_lengths"], out["episode_ended"] = lengths, ended
-    pct = np.linspace(0.0, 1.0, N_CYCLE_POINTS)
-    out["reference_cycle"] = {j: ref.q(pct)[:, smat_env.IMITATION_COORDS.index(f"{j}_r")] for j in SIM_JOINTS}
-    env.close()
-    return out
-
-
-def _side_cycles(run: dict[str, Any]) -> dict[str, list[tuple[int, int, int]]]:
-    return {s: heel_strike_cycles(run["foot_bw"][:, k], run["episode"]) for k, s in enumerate("rl")}
-
-
-def sim_summary(run: dict[str, Any], min_cycles: int) -> dict[str, Any]:
-    """Gait and assistance measures of one rollout; cycle-based ones are None below ``min_cycles`` cycles."""
-    import smat_env
-
-    cycles = _side_cycles(run)
-    enough = {s: len(c) >= min_cycles for s, c in cycles.items()}
-    power = run["tau"] * run["dq_hip"]
-    u, omega = run["u"], run["dq_hip"]
-    assisting = np.abs(u) > 0.05
-    out: dict[str, Any] = {
-        "seconds": len(run["speed"]) * CONTROL_DT_S, "episodes": len(run["episode_lengths"]),
-        "falls": int(sum(run["episode_ended"])),
-        "mean_episode_s": float(np.mean(run["episode_lengths"])) * CONTROL_DT_S,
-        # over every sample, resets included: with falls every fraction of a second this is mostly the
-        # reference-state start, not walking; mean_speed_m_s below is set only when the rollout walks
-        "mean_speed_all_samples_m_s": float(np.mean(run["speed"])), "tau_max_nm": run["tau_max_nm"],
-        "n_cycles": {s: len(c) for s, c in cycles.items()},
-        # over every sample, both legs: these need no gait cycles
-        "mean_abs_u": float(np.mean(np.abs(u))), "max_abs_u": float(np.max(np.abs(u))),
-        "negative_work_fraction": float(np.mean(power < 0)) if run["tau_max_nm"] > 0 else None,
-        "opposing_fraction": float(np.mean((u * omega)[assisting] < 0)) if assisting.any() else None,
-        "hip_activation": {},
-    }
-    for side in "rl":
-        for mus in SIM_HIP_MUSCLES:
-            name = f"{mus}_{side}"
-            out["hip_activation"][name] = float(run["act"][:, smat_env.MUSCLES.index(name)].mean())
-    for side in "rl":
-        ok = enough[side]
-        out[f"toe_off_pct_{side}"] = stats(toe_off_pcts(cycles[side])) if ok else None
-    profiles = cycle_profiles(run, cycles, min_cycles)
-    if profiles is not None:
-        bil = profiles["bilateral"]
-        k = int(np.argmax(np.abs(bil["u_mean"])))
-        out["peak_normalized_torque"] = float(np.abs(bil["u_mean"][k]))
-        out["peak_torque_pct"] = float(bil["pct"][k])
-        out["negative_work_fraction_cycles"] = bil["negative_work_fraction"]
-        out["symmetry_r"] = {j: pearson_r(profiles["r"][f"{j}_mean"], profiles["l"][f"{j}_mean"]) for j in SIM_JOINTS}
-    else:
-        out["peak_normalized_torque"] = out["peak_torque_pct"] = out["symmetry_r"] = None
-    # "walking": at least min_cycles complete gait cycles per leg; only then do the mean speed and the
-    # mean activations describe a gait (the paper's Fig. 4 compares walking, not falling, activations)
-    out["walking"] = profiles is not None
-    out["mean_speed_m_s"] = out["mean_speed_all_samples_m_s"] if out["walking"] else None
-    out["profiles"] = profiles
-    return out
-
-
-def cycle_profiles(run: dict[str, Any], cycles: dict[str, list], min_cycles: int) -> Optional[dict[str, Any]]:
-    """Mean ± SD over gait cycles (0-100 %) per side of the joint angles (deg), hip velocity, u, power and
-    hip-muscle activations, plus their bilateral average; None if a side has fewer than ``min_cycles``."""
-    if any(len(c) < min_cycles for c in cycles.values()):
-        return None
-    out: dict[str, Any] = {}
-    power = run["tau"] * run["dq_hip"]
-    for k, side in enumerate("rl"):
-        cyc = [(a, b) for a, b, _ in cycles[side]]
-        prof: dict[str, Any] = {"pct": np.linspace(0, 100, N_CYCLE_POINTS), "n": len(cyc)}
-        for name, x in _series(run, side).items():
-            prof[f"{name}_mean"], prof[f"{name}_sd"] = cycle_mean_sd(normalize_cycles(x, cyc))
-        prof["toe_off_pct"] = float(np.mean(toe_off_pcts(cycles[side])))
-        prof["negative_work_fraction"] = float(np.mean(np.concatenate([power[a:b, k] for a, b in cyc]) < 0))
-        out[side] = prof
-    bil: dict[str, Any] = {"pct": out["r"]["pct"]}
-    for name, x in (("dq_hip", run["dq_hip"]), ("u", run["u"]), ("power", power)):
-        curves = np.concatenate([normalize_cycles(x[:, k], [(a, b) for a, b, _ in cycles[side]])
-                                 for k, side in enumerate("rl")])
-        bil[f"{name}_mean"], bil[f"{name}_sd"] = cycle_mean_sd(curves)
-    bil["toe_off_pct"] = 0.5 * (out["r"]["toe_off_pct"] + out["l"]["toe_off_pct"])
-    bil["negative_work_fraction"] = 0.5 * (out["r"]["negative_work_fraction"] + out["l"]["negative_work_fraction"])
-    out["bilateral"] = bil
-    return out
-
-
-def _joint_rmse(a: dict[str, Any], b: dict[str, Any]) -> dict[str, dict[str, float]]:
-    """RMSE (deg) and Pearson r between two rollouts' mean joint profiles, per joint and side."""
-    out = {}
-    for side in "rl":
-        for j in SIM_JOINTS:
-            x, y = a[side][f"{j}_mean"], b[side][f"{j}_mean"]
-            out[f"{j}_{side}"] = dict(rmse_deg=float(np.sqrt(np.mean((x - y) ** 2))), pearson_r=pearson_r(x, y))
-    return out
 
 
 @dataclass
@@ -1358,17 +1025,6 @@ def _gait_axes_plot(ax: Any, runs: dict[str, dict], key: str, ylabel: str, title
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
     ax.grid(True, alpha=0.3)
-
-
-def _series(run: dict[str, Any], side: str = "r") -> dict[str, np.ndarray]:
-    """One leg's time series of a rollout: joint angles (deg), hip velocity, u, exo power, hip activations."""
-    import smat_env
-
-    k = "rl".index(side)
-    s = {j: np.degrees(run["q"][:, k * len(SIM_JOINTS) + i]) for i, j in enumerate(SIM_JOINTS)}
-    s.update(dq_hip=run["dq_hip"][:, k], u=run["u"][:, k], power=(run["tau"] * run["dq_hip"])[:, k])
-    s.update({mus: run["act"][:, smat_env.MUSCLES.index(f"{mus}_{side}")] for mus in SIM_HIP_MUSCLES})
-    return s
 
 
 def _cycle_based(runs: dict[str, dict]) -> bool:
@@ -1508,15 +1164,22 @@ def sim_markdown(result: dict[str, Any]) -> str:
             if s[f"toe_off_pct_{side}"] else "n/a"  # noqa: E731
         sym = s["symmetry_r"]
         defined = [v for v in (sym or {}).values() if v is not None]
-        rows.append([label, toe("r"), toe("l"), fmt_num(min(defined), 3) if defined else "n/a",
-                     fmt_num(s["peak_normalized_torque"], 2), fmt_num(s["peak_torque_pct"], 0),
+        cycles = s["n_cycles"]
+        rows.append([label, f"{s['episodes']} / {cycles['r']} + {cycles['l']}", toe("r"), toe("l"),
+                     fmt_num(min(defined), 3) if defined else "n/a",
+                     fmt_num(s["flexion_peak"], 2), fmt_num(s["flexion_peak_pct"], 0),
+                     fmt_num(s["extension_peak"], 2), fmt_num(s["extension_peak_pct"], 0),
                      fmt_num(s["negative_work_fraction"], 2), fmt_num(s["mean_abs_u"], 2)])
-    rows.append(["paper", "57.8 ± 1.1", "58.5 ± 0.9", "> 0.92", "0.83", "75", "0.10", "—"])
+    rows.append(["paper", "", "57.8 ± 1.1", "58.5 ± 0.9", "> 0.92", "0.83", "75", "—", "—", "0.10", "—"])
     lines += ["\n## Gait and assistance (paper Sec. III-A/B, Figs. 2-3)\n\n",
-              markdown_table(["run", "toe-off r (%)", "toe-off l (%)", "symmetry r (min)", "peak |û| (cycle mean)",
-                              "at (% cycle)", "negative-work fraction", "mean |û|"], rows),
-              "\nNegative-work fraction: share of samples (both legs) with exo power τω < 0. "
-              "n/a: fewer than the required complete gait cycles per leg.\n"]
+              markdown_table(["run", "episodes / cycles r + l", "toe-off r (%)", "toe-off l (%)", "symmetry r (min)",
+                              "flexion peak û (cycle mean)", "at (% cycle)", "extension peak û", "at (% cycle)",
+                              "negative-work fraction", "mean |û|"], rows),
+              "\nPeaks: the signed largest (flexion) and smallest (extension) value of the cycle-mean û over both "
+              "legs' cycles, 0 % = heel strike (smat.rollouts.assistance_peaks); the paper's 0.83 at 75 % is the "
+              "flexion peak. Negative-work fraction: share of samples (both legs) with exo power τω < 0. "
+              "n/a: fewer than the required complete gait cycles per leg. For intervals over many episodes: "
+              "`evaluate.py effect`.\n"]
     if "rmse_stage1_2" in result:
         rows = [[k, fmt_num(v["rmse_deg"], 2), fmt_num(v["pearson_r"], 3)] for k, v in result["rmse_stage1_2"].items()]
         lines += ["\n## Stage 1 → Stage 2 joint trajectories (paper: RMSE < 3.6°, r > 0.92)\n\n",
@@ -1633,10 +1296,11 @@ def run_ablation(args: AblationArgs) -> dict[str, Any]:
             prof = summ.pop("profiles")
             if prof is not None:
                 curves.append(prof["r"]["u_mean"])
-                summ["peak_normalized_torque_r"] = float(np.max(np.abs(prof["r"]["u_mean"])))
+                summ.update({f"{k}_r": v for k, v in assistance_peaks(prof["r"]["pct"], prof["r"]["u_mean"]).items()})
                 summ["negative_power_fraction_r"] = prof["r"]["negative_work_fraction"]
             per_run.append(dict(checkpoint=str(path), stage=policy.stage, **summ))
-        keys = ("peak_normalized_torque_r", "max_abs_u", "mean_abs_u", "opposing_fraction", "negative_work_fraction")
+        keys = ("flexion_peak_r", "flexion_peak_pct_r", "extension_peak_r", "max_abs_u", "mean_abs_u",
+                "opposing_fraction", "negative_work_fraction")
         cond = {k: stats([r.get(k) for r in per_run]) for k in keys}
         cond["runs"] = per_run
         result["conditions"][label] = cond
@@ -1656,15 +1320,18 @@ def run_ablation(args: AblationArgs) -> dict[str, Any]:
     rows = []
     for label, c in result["conditions"].items():
         g = lambda k: fmt_mean_sd(c[k]["mean"], c[k]["sd"], 2)  # noqa: E731
-        rows.append([label, len(c["runs"]), g("peak_normalized_torque_r"), g("max_abs_u"), g("mean_abs_u"),
-                     g("opposing_fraction"), g("negative_work_fraction")])
+        cycles = sum(r["n_cycles"]["r"] for r in c["runs"])
+        rows.append([label, f"{len(c['runs'])} / {cycles}", g("flexion_peak_r"), g("flexion_peak_pct_r"),
+                     g("extension_peak_r"), g("max_abs_u"), g("mean_abs_u"), g("opposing_fraction"),
+                     g("negative_work_fraction")])
     for label, p in PAPER_ABLATION.items():
-        rows.append([f"paper: {label}", "", fmt_num(p.get("peak_normalized_torque")), "", "",
+        rows.append([f"paper: {label}", "", fmt_num(p.get("flexion_peak")), "", "", "", "",
                      fmt_num(p.get("opposing_fraction")), fmt_num(p.get("negative_power_fraction"))])
     md = ("# SMAT ablations (paper Fig. 5)\n\n"
           f"Deterministic rollouts, {args.seconds:.0f} s per checkpoint; mean ± SD over the runs of a condition.\n\n"
-          + markdown_table(["condition", "runs", "peak |û| r (cycle mean)", "max |û|", "mean |û|",
-                            "opposing fraction", "negative-power fraction"], rows)
+          + markdown_table(["condition", "runs / right cycles", "flexion peak û r (cycle mean)", "at (% cycle)",
+                            "extension peak û r", "max |û|", "mean |û|", "opposing fraction",
+                            "negative-power fraction"], rows)
           + "\nOpposing fraction: share of samples with |û| > 0.05 whose torque opposes the hip velocity (ûω < 0). "
             "Negative-power fraction: share of samples with τω < 0. The paper's 0.40 for the run without r_exo(4) "
             "is the fraction of the gait cycle with negative exo power.\n")
@@ -1894,8 +1561,103 @@ def run_curves(args: CurvesArgs) -> dict[str, Any]:
 # Command line
 # ==================================================================================================
 # name -> (options dataclass, runner). Add a job here.
+@dataclass
+class EffectArgs:
+    """The device effect: Stage 2, SMAT, its controls, the fault case and the Stage 4 exo on the Stage 2 human,
+    side by side over the same deterministic episodes, each figure with a 95 % interval (smat/effect.py)."""
+
+    smat: Optional[Path] = None
+    """the Stage 4 checkpoint whose effect is measured (human and exo); the device effect is measured on it"""
+    stage2: Optional[Path] = None
+    """the Stage 2 checkpoint: the baseline human (device worn, no torque) and the un-adapted wearer"""
+    control_b: Optional[Path] = None
+    """control (b) torque-zero: Stage 4 from the same Stage 3 with --exo-torque-scale 0"""
+    control_f: Optional[Path] = None
+    """control (f) reward-neutral: Stage 4 with --exo-torque-scale 0 --weights r_exo 0 r_delta_tau 0"""
+    condition: list[str] = field(default_factory=list)
+    """more conditions: LABEL=HUMAN[,exo=PATH|none][,tau=NM][,scale=X][,cut=S] (repeat)"""
+    cut_s: Optional[float] = 3.0
+    """the fault case: SMAT with its device switched off from this time of each episode (s; None: no such row)"""
+    hardware_limits_nm: list[float] = field(default_factory=lambda: [10.0, 15.0])
+    """the SMAT exo on the Stage 2 human at these torque limits (N m; the paper's hardware limits, Table IV)"""
+    baseline: str = "Stage 2"
+    """label of the condition the % changes are taken against"""
+    episodes: int = 30
+    """deterministic episodes per condition (seeds --seed, --seed + 1, ...)"""
+    seconds: float = 10.0
+    """simulated seconds per episode (50 Hz)"""
+    seed: int = 0
+    """first seed of the reference-state starts"""
+    out_dir: Path = Path("runs/eval/effect")
+    """folder for effect_metrics.json, effect_table.md and effect_fig_profile.png"""
+
+
+def cli_flags(args: Any, defaults: Any) -> str:
+    """The command-line flags that reproduce ``args`` (those differing from ``defaults``), for a table's record."""
+    out = []
+    for f in dataclasses.fields(args):
+        value = getattr(args, f.name)
+        if value == getattr(defaults, f.name):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(value, list):
+            out.append(flag + "".join(f' "{v}"' if " " in str(v) else f" {v:g}" if isinstance(v, float) else f" {v}"
+                                      for v in value))
+        else:
+            out.append(f"{flag} {value:g}" if isinstance(value, float) else f"{flag} {value}")
+    return "".join(" " + x for x in out)
+
+
+def effect_conditions(args: EffectArgs) -> list:
+    """The conditions of ``args``: SMAT first, then Stage 2, the controls, the fault case, the hardware limits,
+    then the extra ``--condition`` entries."""
+    from smat.effect import Condition, parse_condition
+
+    conds = []
+    if args.smat is not None:
+        conds.append(Condition("SMAT", args.smat))
+    if args.stage2 is not None:
+        conds.append(Condition("Stage 2", args.stage2))
+    if args.control_b is not None:
+        conds.append(Condition("(b) torque-zero", args.control_b))
+    if args.control_f is not None:
+        conds.append(Condition("(f) reward-neutral", args.control_f))
+    if args.smat is not None and args.cut_s is not None:
+        conds.append(Condition(f"SMAT, device off at {args.cut_s:g} s", args.smat, cut_s=args.cut_s))
+    if args.smat is not None and args.stage2 is not None:
+        for nm in args.hardware_limits_nm:
+            conds.append(Condition(f"SMAT exo on Stage 2 human, {nm:g} N·m", args.stage2, exo=str(args.smat),
+                                   tau_max_nm=float(nm)))
+    conds += [parse_condition(text) for text in args.condition]
+    return conds
+
+
+def run_effect(args: EffectArgs) -> dict[str, Any]:
+    from smat import effect
+
+    if args.episodes < 2:
+        raise EvaluationError(f"--episodes {args.episodes}: an interval needs at least 2 episodes")
+    conds = effect_conditions(args)
+    if not conds:
+        raise EvaluationError("effect: give --smat and --stage2 (and the controls), or --condition LABEL=PATH")
+    for cond in conds:
+        for path in [cond.human] + ([Path(cond.exo)] if cond.exo not in (None, "none") else []):
+            if not Path(path).is_file():
+                raise EvaluationError(f"condition {cond.label!r}: no such checkpoint {path}")
+    controls = [c.label for c in conds if c.label.startswith(("(b)", "(f)"))]
+    baseline = args.baseline if any(c.label == args.baseline for c in conds) else conds[0].label
+    result = effect.measure_effect(conds, episodes=args.episodes, seconds=args.seconds, seed=args.seed,
+                                   baseline=baseline, controls=controls if conds[0].label == "SMAT" else ())
+    command = "python evaluate.py effect" + cli_flags(args, EffectArgs())
+    result["command"] = command
+    md = effect.effect_markdown(result, command)
+    result["outputs"] = write_outputs(args.out_dir, "effect", result, md, {"fig_profile": effect.effect_figure(result)})
+    return result
+
+
 SUBCOMMANDS: dict[str, tuple[type, Callable[[Any], dict]]] = {
     "sim": (SimArgs, run_sim),
+    "effect": (EffectArgs, run_effect),
     "ablation": (AblationArgs, run_ablation),
     "trial": (TrialArgs, run_trial),
     "dataset": (DatasetArgs, run_dataset),

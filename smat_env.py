@@ -998,6 +998,12 @@ class SmatEnv(gym.Env):
         self._exo_scale = self._tau_scale * self._torque_scale
         self._critic_const["tau_max_frac"] = nm / TAU_MAX_PEAK_NM
 
+    @property
+    def applied_torque_scale(self) -> float:
+        """The exo torque applied per unit of u x ``config.tau_max_nm`` in the coming steps: a tau_max ramp's
+        effective fraction times the torque scale (1 as commanded, 0 switched off)."""
+        return self._exo_scale
+
     def set_exo_torque_scale(self, scale: float) -> None:
         """The fraction of the commanded exo torque applied from the next step on, in [0, 1] (0: the device
         switched off while worn, as after a fault; the observations and rewards still see u). Starts at the

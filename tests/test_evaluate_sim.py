@@ -66,8 +66,9 @@ def test_sim_summary_known_answers():
     assert s["toe_off_pct_r"]["mean"] == pytest.approx(60.0, abs=2.5)
     assert s["toe_off_pct_l"]["mean"] == pytest.approx(60.0, abs=2.5)
     assert all(r > 0.99 for r in s["symmetry_r"].values())  # left = right shifted by half a cycle
-    assert s["peak_normalized_torque"] == pytest.approx(0.8, abs=0.02)
-    assert min(abs(s["peak_torque_pct"] - 25), abs(s["peak_torque_pct"] - 75)) < 2  # |sin| peaks
+    # u = -0.8 sin(2 pi phase) from heel strike: the signed flexion peak +0.8 at 75 %, extension -0.8 at 25 %
+    assert s["flexion_peak"] == pytest.approx(0.8, abs=0.02) and s["flexion_peak_pct"] == pytest.approx(75, abs=2)
+    assert s["extension_peak"] == pytest.approx(-0.8, abs=0.02) and s["extension_peak_pct"] == pytest.approx(25, abs=2)
     # u in phase with the velocity: no negative work, nothing opposing
     assert s["negative_work_fraction"] == pytest.approx(0.0, abs=0.02)
     assert s["opposing_fraction"] == pytest.approx(0.0, abs=0.02)
@@ -82,7 +83,7 @@ def test_sim_summary_known_answers():
 def test_too_few_cycles_gives_na_not_an_error():
     run = synthetic_run(cycles=2)
     s = evaluate.sim_summary(run, min_cycles=3)
-    assert s["profiles"] is None and s["toe_off_pct_r"] is None and s["peak_normalized_torque"] is None
+    assert s["profiles"] is None and s["toe_off_pct_r"] is None and s["flexion_peak"] is None
     assert s["negative_work_fraction"] is not None  # time-based measures remain
 
 

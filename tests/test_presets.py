@@ -162,6 +162,21 @@ def test_fast_chain_records_and_hands_over_the_excitation_map(fast_chain):
     assert torch.allclose(bias, torch.full_like(bias, smat_env.action_for_excitation(0.25, "sigmoid")), atol=0.05)
 
 
+def test_a_paper_stage_inherits_the_loaded_checkpoints_env_settings(fast_chain, tmp_path):
+    """A fast-preset Stage 2 loaded by a paper-preset Stage 3 runs in the Stage 2 physics (no leg-against-leg
+    contacts, r_qvel kernel 1), not the paper preset's; an explicit --env that differs is one error line."""
+    run_script("stage3_exo", *TINY, "--load", fast_chain / "stage2.pt", "--save", tmp_path / "s3.pt",
+               "--run-dir", tmp_path / "runs", cwd=tmp_path)
+    env = load(tmp_path / "s3.pt")["args"]["env"]
+    assert env["leg_self_collision"] == 0 and env["qvel_kernel"] == 1.0
+    assert set(smat_env.INHERITED_ENV_SETTINGS) == {"leg_self_collision", "qvel_kernel"}
+    out = run_script("stage3_exo", *TINY, "--load", fast_chain / "stage2.pt", "--save", tmp_path / "s3b.pt",
+                     "--env", "qvel_kernel", "8", "--run-dir", tmp_path / "runs", cwd=tmp_path, check=False)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
+    assert "was trained with qvel_kernel 1" in lines[0]
+
+
 def test_adaptive_learning_rate_moves(fast_chain):
     rows = list(csv.DictReader(open(next((fast_chain / "runs").glob("stage1_gait*/progress.csv")))))
     assert float(rows[-1]["charts/learning_rate"]) != pytest.approx(3e-4)  # x1.5 or /1.5 steps were taken
