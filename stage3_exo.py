@@ -69,8 +69,10 @@ class Args:
     """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic algorithms"""
     load: str = "stage2.pt"
     """checkpoint to start from: Stage 2"""
-    total_timesteps: int = 1_100_000
-    """total environment (control) steps of this stage, all processes together (paper: ~1.1 M)"""
+    total_timesteps: int = 1_114_112
+    """total environment (control) steps of this stage, all processes together; a run does whole PPO iterations
+    (the last partial one is dropped): 1,114,112 = 17 iterations of Table II's 65,536 (paper: ~1.1 M; the
+    authors' public config: 1,114,112)"""
     learning_rate: float = 3e-5
     """Adam learning rate (Table II, Stages 2-4)"""
     num_envs: Optional[int] = None
@@ -149,6 +151,12 @@ class Args:
     """replace an existing --save with a fresh run (otherwise an existing one needs --resume)"""
     save_every: int = 1
     """write the checkpoint every this many PPO iterations (and at the end)"""
+    keep_every: int = 5
+    """also keep a copy <save stem>_<step>.pt every this many iterations, listed in <save stem>_kept.json with
+    its exo saturation and the last copy before saturation (the authors' rule; 0: keep none)"""
+    saturation_frac: float = 0.2
+    """a kept checkpoint counts as saturated when more than this fraction of pi_e's deterministic commands on its
+    rollout's states have |u| >= 0.95 (smat_env.SATURATED_U)"""
     resume: bool = False
     """continue an interrupted run from the checkpoint at --save"""
     run_dir: str = "runs"
@@ -482,6 +490,7 @@ if __name__ == "__main__":
     discounted_return = torch.zeros(N, dtype=torch.float64, device=device)
     raw_returns = torch.zeros((T, N), dtype=torch.float64, device=device)
 
+    phase_cols = smat_env.layout_slices(smat_env.HUMAN_OBS_LAYOUT)["phase_sin_cos"]  # the gait clock in pi_h's input
     saved_step = global_step  # the step count of the checkpoint on disk
     next_obs, _ = envs.reset(seed=args.seed + 1000 * rank + global_step)  # a resumed run: new start states
     next_obs = {k: to_torch(v) for k, v in next_obs.items()}
@@ -635,6 +644,8 @@ if __name__ == "__main__":
                 exo_mean = exo.dist(b_obs_exo).mean
             stats.update({"exo/mean_abs_mean": exo_mean.abs().mean().item(),
                           "exo/bound_loss": smat_env.exo_bound_loss(exo_mean).item()})
+            # saturation made visible (the authors' rule: keep the last checkpoint before the exo saturates)
+            stats.update(smat_env.exo_saturation(exo_mean.cpu(), raw_human[..., phase_cols].reshape(-1, 2).cpu()))
             stats.update(episode_log.pop_statistics())
             logger.log(global_step, iteration, stats)
         # Algorithm 1 line 20: save pi_e^(3) (with pi_h^(2) unchanged), also when stopped
@@ -642,6 +653,11 @@ if __name__ == "__main__":
         if rank == 0 and (iteration % args.save_every == 0 or iteration == num_iterations or stopping):
             save_checkpoint(args.save)
             saved_step = global_step
+            if args.keep_every and (iteration % args.keep_every == 0 or iteration == num_iterations):
+                kept = smat_env.keep_checkpoint(args.save, global_step, stats["exo/saturated_frac"],
+                                                args.saturation_frac)
+                print(f"kept a copy at {global_step:,} steps (saturated fraction {stats['exo/saturated_frac']:.3f}); "
+                      f"last before saturation: {kept['last_unsaturated']}", flush=True)
         if stopping:
             break
 

@@ -136,6 +136,8 @@ def test_stage4_torque_zero_control_is_recorded_and_resume_must_match(chain, tmp
     assert ckpt["args"]["exo_torque_scale"] == 0.0
     policy = evaluate.CheckpointPolicy(save)
     assert policy.env_overrides["exo_torque_scale"] == 0.0  # evaluated as trained: no torque
+    # Stage 3 keeps its copies the same way (the chain's one iteration is its last: kept by default)
+    assert json.loads((chain / "stage3_kept.json").read_text())["kept"][0]["path"] == "stage3_64.pt"
     kept = json.loads((tmp_path / "b_kept.json").read_text())
     assert kept["kept"][0]["path"] == "b_64.pt" and (tmp_path / "b_64.pt").is_file()
     assert 0.0 <= kept["kept"][0]["saturated_frac"] <= 1.0
