@@ -1,35 +1,35 @@
 """The device program: the trained SMAT exo policy on the hip exoskeleton, a 50 Hz CAN loop for two MyActuator X8-25.
 
-One tick, every CONTROL_DT_S = 0.02 s on absolute deadlines (``realtime_loop.RealTimeLoop``); its body is
+One tick, every CONTROL_DT_S = 0.02 s on absolute deadlines (``exo_device.realtime_loop.RealTimeLoop``); its body is
 ``DeployLoop._step`` (a name without a module is this file's):
 
-    1. read replies     x8_motors.MotorPair.poll: both motors' multi-turn angle (0x92), speed and current (0x9C),
-                        status (0x9A)
+    1. read replies     exo_device.x8_motors.MotorPair.poll: both motors' multi-turn angle (0x92), speed and
+                        current (0x9C), status (0x9A)
     2. safety checks    missing replies, error flags, temperature, speed; the standing zero; the hip angle window,
                         a frozen encoder; at arming, the standing pose (FAULT_CODES)
     3. observation      Calibration.hip_state: hip angle and velocity, flexion positive; the policy's ExoObsHistory
-                        makes the 18 numbers it was trained on (exo_contract, order EXO_OBS_LAYOUT)
-    4. policy           PolicyController (exo_contract.ExoPolicy, NumPy), DofcController (Lim et al. 2019) or
+                        makes the 18 numbers it was trained on (exo_device.contract, order EXO_OBS_LAYOUT)
+    4. policy           PolicyController (exo_device.contract.ExoPolicy, NumPy), DofcController (Lim et al. 2019) or
                         ZeroController -> u
     5. torque shaping   TorqueShaper: reject NaN/inf -> clip to [-1, 1] -> x limit -> soft start / fade -> rate limit
                         -> current = tau / K_T -> clamp, so the torque never exceeds --limit whatever u is
-    6. send             x8_motors.MotorPair.command_current: 0xA1 to both motors
-    7. log              TickLog (a CSV row, written and fsynced by a thread), deploy_operator.OperatorDisplay (the
+    6. send             exo_device.x8_motors.MotorPair.command_current: 0xA1 to both motors
+    7. log              TickLog (a CSV row, written and fsynced by a thread), exo_device.operator.OperatorDisplay (the
                         terminal)
 
 A fault latches (``DeployLoop._latch``): torque zero, 0x80 to both motors (motor off: freewheel, back-drivable;
 never 0x81, which holds), the cause logged and printed, and only an operator re-arms (``DeployLoop.operator_reset``;
 on the command line: start the program again). The motors' own CAN watchdog (0xB3) is set at start so a crashed
 computer also cuts torque. SIGINT/SIGTERM fade the torque out and switch the motors off; a second one stops at once
-(``deploy_operator.StopSignals``). The motors get 0x80 on every exit path (``MotorPair`` is a context manager).
+(``exo_device.operator.StopSignals``). The motors get 0x80 on every exit path (``MotorPair`` is a context manager).
 
     python deploy_exo.py --limit 10                     # on the Raspberry Pi: policy, can0, motors 1 and 2
     python deploy_exo.py --limit 10 --dry-run --log run.csv --duration 20   # rehearsal on simulated motors
     python deploy_exo.py --calibrate                    # zero while standing, then check the signs
-    python deploy_exo.py --export stage4.pt             # on the training machine (forwards to exo_export.py)
+    python deploy_exo.py --export stage4.pt             # on the training machine (forwards to smat/export.py)
 
-The motors and their CAN protocol are ``x8_motors.py``; what the operator answers, sees and reads (the arming
-dialogue, the stop signals, the terminal, the summary, and the loop's states they name) is ``deploy_operator.py``.
+The motors and their CAN protocol are ``exo_device/x8_motors.py``; what the operator answers, sees and reads (the arming
+dialogue, the stop signals, the terminal, the summary, and the loop's states they name) is ``exo_device/operator.py``.
 This file follows the tick: the safety settings (``SAFETY_SETTINGS``: every default and the range ``validate``
 allows), the checks, calibration, the controllers, the torque pipeline, the log, the loop, then the command line,
 ``run_session`` (set-up, the loop, motors off) and ``run_calibration`` (``--calibrate``).
@@ -38,10 +38,11 @@ Exit status: 0 finished (``--duration`` or an operator stop), 2 bad arguments or
 latched, 1 an internal error (a bug; the motors are off and the traceback is printed).
 
 On the device this module needs numpy, python-can and tyro only (``requirements-device.txt``) and imports only
-``x8_motors``, ``deploy_operator``, ``realtime_loop`` (the scheduling) and ``exo_contract`` of the project.
+the ``exo_device`` package of the project: ``exo_device.x8_motors``, ``exo_device.operator``,
+``exo_device.realtime_loop`` (the scheduling) and ``exo_device.contract``.
 ``--dry-run`` runs the same loop against simulated motors on python-can's in-process ``virtual`` bus, with the
-device's arming dialogue, and ``--inject FAULT`` makes one of the faults happen: both live in ``deploy_sim.py``,
-imported on that path only. ``--export`` and a ``.pt`` given as ``--policy`` import ``exo_export.py`` (torch, the
+device's arming dialogue, and ``--inject FAULT`` makes one of the faults happen: both live in ``exo_device/sim.py``,
+imported on that path only. ``--export`` and a ``.pt`` given as ``--policy`` import ``smat/export.py`` (torch, the
 training code) inside their code path.
 """
 
@@ -68,16 +69,16 @@ import can
 import numpy as np
 import tyro
 
-from deploy_operator import LoopState, OperatorDisplay, StopSignals, confirm_operator, format_summary, summarize
-from exo_contract import CONTROL_DT_S, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy
-from realtime_loop import RealTimeLoop, quiet_garbage_collector, realtime_priority
-from x8_motors import (
+from exo_device.operator import LoopState, OperatorDisplay, StopSignals, confirm_operator, format_summary, summarize
+from exo_device.contract import CONTROL_DT_S, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy
+from exo_device.realtime_loop import RealTimeLoop, quiet_garbage_collector, realtime_priority
+from exo_device.x8_motors import (
     ANGLE_COUNTS_PER_DEG, INT16_MAX, IQ_COUNTS_PER_A, MOTOR_ID_RANGE, SIDES, X8_25_KT_RANGE_NM_PER_A, MotorPair,
     MotorSample, SendFailed, SetupError, describe_error_flags, describe_motor, quiet_pcan_uptime_warning, reply_id,
 )
 
 if TYPE_CHECKING:  # annotations only: the device never imports the simulator
-    import deploy_sim
+    import exo_device.sim
 
 # --------------------------------------------------------------------------------------------------
 # Safety settings: each default and the range validate() allows, in this one place. ``Args`` (the command
@@ -532,7 +533,7 @@ class TickLog:
 
 
 # --------------------------------------------------------------------------------------------------
-# The loop. Its states (LoopState: zeroing, ramp, assist, fade, fault, off) are deploy_operator's, which shows them.
+# The loop. Its states (LoopState: zeroing, ramp, assist, fade, fault, off) are exo_device.operator's, which shows them.
 # --------------------------------------------------------------------------------------------------
 def seconds_to_ticks(seconds: float, dt_s: float = CONTROL_DT_S) -> int:
     """Whole control ticks in ``seconds`` (at least one)."""
@@ -569,7 +570,7 @@ class DeployLoop:
 
     def __init__(self, motors: MotorPair, controller, shaper: TorqueShaper, calibration: Calibration,
                  settings: LoopSettings, log: Optional[TickLog] = None,
-                 injector: Optional["deploy_sim.FaultInjector"] = None, display: Optional["OperatorDisplay"] = None,
+                 injector: Optional["exo_device.sim.FaultInjector"] = None, display: Optional["OperatorDisplay"] = None,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.motors, self.controller, self.shaper = motors, controller, shaper
         self.calibration, self.settings, self.log, self.injector = calibration, settings, log, injector
@@ -634,7 +635,7 @@ class DeployLoop:
     def _step(self) -> bool:
         """One tick's body, in the order of the module docstring's map (``tick`` then logs and shows it).
         Every fault returns ``self._latch(...)`` at once: nothing after it runs, so no torque follows a fault."""
-        if self.injector is not None:  # dry run only (deploy_sim.FaultInjector)
+        if self.injector is not None:  # dry run only (exo_device.sim.FaultInjector)
             self.injector.before_tick(self)
         # 1. read replies
         try:
@@ -1066,8 +1067,8 @@ class RunResult:
     exit_code: int
     loop: Optional[DeployLoop] = None
     timing: Optional[RealTimeLoop] = None
-    sim: Optional["deploy_sim.SimulatedX8Motors"] = None  # dry run only
-    injector: Optional["deploy_sim.FaultInjector"] = None
+    sim: Optional["exo_device.sim.SimulatedX8Motors"] = None  # dry run only
+    injector: Optional["exo_device.sim.FaultInjector"] = None
     message: str = ""
     summary: dict = dataclasses.field(default_factory=dict)
 
@@ -1076,8 +1077,8 @@ def build_controller(args: Args):
     if args.controller == "policy":
         try:
             if args.policy.suffix == ".pt":
-                import exo_export  # a stage checkpoint needs torch and the training code: never on the device
-                return PolicyController(exo_export.exo_policy_from_checkpoint(args.policy))
+                import smat.export  # a stage checkpoint needs torch and the training code: never on the device
+                return PolicyController(smat.export.exo_policy_from_checkpoint(args.policy))
             return PolicyController(ExoPolicy.load(args.policy))
         except (OSError, ValueError) as exc:
             raise SetupError(str(exc)) from None
@@ -1091,13 +1092,13 @@ def build_controller(args: Args):
 
 
 def open_bus(args: Args,
-             channel: Optional[str] = None) -> tuple[can.BusABC, Optional["deploy_sim.SimulatedX8Motors"]]:
+             channel: Optional[str] = None) -> tuple[can.BusABC, Optional["exo_device.sim.SimulatedX8Motors"]]:
     """The device's bus, or (dry run) a virtual bus with simulated motors on a fresh channel."""
     ids = (args.right_id, args.left_id)
     filters = [{"can_id": reply_id(m), "can_mask": 0x7FF, "extended": False} for m in ids]
     if args.dry_run:
-        import deploy_sim  # the simulated motors: a dry run's only, so the device never loads them
-        return deploy_sim.open_dry_run(args, channel, filters)
+        import exo_device.sim  # the simulated motors: a dry run's only, so the device never loads them
+        return exo_device.sim.open_dry_run(args, channel, filters)
     if args.interface == "pcan":
         quiet_pcan_uptime_warning()
     try:
@@ -1110,7 +1111,7 @@ def open_bus(args: Args,
 
 
 def open_motors(stack: contextlib.ExitStack, args: Args,
-                channel: Optional[str] = None) -> tuple[MotorPair, Optional["deploy_sim.SimulatedX8Motors"]]:
+                channel: Optional[str] = None) -> tuple[MotorPair, Optional["exo_device.sim.SimulatedX8Motors"]]:
     """The bus and both motors, entered into ``stack``: unwinding it sends 0x80 to both, then stops the simulated
     motors (a dry run's), then closes the bus. Raises SetupError when the bus cannot be opened."""
     bus, sim = open_bus(args, channel)
@@ -1160,8 +1161,8 @@ def run_session(args: Args, *, channel: Optional[str] = None, install_signals: b
             return RunResult(2, message=str(exc), sim=sim)
         injector = None
         if args.inject is not None:  # validate allows it with --dry-run only
-            import deploy_sim  # fault injection: a dry run's only (open_bus loaded it), never the device's
-            controller, injector = deploy_sim.inject_fault(args, controller, sim)
+            import exo_device.sim  # fault injection: a dry run's only (open_bus loaded it), never the device's
+            controller, injector = exo_device.sim.inject_fault(args, controller, sim)
         loop = DeployLoop(motors, controller, shaper, calibration, args.loop_settings(), log, injector, display)
         timing = RealTimeLoop(dt)
         result.loop, result.timing, result.injector = loop, timing, injector
@@ -1252,13 +1253,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     if args.export is not None:
         try:
-            import exo_export  # the training side (torch, smat_nets): only an export loads it, never the device
+            import smat.export  # the training side (torch, smat.nets): only an export loads it, never the device
         except ImportError as exc:
             print(f"deploy_exo: cannot export {args.export}: reading a checkpoint needs torch and the training code "
                   f"(requirements.txt), not installed here ({exc}); export on the training machine and copy the .npz",
                   file=sys.stderr)
             return 2
-        return exo_export.export_policy(args.export, args.policy, prog="deploy_exo")
+        return smat.export.export_policy(args.export, args.policy, prog="deploy_exo")
     try:
         if args.calibrate:
             return run_calibration(args)

@@ -47,9 +47,9 @@ Subcommands
             (or osmesa on a machine without GPU/EGL).
 ``curves``  run folders / progress.csv files of stage runs -> one PNG of their learning curves, the stages
             one after another and runs of one stage overlaid, reward terms as weighted per-step means
-            (``learning_curves.plot_runs``), and the first -> last numbers of each run printed.
+            (``smat.learning_curves.plot_runs``), and the first -> last numbers of each run printed.
 
-The analysis library is ``gait_analysis.py`` (NumPy and SciPy, no MuJoCo or torch; every function
+The analysis library is ``smat/gait_analysis.py`` (NumPy and SciPy, no MuJoCo or torch; every function
 documents its units and definition): ``one_euro_filter``, ``one_euro_zero_phase``, ``zero_phase_lowpass``,
 ``segment_cycles``, ``heel_strike_cycles``, ``normalize_cycles``, ``cycle_mean_sd``, ``torque_power_metrics``,
 ``phase_lag`` (with its search rule), ``dominant_period_samples``, ``run_exo_policy``, ``stats``; its names
@@ -88,10 +88,10 @@ import tyro
 # module does not change the backend of the caller (e.g. a notebook).
 from matplotlib.figure import Figure
 
-from exo_contract import CONTROL_DT_S, EXO_OBS_LAYOUT, ExoPolicy, atomic_write
+from exo_device.contract import CONTROL_DT_S, EXO_OBS_LAYOUT, ExoPolicy, atomic_write
 # The analysis library. Its names stay importable from here (``from evaluate import phase_lag``), those
 # this file does not use itself included.
-from gait_analysis import (  # noqa: F401
+from smat.gait_analysis import (  # noqa: F401
     N_CYCLE_POINTS, ONE_EURO_BETA, ONE_EURO_D_CUTOFF_HZ, ONE_EURO_MIN_CUTOFF_HZ, PERIODIC_MIN_AUTOCORR, SIM_CONTACT_BW,
     SIM_CYCLE_S, VELOCITY_FILTERS, ZERO_PHASE_CUTOFF_HZ, ZERO_PHASE_ORDER, EvaluationError, apply_velocity_filter,
     contiguous_runs, cycle_mean_sd, cycle_metrics, dominant_period_samples, finite_mean, group_profiles,
@@ -809,8 +809,8 @@ def analyse_dataset(args: DatasetArgs) -> dict[str, Any]:
     trials, skipped = discover_gt_trials(args.root, args.trial_glob, args.speeds_m_s)
     try:
         if args.policy.suffix == ".pt":
-            import exo_export  # a stage checkpoint: the training side reads it (torch), an .npz needs NumPy only
-            policy = exo_export.exo_policy_from_checkpoint(args.policy)
+            import smat.export  # a stage checkpoint: the training side reads it (torch), an .npz needs NumPy only
+            policy = smat.export.exo_policy_from_checkpoint(args.policy)
         else:
             policy = ExoPolicy.load(args.policy)
     except (OSError, ValueError, KeyError, ImportError) as exc:
@@ -1509,7 +1509,7 @@ def run_video(args: VideoArgs) -> dict[str, Any]:
 class CurvesArgs:
     """Learning curves of stage runs (the stages of a job one after another; ablations, seeds, backends
     overlaid): episode length (s), return, forward speed, imitation error and every reward term's weighted
-    per-step mean against environment steps (learning_curves.py says how)."""
+    per-step mean against environment steps (smat/learning_curves.py says how)."""
 
     runs: tyro.conf.Positional[list[Path]] = field(default_factory=list)
     """run folders (each holding the progress.csv a stage script writes) or progress.csv files"""
@@ -1527,7 +1527,7 @@ class CurvesArgs:
 
 def run_curves(args: CurvesArgs) -> dict[str, Any]:
     """The `curves` job: one PNG of the runs' learning curves; prints first -> last numbers per run."""
-    import learning_curves as lc
+    import smat.learning_curves as lc
 
     if not args.runs:
         raise EvaluationError("curves: give at least one run folder or progress.csv, e.g. "

@@ -19,17 +19,17 @@ stage scripts share beside it (they import only this module):
 * ``ReferenceGait`` / ``load_reference(path)`` read the imitation reference (our ``assets/`` file built
   from Fukuchi et al. 2018, a MyoAssist-style ``.npz`` or an OpenSim-named CSV).
 * ``ExoObsHistory`` (the exo actor's 18-number observation), ``ExoPolicy`` (the exported NumPy actor), the
-  control period and the torque constants live in ``exo_contract.py`` (NumPy only, also imported by
+  control period and the torque constants live in ``exo_device/contract.py`` (NumPy only, also imported by
   ``deploy_exo.py`` on the device) and are re-exported here, so simulation and hardware cannot disagree.
 * The muscles, the observation layouts, ``REWARD_TERMS``, ``METRICS`` and Table I's weights live in
-  ``smat_spec.py`` (plain data) and are re-exported here: what reads runs and checkpoints needs no simulator.
-* For the stage scripts, re-exported from ``smat_train.py`` (the training plumbing, without a simulator):
+  ``smat/spec.py`` (plain data) and are re-exported here: what reads runs and checkpoints needs no simulator.
+* For the stage scripts, re-exported from ``smat/train.py`` (the training plumbing, without a simulator):
   versioned, atomic checkpoints (``save_checkpoint`` / ``load_checkpoint``, errors as ``CheckpointError``),
   presets and ``usage_error``, the training device (``resolve_device``), Ctrl-C / SIGTERM handling
   (``StopRequest``), per-iteration episode statistics (``EpisodeLog``) and the run log (``RunLogger``:
   TensorBoard, progress.csv, learning_curve.png). The argument check against the simulation
   (``check_training_args``) is here.
-* ``make_vec_env(..., backend="warp")`` hands over to ``smat_warp.py``, the MuJoCo Warp version of the vector
+* ``make_vec_env(..., backend="warp")`` hands over to ``smat/warp_backend.py``, the MuJoCo Warp version of the vector
   env (GPU), which uses this module's model builder, reward definitions and layouts.
 
 Conventions: forward is world -y, up is +z; angles in rad, positive = hip flexion, knee extension
@@ -58,15 +58,15 @@ from typing import Any, Optional
 
 import numpy as np
 
-from exo_contract import (  # noqa: F401  (re-exported: the stage scripts and tests import them from here)
+from exo_device.contract import (  # noqa: F401  (re-exported: the stage scripts and tests import them from here)
     CONTROL_DT_S, EXO_OBS_DIM, EXO_OBS_LAYOUT, EXO_POLICY_FORMAT, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy,
     atomic_write,
 )
-from smat_spec import (  # noqa: F401  (re-exported, as above)
+from smat.spec import (  # noqa: F401  (re-exported, as above)
     CRITIC_EXTRA_LAYOUT, CRITIC_OBS_DIM, CRITIC_OBS_LAYOUT, HUMAN_OBS_DIM, HUMAN_OBS_EXO_TORQUE_LAYOUT,
     HUMAN_OBS_LAYOUT, METRICS, MUSCLES, N_MUSCLES, REWARD_TERMS, table1_weights,
 )
-from smat_train import (  # noqa: F401  (re-exported: the stage scripts call them as smat_env.<name>)
+from smat.train import (  # noqa: F401  (re-exported: the stage scripts call them as smat_env.<name>)
     BATCH_DEFAULTS, CHECKPOINT_KEYS, CHECKPOINT_OPTIONAL_KEYS, CHECKPOINT_VERSION, PRESETS, RESUME_MUST_MATCH,
     SATURATED_U, STAGE_SCRIPTS, CheckpointError, EpisodeLog, RunLogger, StopRequest, check_preset, check_resume_args,
     episode_statistics, exit_on_checkpoint_error, exo_saturation, human_excitation_of, keep_checkpoint,
@@ -94,10 +94,10 @@ DEFAULT_REFERENCE = ASSETS_DIR / "reference_gait.csv"
 # --------------------------------------------------------------------------------------------------
 SIM_TIMESTEP_S = 0.002  # MuJoCo step of myolegs26
 FRAME_SKIP = 10  # substeps per control step
-assert SIM_TIMESTEP_S * FRAME_SKIP == CONTROL_DT_S  # 0.02 s: the paper's 50 Hz control (exo_contract)
+assert SIM_TIMESTEP_S * FRAME_SKIP == CONTROL_DT_S  # 0.02 s: the paper's 50 Hz control (exo_device.contract)
 TARGET_SPEED_M_S = 1.25  # v*
 GRAVITY_M_S2 = 9.81
-# The muscles (MUSCLES, N_MUSCLES), REWARD_TERMS, METRICS and Table I (table1_weights) are in smat_spec,
+# The muscles (MUSCLES, N_MUSCLES), REWARD_TERMS, METRICS and Table I (table1_weights) are in smat.spec,
 # imported above: the modules that read runs and checkpoints need them without a simulator.
 
 HIP_MUSCLES = tuple(f"{n}_{s}" for s in ("r", "l") for n in ("iliopsoas", "glutmax", "rectfem", "hamstrings"))
@@ -123,7 +123,7 @@ REQUIRED_REFERENCE_COORDS = IMITATION_COORDS[2:]
 
 
 # --------------------------------------------------------------------------------------------------
-# The exo actor's observation (paper Sec. II-A) and the exported policy: in exo_contract (NumPy only, shared
+# The exo actor's observation (paper Sec. II-A) and the exported policy: in exo_device.contract (NumPy only, shared
 # with deploy_exo.py on the device), re-exported here: EXO_OBS_LAYOUT, EXO_OBS_DIM, ExoObsHistory, ExoPolicy
 # --------------------------------------------------------------------------------------------------
 
@@ -196,7 +196,7 @@ def r_foot(f_r_n: float, f_l_n: float, body_weight_n: float, dt: float, threshol
     return -dt * max(0.0, (abs(f_r_n) + abs(f_l_n)) / body_weight_n - threshold)
 
 
-# Batched twins of the reward terms above, for the Warp vector env (smat_warp.py): the same formulas over
+# Batched twins of the reward terms above, for the Warp vector env (smat/warp_backend.py): the same formulas over
 # a leading batch axis of torch tensors (one row per world, float32 or float64), written with tensor
 # methods only so that this module does not import torch. The scalar functions stay the definition;
 # tests/test_warp_rewards.py checks each twin against them.
@@ -759,7 +759,7 @@ def reference_root_height(model: mujoco.MjModel, ref: ReferenceGait, n: int) -> 
 # --------------------------------------------------------------------------------------------------
 # The environment
 # --------------------------------------------------------------------------------------------------
-# The observation layouts (HUMAN_OBS_LAYOUT, CRITIC_OBS_LAYOUT, their sizes) are in smat_spec, imported above.
+# The observation layouts (HUMAN_OBS_LAYOUT, CRITIC_OBS_LAYOUT, their sizes) are in smat.spec, imported above.
 
 
 # π_h's action -> the 26 muscle excitations the env receives. One map for every consumer of π_h (the stage
@@ -1571,9 +1571,9 @@ def make_vec_env(stage: int, num_envs: int, seed: Optional[int] = None, num_work
     """A vector env of ``num_envs`` stage-``stage`` envs (``overrides`` as in make_env) on one of two backends.
 
     ``backend="cpu"``: a SmatVecEnv of SmatEnvs in ``num_workers`` processes, NumPy in and out (``device`` is
-    ignored). ``backend="warp"``: ``smat_warp.WarpVecEnv``, all worlds stepped by MuJoCo Warp on ``device``
+    ignored). ``backend="warp"``: ``smat.warp_backend.WarpVecEnv``, all worlds stepped by MuJoCo Warp on ``device``
     ('cuda', 'cuda:N' or 'cpu'; None = 'cuda' when available), torch tensors in and out (``num_workers`` is
-    ignored); ``njmax`` / ``nconmax`` size its constraint and contact buffers (see smat_warp). Needs
+    ignored); ``njmax`` / ``nconmax`` size its constraint and contact buffers (see smat.warp_backend). Needs
     requirements-gpu.txt.
     """
     if backend == "cpu":
@@ -1587,16 +1587,17 @@ def make_vec_env(stage: int, num_envs: int, seed: Optional[int] = None, num_work
 
 
 def _warp_backend():
-    """The ``smat_warp`` module: the one place this module imports it (make_vec_env and check_training_args)."""
-    import smat_warp  # here, at run time: only the Warp backend needs warp and mujoco_warp (a missing one is
-    # reported by smat_warp as one line naming requirements-gpu.txt), and smat_warp builds on this module
+    """The ``smat.warp_backend`` module: the one place this module imports it (make_vec_env and
+    check_training_args)."""
+    import smat.warp_backend  # here, at run time: only the Warp backend needs warp and mujoco_warp (a missing one
+    # is reported by smat.warp_backend as one line naming requirements-gpu.txt), and it builds on this module
 
-    return smat_warp
+    return smat.warp_backend
 
 
 # --------------------------------------------------------------------------------------------------
 # The stage scripts' argument check, against the simulation (the rest of the training plumbing is in
-# smat_train, re-exported above)
+# smat.train, re-exported above)
 # --------------------------------------------------------------------------------------------------
 ENV_OVERRIDE_FIELDS = tuple(f.name for f in dataclasses.fields(StageConfig)
                             if f.type in ("float", "int", float, int) and f.name not in ("stage", "max_episode_steps"))
@@ -1656,7 +1657,7 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
             usage_error(f"--desired-kl must be positive, got {args.desired_kl}")
     def curriculum_runs(flag: str, what: str, steps_name: str) -> None:  # a curriculum switched on: where, how long
         if getattr(args, "backend", "cpu") == "warp":
-            usage_error(f"{flag}: {what} runs on the CPU backend only (not in smat_warp yet)")
+            usage_error(f"{flag}: {what} runs on the CPU backend only (not in smat.warp_backend yet)")
         steps = getattr(args, steps_name, 0)
         if not steps > 0:
             usage_error(f"--{steps_name.replace('_', '-')} must be positive, got {steps}")
@@ -1692,10 +1693,10 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
     if backend not in BATCH_DEFAULTS:
         usage_error(f"--backend must be cpu or warp, got {backend!r}")
     if backend == "warp":  # its packages are optional (requirements-gpu.txt): say so before any work
-        smat_warp = _warp_backend()
+        warp_backend = _warp_backend()
         try:
-            smat_warp.import_warp()
-        except smat_warp.WarpUnavailableError as exc:
+            warp_backend.import_warp()
+        except warp_backend.WarpUnavailableError as exc:
             usage_error(f"--backend warp: {exc}")
     for name, default in zip(("num_envs", "num_steps"), BATCH_DEFAULTS[backend]):
         if getattr(args, name, 0) is None:

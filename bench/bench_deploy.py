@@ -34,7 +34,7 @@ import sys
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the project's modules, one folder up
 
 import deploy_exo as d  # noqa: E402
-from exo_contract import EXO_OBS_DIM, ExoPolicy  # noqa: E402
+from exo_device.contract import EXO_OBS_DIM, ExoPolicy  # noqa: E402
 
 TARGET_PERIOD_P99_MS = 2.0
 TARGET_COMPUTE_MS = 1.0

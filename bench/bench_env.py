@@ -15,7 +15,7 @@ Each comparison alternates its two sides ``--repeats`` times and reports the med
 
     python bench/bench_env.py --backend warp --num-envs 1024 4096 8192      # on a GPU (device cuda)
 
-The MuJoCo Warp backend (smat_warp.WarpVecEnv): control steps/s per number of worlds (random actions
+The MuJoCo Warp backend (smat.warp_backend.WarpVecEnv): control steps/s per number of worlds (random actions
 drawn on the device, resets included), the share of a step spent outside the 10 physics substeps
 (observations, rewards, resets and the extra forward), and the ratio to the 32-env CPU vector env measured
 in the same run. On a GPU it also profiles one physics substep at the largest size (MuJoCo Warp's event
@@ -157,10 +157,10 @@ def profile_substep(env, substeps: int = 10) -> None:
 def main_warp(args: Args) -> None:
     import torch
 
-    import smat_warp
+    import smat.warp_backend
 
     sizes = args.num_envs or (1024, 4096, 8192)
-    device = smat_warp.resolve_device(args.device)
+    device = smat.warp_backend.resolve_device(args.device)
     cuda = device.startswith("cuda")
     sync = (lambda: torch.cuda.synchronize(device)) if cuda else (lambda: None)
     print(f"Warp backend, stage {args.stage}, device {device}"

@@ -421,11 +421,11 @@ def run_fidelity(args: Fidelity) -> None:
     if args.checkpoint:
         import torch
 
-        import exo_export
+        import smat.export
 
         print(f"5. pi_e of {args.checkpoint}: its history with sampled vs mean commands (Stage 3 env, 500 steps)")
         ckpt = smat_env.load_checkpoint(args.checkpoint, (3, 4))
-        policy = exo_export.exo_policy_from_checkpoint(args.checkpoint)
+        policy = smat.export.exo_policy_from_checkpoint(args.checkpoint)
         sigma = float(torch.exp(ckpt["exo"]["log_std"]).mean())
         env3 = smat_env.make_env(3)
         obs, _ = env3.reset(seed=0)

@@ -28,8 +28,8 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from exo_contract import CONTROL_DT_S
-from gait_analysis import N_CYCLE_POINTS, EvaluationError, heel_strike_cycles, normalize_cycles, segment_cycles
+from exo_device.contract import CONTROL_DT_S
+from smat.gait_analysis import N_CYCLE_POINTS, EvaluationError, heel_strike_cycles, normalize_cycles, segment_cycles
 from smat.rollouts import SIM_HIP_MUSCLES, CheckpointPolicy, assistance_peaks, positive_power_fraction, simulate
 
 STEADY_START_S = 2.0  # the first 2 s (the start from the reference pose) are not steady walking

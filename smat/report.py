@@ -13,7 +13,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from exo_contract import atomic_write
+from exo_device.contract import atomic_write
 
 FIG_DPI = 150
 FIG7_SIZE_IN = (6.4, 7.2)  # 960 x 1080 px

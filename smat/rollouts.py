@@ -14,8 +14,8 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from exo_contract import CONTROL_DT_S
-from gait_analysis import (
+from exo_device.contract import CONTROL_DT_S
+from smat.gait_analysis import (
     N_CYCLE_POINTS, EvaluationError, cycle_mean_sd, heel_strike_cycles, normalize_cycles, pearson_r, stats,
     toe_off_pcts,
 )
@@ -51,18 +51,18 @@ def positive_power_fraction(power_w: np.ndarray) -> Optional[float]:
 class CheckpointPolicy:
     """The deterministic policy of a stage checkpoint: the means of pi_h (and pi_e) on normalised inputs.
 
-    The networks are read by ``smat_nets.load_networks`` (the canonical copies of the stage scripts' own
+    The networks are read by ``smat.nets.load_networks`` (the canonical copies of the stage scripts' own
     classes). Call with the env's observation dict; returns the env action.
     """
 
     def __init__(self, path: Path) -> None:
         import torch
 
-        import smat_nets
+        import smat.nets
 
         try:
-            nets = smat_nets.load_networks(path, expected_stage=(1, 2, 3, 4), parts=("human", "exo"))
-        except smat_nets.CheckpointError as exc:
+            nets = smat.nets.load_networks(path, expected_stage=(1, 2, 3, 4), parts=("human", "exo"))
+        except smat.nets.CheckpointError as exc:
             raise EvaluationError(str(exc)) from None
         self.path, self.stage, self.args = Path(path), nets.stage, nets.args
         self._torch = torch

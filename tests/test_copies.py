@@ -5,8 +5,9 @@ What is compared is found by parsing the files (nothing is run or imported), so 
 guarded without editing this file:
   * every name defined in two or more stage scripts: at top level (function, class, assignment), or as a helper
     defined in the ``if __name__ == "__main__":`` block (named ``__main__.<name>`` here, e.g. ``to_torch``);
-  * every top-level name a stage script shares with a project module at the repository root (smat_nets.py holds
-    the networks; tests/test_nets.py also checks which networks each script holds).
+  * every top-level name a stage script shares with a project module: one at the repository root or in one of the
+    two packages, smat/ and exo_device/ (smat/nets.py holds the networks; tests/test_nets.py also checks which
+    networks each script holds).
 Copies must be the same source lines (comments and decorators included, indentation of a ``__main__`` helper
 aside), docstrings included, with two small, explicit exceptions:
   * DIFFER_BY_DESIGN: names that are each stage's own (not compared at all);
@@ -110,10 +111,16 @@ def definitions(source: str, main_helpers: bool = True) -> dict[str, Copy]:
             for name, copies in found.items()}
 
 
+PACKAGES = ("smat", "exo_device")
+
+
 def read_sources() -> tuple[dict[str, str], dict[str, str]]:
-    """(the stage scripts' sources, the root modules' sources), by file name."""
+    """(the stage scripts' sources, the project modules' sources: the root's and the packages'), by path from the
+    repository root (``smat_env.py``, ``smat/nets.py``)."""
     scripts = {name: (ROOT / name).read_text() for name in STAGE_SCRIPTS}
-    modules = {p.name: p.read_text() for p in sorted(ROOT.glob("*.py")) if p.name not in STAGE_SCRIPTS}
+    paths = sorted(ROOT.glob("*.py")) + [p for pkg in PACKAGES for p in sorted((ROOT / pkg).glob("*.py"))]
+    modules = {p.relative_to(ROOT).as_posix(): p.read_text() for p in paths if p.name not in STAGE_SCRIPTS}
+    assert "smat/nets.py" in modules and "exo_device/contract.py" in modules, sorted(modules)
     return scripts, modules
 
 
@@ -219,9 +226,9 @@ DRIFTS = {
                                  "Critic: stage2_mass.py differs from stage1_gait.py"),
     "a new copy that drifted": ("stage4_coadapt.py", "return x + 1", "return x + 2",
                                 "new_helper: stage4_coadapt.py differs"),
-    "a network in smat_nets.py": ("smat_nets.py", "self.var = torch.ones(shape, dtype=torch.float64, device=device)",
+    "a network in smat/nets.py": ("smat/nets.py", "self.var = torch.ones(shape, dtype=torch.float64, device=device)",
                                   "self.var = torch.ones(shape, dtype=torch.float32, device=device)",
-                                  "RunningMeanStd: smat_nets.py differs"),
+                                  "RunningMeanStd: smat/nets.py differs"),
 }
 
 

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-import deploy_sim
-import x8_motors as x8
+import exo_device.sim
+import exo_device.x8_motors as x8
 
 _channels = itertools.count()
 
@@ -105,7 +105,7 @@ def _bus_pair():
 
 def test_frames_use_standard_ids_and_dlc_8():
     loop_bus, sniffer, ch = _bus_pair()
-    with deploy_sim.SimulatedX8Motors(ch, (1, 2)) as sim:
+    with exo_device.sim.SimulatedX8Motors(ch, (1, 2)) as sim:
         motors = x8.MotorPair(loop_bus, (1, 2), reply_timeout_s=0.2)  # returns as soon as all replies are in
         motors.start(watchdog_ms=100)
         samples = motors.poll()

@@ -1,6 +1,8 @@
 """deploy_exo.py runs with what the device has (numpy, python-can, tyro): torch, mujoco, gymnasium, scipy and
-matplotlib made unimportable in a subprocess by a meta-path finder installed from a ``sitecustomize`` module."""
+matplotlib made unimportable in a subprocess by a meta-path finder installed from a ``sitecustomize`` module.
+A run loads no project module outside ``deploy_exo`` and the ``exo_device`` package."""
 
+import ast
 import math
 import os
 import subprocess
@@ -10,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from exo_contract import EXO_OBS_DIM, ExoPolicy
+from exo_device.contract import EXO_OBS_DIM, ExoPolicy
 
 ROOT = Path(__file__).resolve().parent.parent
 BLOCKED = ("torch", "mujoco", "gymnasium", "scipy", "matplotlib", "myo_sim")
@@ -54,10 +56,11 @@ def finish(proc, timeout=120):
 
 def test_the_blocker_blocks(device_env, tmp_path):
     """Without this the other tests could pass on a machine that simply imported the heavy packages."""
-    for module in BLOCKED[:5] + ("smat_env", "smat_nets"):
+    for module in BLOCKED[:5] + ("smat_env", "smat.nets"):
         code, _, err = finish(run(device_env, "-c", f"import {module}", cwd=tmp_path))
         assert code == 1 and "blocked by the test: the device has no" in err, module
-    device_modules = "numpy, can, tyro, exo_contract, x8_motors, realtime_loop, deploy_operator, deploy_exo"
+    device_modules = ("numpy, can, tyro, exo_device.contract, exo_device.x8_motors, exo_device.realtime_loop, "
+                      "exo_device.operator, deploy_exo")
     code, _, err = finish(run(device_env, "-c", f"import {device_modules}", cwd=tmp_path))
     assert code == 0, err
 
@@ -101,37 +104,46 @@ def test_what_needs_torch_says_so_on_the_device(device_env, tmp_path):
     assert code == 2 and "needs torch, which is not installed here" in err and "Traceback" not in out + err
 
 
-LOADED_PROJECT_MODULES = f"""
+# What a run loaded of the project: every module whose file lies inside the folder deploy_exo.py was run from.
+LOADED_PROJECT_MODULES = """
 import sys
 from pathlib import Path
 
 import deploy_exo
 
 code = deploy_exo.main(sys.argv[1:])
-root = Path({str(ROOT)!r})
+root = Path(deploy_exo.__file__).resolve().parent
 print("project modules loaded:", sorted(name for name, m in list(sys.modules.items())
-                                        if Path(getattr(m, "__file__", None) or "/").resolve().parent == root))
+                                        if root in Path(getattr(m, "__file__", None) or "/").resolve().parents))
 sys.exit(code)
 """
+DEVICE_MODULES = ["deploy_exo", "exo_device", "exo_device.contract", "exo_device.operator", "exo_device.realtime_loop",
+                  "exo_device.x8_motors"]
+
+
+def loaded(out):
+    """The list the LOADED_PROJECT_MODULES script printed."""
+    line = next(ln for ln in out.splitlines() if ln.startswith("project modules loaded: "))
+    return ast.literal_eval(line.removeprefix("project modules loaded: "))
 
 
 def test_the_device_path_loads_neither_the_simulator_nor_the_export(device_env, tmp_path):
     """A run on the device (here a bus that opens, with no motor answering) parses the command line, builds the
-    controller, opens the bus and starts the motors with deploy_exo, x8_motors, realtime_loop, deploy_operator and
-    exo_contract only: deploy_sim is the dry run's, exo_export the training side's. The dry run beside it shows that
-    the listing does see deploy_sim."""
+    controller, opens the bus and starts the motors with deploy_exo and exo_device's x8_motors, realtime_loop,
+    operator and contract only: exo_device.sim is the dry run's, smat.export the training side's. The dry run
+    beside it shows that the listing does see exo_device.sim; neither loads a project module outside deploy_exo
+    and exo_device."""
     device = run(device_env, "-c", LOADED_PROJECT_MODULES, "--limit", "5", "--controller", "dofc", "--yes",
                  "--interface", "virtual", "--channel", f"device-imports-{os.getpid()}", cwd=tmp_path)
     dry = run(device_env, "-c", LOADED_PROJECT_MODULES, "--dry-run", "--limit", "5", "--controller", "dofc", "--yes",
               "--duration", "0.2", "--zero-s", "0.2", "--ramp-s", "0.2", "--stale-ticks", "10", cwd=tmp_path)
     code, out, err = finish(device)
     assert code == 2 and "right motor (id 1) did not answer 0xB3" in err, err
-    assert ("project modules loaded: ['deploy_exo', 'deploy_operator', 'exo_contract', 'realtime_loop', 'x8_motors']"
-            in out), out
+    assert loaded(out) == DEVICE_MODULES, out
     code, out, err = finish(dry)
     assert code == 0, err
-    assert ("project modules loaded: ['deploy_exo', 'deploy_operator', 'deploy_sim', 'exo_contract', "
-            "'realtime_loop', 'x8_motors']" in out), out
+    assert loaded(out) == sorted(DEVICE_MODULES + ["exo_device.sim"]), out
+    assert all(m == "deploy_exo" or m.split(".")[0] == "exo_device" for m in loaded(out)), out
 
 
 def test_requirements_device_pins_what_the_device_imports_as_requirements_txt_does():

@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 
 import deploy_exo as d
-import deploy_operator as op
-import deploy_sim
-import x8_motors as x8
-from exo_contract import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
+import exo_device.operator as op
+import exo_device.sim
+import exo_device.x8_motors as x8
+from exo_device.contract import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
 
 ROOT = Path(d.__file__).resolve().parent
 TORQUE_STATES = ("ramp", "assist", "fade")
@@ -193,7 +193,8 @@ class ConstantController:
 def test_fault_stays_latched_until_an_operator_resets(tmp_path):
     sniffer = Sniffer()
     # walks from the first torque command on: the arming check sees a standing wearer however late it comes
-    sim = deploy_sim.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0, walk_after="torque")
+    sim = exo_device.sim.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0,
+                                           walk_after="torque")
     bus = can.Bus(interface="virtual", channel=sniffer.channel)
     settings = d.LoopSettings(zero_ticks=0, ramp_s=0.1, stale_ticks=10, exit_on_fault=False)
 
@@ -242,7 +243,7 @@ def test_crashed_computer_motor_watchdog_cuts_torque():
     simulation's clock, so a stalled test process can neither trip the watchdog early nor hide a trip."""
     sniffer = Sniffer()
     clock = StepClock()
-    sim = deploy_sim.SimulatedX8Motors(sniffer.channel, (1, 2), clock=clock)
+    sim = exo_device.sim.SimulatedX8Motors(sniffer.channel, (1, 2), clock=clock)
     bus = can.Bus(interface="virtual", channel=sniffer.channel)
 
     def wait_for(condition):
@@ -280,7 +281,7 @@ def _frozen_run(speed_too, frozen_ticks=25, max_ticks=60):
     which the angle froze and the fault's tick."""
     sniffer = Sniffer()
     clock = StepClock()
-    sim = deploy_sim.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0, clock=clock)
+    sim = exo_device.sim.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.0, clock=clock)
     bus = can.Bus(interface="virtual", channel=sniffer.channel)
     settings = d.LoopSettings(zero_ticks=0, ramp_s=0.1, stale_ticks=10, frozen_ticks=frozen_ticks,
                               arm_angle_max_deg=30.0)
@@ -549,7 +550,7 @@ def test_simulated_wearer_stands_until_armed_however_much_time_passes(walk_after
     calibration's zero has had its ticks; the wearer stands all along, then walks stand_s later."""
     sniffer = Sniffer()
     clock = StepClock()
-    sim = deploy_sim.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.5,
+    sim = exo_device.sim.SimulatedX8Motors(sniffer.channel, (1, 2), zero_deg=(10.0, 20.0), stand_s=0.5,
                                        walk_after=walk_after, walk_after_polls=4, clock=clock)
     bus = can.Bus(interface="virtual", channel=sniffer.channel)
     try:
@@ -577,12 +578,13 @@ def test_simulated_wearer_stands_until_armed_however_much_time_passes(walk_after
 
 def test_simulated_walk_trigger_is_checked():
     with pytest.raises(ValueError, match="walk_after"):
-        deploy_sim.SimulatedX8Motors("unused", walk_after="soon")
+        exo_device.sim.SimulatedX8Motors("unused", walk_after="soon")
     with pytest.raises(ValueError, match="walk_after_polls"):
-        deploy_sim.SimulatedX8Motors("unused", walk_after="polls")
+        exo_device.sim.SimulatedX8Motors("unused", walk_after="polls")
 
 
 def test_the_dry_run_injects_what_the_command_line_offers():
-    """--inject's choices (deploy_exo, which cannot import deploy_sim at module level) are what FaultInjector does."""
-    assert deploy_sim.INJECTABLE_FAULTS == d.INJECTABLE_FAULTS
-    assert set(deploy_sim.SIM_FAULTS) < set(d.INJECTABLE_FAULTS)
+    """--inject's choices (deploy_exo, which cannot import exo_device.sim at module level) are what FaultInjector
+    does."""
+    assert exo_device.sim.INJECTABLE_FAULTS == d.INJECTABLE_FAULTS
+    assert set(exo_device.sim.SIM_FAULTS) < set(d.INJECTABLE_FAULTS)

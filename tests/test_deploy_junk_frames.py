@@ -13,9 +13,9 @@ import can
 import pytest
 
 import deploy_exo as d
-import deploy_operator as op
-import deploy_sim
-import x8_motors as x8
+import exo_device.operator as op
+import exo_device.sim
+import exo_device.x8_motors as x8
 from test_deploy_faults import dry_args, read_log
 
 _channels = itertools.count()
@@ -88,7 +88,7 @@ def _with_motors(kind, body):
     channel = f"junk-{os.getpid()}-{next(_channels)}"
     loop_bus = can.Bus(interface="virtual", channel=channel)  # no ID filter: every frame reaches _key
     try:
-        with deploy_sim.SimulatedX8Motors(channel, (1, 2)) as sim, JunkTalker(channel, [kind]) as talker:
+        with exo_device.sim.SimulatedX8Motors(channel, (1, 2)) as sim, JunkTalker(channel, [kind]) as talker:
             motors = x8.MotorPair(loop_bus, (1, 2), reply_timeout_s=0.2)  # returns once all replies are in
             motors.start(watchdog_ms=200)
             body(motors, sim, talker)

@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 import deploy_exo as d
-import deploy_operator as op
-import x8_motors as x8
+import exo_device.operator as op
+import exo_device.x8_motors as x8
 from test_deploy_faults import dry_args, read_log, run_dry
 from test_deploy_safety import FakeMotors, ScriptedController
 

@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import deploy_exo as d
-import deploy_operator as op
-import x8_motors as x8
-from exo_contract import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
+import exo_device.operator as op
+import exo_device.x8_motors as x8
+from exo_device.contract import EXO_OBS_DIM, ExoObsHistory, ExoPolicy
 
 any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
 limits = st.floats(0.0, d.TAU_MAX_PEAK_NM)
@@ -406,20 +406,20 @@ def test_export_of_a_checkpoint_without_exo_actor_is_refused(tmp_path, capsys):
 
 def test_exo_export_runs_on_its_own_and_a_checkpoint_is_not_an_exported_policy(tmp_path, capsys):
     pytest.importorskip("torch")
-    import exo_export
+    import smat.export
 
     ckpt, out = tmp_path / "stage4.pt", tmp_path / "exo_policy.npz"
     _checkpoint(ckpt)
-    assert exo_export.main([str(ckpt), "--policy", str(out)]) == 0
+    assert smat.export.main([str(ckpt), "--policy", str(out)]) == 0
     assert "NumPy vs torch max |du|" in capsys.readouterr().out
     obs = np.random.default_rng(4).normal(0, 1, (16, 18))
-    assert np.array_equal(ExoPolicy.load(out)(obs), exo_export.exo_policy_from_checkpoint(ckpt)(obs))
-    # exo_contract (NumPy only) does not read a .pt: it says which command does
+    assert np.array_equal(ExoPolicy.load(out)(obs), smat.export.exo_policy_from_checkpoint(ckpt)(obs))
+    # exo_device.contract (NumPy only) does not read a .pt: it says which command does
     with pytest.raises(ValueError, match=r"stage checkpoint, not an exported policy: export it with 'python "
-                                         r"exo_export\.py"):
+                                         r"-m smat\.export "):
         ExoPolicy.load(ckpt)
-    assert exo_export.main([str(tmp_path / "missing.pt"), "--policy", str(tmp_path / "m.npz")]) == 2
-    assert "exo_export: cannot export" in capsys.readouterr().err and not (tmp_path / "m.npz").exists()
+    assert smat.export.main([str(tmp_path / "missing.pt"), "--policy", str(tmp_path / "m.npz")]) == 2
+    assert "smat.export: cannot export" in capsys.readouterr().err and not (tmp_path / "m.npz").exists()
 
 
 def test_deploy_module_does_not_import_torch():

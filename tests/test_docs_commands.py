@@ -4,7 +4,9 @@ What runs, honestly:
 
 * ``test_documented_commands_use_existing_scripts_and_flags`` reads every ``python X.py ...`` command in a
   fenced code block or an inline code span of README.md and docs/*.md (also after ``torchrun``/``timeout``
-  or ``VAR=value`` in front, and across backslash-continued lines), and checks that X.py exists, that a
+  or ``VAR=value`` in front, and across backslash-continued lines), and every ``python -m PKG.MODULE ...`` of
+  the project's packages (``python -m smat.learning_curves``: its file smat/learning_curves.py, run as a
+  module, the way a module inside a package runs), and checks that X.py exists, that a
   subcommand is one its ``--help`` lists (evaluate.py, bench_train.py) and that every ``--flag`` is listed
   by ``python X.py [SUBCOMMAND] --help``. It runs each distinct ``--help`` once, all of them in one
   interpreter (each script as ``__main__``, as ``python X.py`` runs it), and none of the commands themselves.
@@ -60,7 +62,8 @@ def _segments(line):
 
 
 def _python_command(segment):
-    """(script, [arguments]) of a ``python X.py ...`` or ``torchrun ... X.py ...`` command, else None."""
+    """(script, [arguments]) of a ``python X.py ...``, ``python -m PKG.MODULE ...`` (a module of the project's
+    packages; its script is PKG/MODULE.py) or ``torchrun ... X.py ...`` command, else None."""
     try:
         words = shlex.split(segment)
     except ValueError:
@@ -68,6 +71,9 @@ def _python_command(segment):
     for i, w in enumerate(words):
         if w in ("python", "python3") and i + 1 < len(words) and words[i + 1].endswith(".py"):
             return words[i + 1], words[i + 2:]
+        if (w in ("python", "python3") and i + 2 < len(words) and words[i + 1] == "-m"
+                and (ROOT / words[i + 2].split(".")[0] / "__init__.py").is_file()):
+            return words[i + 2].replace(".", "/") + ".py", words[i + 3:]
         if w == "torchrun":
             for j in range(i + 1, len(words)):
                 if words[j].endswith(".py"):
@@ -101,6 +107,21 @@ def commands(path):
     return out
 
 
+def package_module(script):
+    """``smat.learning_curves`` for smat/learning_curves.py (a module inside a package, which runs as
+    ``python -m smat.learning_curves``), None for a script (``evaluate.py``, ``bench/bench_train.py``)."""
+    p = Path(script)
+    if len(p.parts) > 1 and (ROOT / p.parent / "__init__.py").is_file():
+        return ".".join(p.with_suffix("").parts)
+    return None
+
+
+def python_argv(script):
+    """How ``python`` runs ``script``: its path, or ``-m`` and its module name for a module of a package."""
+    module = package_module(script)
+    return ["-m", module] if module else [str(ROOT / script)]
+
+
 def all_commands():
     return [(path, *c) for path in DOCS for c in commands(path)]
 
@@ -122,13 +143,16 @@ import contextlib, io, json, os, runpy, sys
 root, keys, dest = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3]
 sys.path.insert(0, root)
 out = []
-for script, sub in keys:
+for script, module, sub in keys:
     buf = io.StringIO()
     sys.argv = [os.path.join(root, script), *([sub] if sub else []), "--help"]
     rc = 0
     try:
         with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
-            runpy.run_path(sys.argv[0], run_name="__main__")
+            if module:  # python -m smat.learning_curves
+                runpy.run_module(module, run_name="__main__", alter_sys=True)
+            else:
+                runpy.run_path(sys.argv[0], run_name="__main__")
     except SystemExit as e:
         rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
     except BaseException as e:
@@ -147,6 +171,7 @@ def load_helps(keys, tmp_dir):
     if not keys:
         return
     dest = Path(tmp_dir) / "helps.json"
+    keys = [(script, package_module(script), sub) for script, sub in keys]
     subprocess.run([sys.executable, "-c", HELP_DRIVER, str(ROOT), json.dumps(keys), str(dest)], cwd=ROOT,
                    env=HELP_ENV, capture_output=True, text=True, timeout=600)
     if dest.exists():
@@ -161,7 +186,7 @@ def script_help(script, sub=None):
     if (script, sub) in _HELP_TEXT:
         rc, text = _HELP_TEXT[(script, sub)]
     else:
-        cmd = [sys.executable, str(ROOT / script), *([sub] if sub else []), "--help"]
+        cmd = [sys.executable, *python_argv(script), *([sub] if sub else []), "--help"]
         proc = subprocess.run(cmd, cwd=ROOT, env=HELP_ENV, capture_output=True, text=True, timeout=300)
         rc, text = proc.returncode, proc.stdout + proc.stderr
     flags, subs = set(), []
@@ -193,6 +218,9 @@ def test_documented_commands_use_existing_scripts_and_flags(tmp_path):
         where = f"{path.relative_to(ROOT)}:{lineno}: `{text}`"
         if not (ROOT / script).is_file():
             problems.append(f"{where}: no script {script}")
+            continue
+        if package_module(script) and f"-m {package_module(script)}" not in text:
+            problems.append(f"{where}: {script} is a module of a package: `python -m {package_module(script)}`")
             continue
         flags_used = [a.split("=", 1)[0] for a in args if a.startswith("--") and a != "--"]
         if script not in with_help:  # used without flags anywhere: only its existence is checked
@@ -381,7 +409,7 @@ def shortened(script, args):
 
 def run(script, args, cwd):
     env = dict(os.environ, PYTHONPATH=str(ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    return subprocess.run([sys.executable, str(ROOT / script), *args], cwd=cwd, env=env, capture_output=True,
+    return subprocess.run([sys.executable, *python_argv(script), *args], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=300, stdin=subprocess.DEVNULL)
 
 

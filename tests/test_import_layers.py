@@ -1,9 +1,11 @@
 """The project's modules import each other without loops (issue #19, "a ground floor without loops").
 
-Every top-level ``*.py`` of the repository and of ``bench/`` is read with ``ast`` (not imported), and every import of
+Every top-level ``*.py`` of the repository, of ``bench/`` and of the two packages (``smat/``, ``exo_device/``; their
+modules named ``smat.train``, ``exo_device.contract``, ...) is read with ``ast`` (not imported), and every import of
 another project module is an edge, those inside functions included: a loop through a function-level import is a
-loop all the same, it only fails later. The one loop allowed is the backend chosen at run time:
-``smat_env`` hands the vector env to ``smat_warp`` (which builds on smat_env), importing it in one function
+loop all the same, it only fails later. ``from smat import nets`` is an import of ``smat.nets``; ``import
+smat.nets`` or ``from smat.nets import X`` as well. The one loop allowed is the backend chosen at run time:
+``smat_env`` hands the vector env to ``smat.warp_backend`` (which builds on smat_env), importing it in one function
 only, so that warp and mujoco_warp stay optional.
 """
 
@@ -13,13 +15,28 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PROJECT = {p.stem: p for p in sorted(ROOT.glob("*.py")) + sorted(ROOT.glob("bench/*.py"))}
+PACKAGES = ("smat", "exo_device")
+
+
+def _module_name(path: Path) -> str:
+    """``smat_env`` for smat_env.py, ``smat.train`` for smat/train.py, ``smat`` for smat/__init__.py."""
+    rel = path.relative_to(ROOT).with_suffix("")
+    if rel.parts[0] in PACKAGES:
+        parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
+        return ".".join(parts)
+    return rel.name  # a top-level module, or a bench/ script (run with bench/ on sys.path)
+
+
+PROJECT = {_module_name(p): p for p in sorted(ROOT.glob("*.py")) + sorted(ROOT.glob("bench/*.py"))
+           + [q for pkg in PACKAGES for q in sorted((ROOT / pkg).glob("*.py"))]}
 # (importer, imported) -> the one function that may hold that import; nowhere else, not at module level.
-ALLOWED = {("smat_env", "smat_warp"): "_warp_backend"}
+ALLOWED = {("smat_env", "smat.warp_backend"): "_warp_backend"}
 
 
-def project_imports(path: Path) -> list[tuple[str, int, str]]:
-    """(imported project module, line, enclosing function or '<module>') for every import in ``path``."""
+def all_imports(path: Path) -> list[tuple[str, int, str]]:
+    """(imported module, line, enclosing function or '<module>') for every import in ``path``, the project's and
+    every other package's: ``import a.b`` gives ``a.b``, ``from a import b`` gives ``a.b`` where that is a project
+    module (``from smat import nets``) and ``a`` otherwise, ``importlib.import_module("a")`` gives ``a``."""
     found = []
 
     def visit(node, scope):
@@ -27,21 +44,38 @@ def project_imports(path: Path) -> list[tuple[str, int, str]]:
             names = []
             if isinstance(child, ast.Import):
                 names = [alias.name for alias in child.names]
-            elif isinstance(child, ast.ImportFrom) and child.level == 0 and child.module:
-                names = [child.module]
+            elif isinstance(child, ast.ImportFrom):
+                assert child.level == 0, f"{path.name}:{child.lineno}: a relative import (the project's are absolute)"
+                names = [f"{child.module}.{alias.name}" if f"{child.module}.{alias.name}" in PROJECT else child.module
+                         for alias in child.names]
             elif (isinstance(child, ast.Call) and child.args and isinstance(child.args[0], ast.Constant)
                   and isinstance(child.args[0].value, str)
                   and (getattr(child.func, "attr", None) == "import_module"
                        or getattr(child.func, "id", None) in ("import_module", "__import__"))):
                 names = [child.args[0].value]  # importlib.import_module("smat_x") is an import as well
-            for name in names:
-                top = name.split(".")[0]
-                if top in PROJECT and top != path.stem:
-                    found.append((top, child.lineno, scope))
+            for name in dict.fromkeys(names):
+                found.append((name, child.lineno, scope))
             inner = child.name if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)) else scope
             visit(child, inner)
 
     visit(ast.parse(path.read_text(), filename=str(path)), "<module>")
+    return found
+
+
+def project_module(name: str) -> str | None:
+    """The project module a dotted import name loads: the longest one it starts with (smat.nets.X -> smat.nets)."""
+    parts = name.split(".")
+    return next((".".join(parts[:k]) for k in range(len(parts), 0, -1) if ".".join(parts[:k]) in PROJECT), None)
+
+
+def project_imports(path: Path) -> list[tuple[str, int, str]]:
+    """(imported project module, line, enclosing function or '<module>') for every import of another project
+    module in ``path``."""
+    found = []
+    for name, line, scope in all_imports(path):
+        hit = project_module(name)
+        if hit is not None and hit != _module_name(path) and (hit, line, scope) not in found:
+            found.append((hit, line, scope))
     return found
 
 
@@ -104,7 +138,8 @@ def a_cycle(graph, component) -> list[str]:
 
 
 def describe(graph, component) -> str:
-    edges = [f"    {a} -> {b}: " + ", ".join(f"{a}.py:{line} ({scope})" for line, scope in sites)
+    edges = [f"    {a} -> {b}: "
+             + ", ".join(f"{PROJECT[a].relative_to(ROOT)}:{line} ({scope})" for line, scope in sites)
              for a in component for b, sites in sorted(graph[a].items()) if b in component]
     return "  " + " -> ".join(a_cycle(graph, component)) + ", among the imports\n" + "\n".join(edges)
 
@@ -112,8 +147,14 @@ def describe(graph, component) -> str:
 def test_the_scan_sees_imports_inside_functions():
     """Without this the loop test could pass by missing the imports it is about."""
     scope_of = {imported: scope for imported, _, scope in project_imports(PROJECT["smat_env"])}
-    assert scope_of.get("smat_warp") == ALLOWED[("smat_env", "smat_warp")]
-    assert ("smat_env", "<module>") in {(m, s) for m, _, s in project_imports(PROJECT["smat_warp"])}
+    assert scope_of.get("smat.warp_backend") == ALLOWED[("smat_env", "smat.warp_backend")]
+    assert ("smat_env", "<module>") in {(m, s) for m, _, s in project_imports(PROJECT["smat.warp_backend"])}
+    # the packages' modules are read too, under their dotted names, in every import form
+    assert {"smat", "smat.train", "smat.nets", "exo_device", "exo_device.contract", "deploy_exo"} <= set(PROJECT)
+    sites = lambda module: {(m, s) for m, _, s in project_imports(PROJECT[module])}  # noqa: E731
+    assert ("smat.nets", "<module>") in sites("smat.export")  # import smat.nets
+    assert ("smat.train", "<module>") in sites("smat.nets")  # from smat.train import ...
+    assert ("smat.effect", "run_effect") in sites("evaluate")  # from smat import effect
     looped = {"a": {"b": [(1, "f")]}, "b": {"a": [(2, "<module>")]}, "c": {"a": [(3, "<module>")]}}
     assert loops(looped) == [["a", "b"]] and a_cycle(looped, ["a", "b"]) == ["a", "b", "a"]
 
@@ -127,14 +168,15 @@ def test_no_import_loops():
 
 def test_smat_warp_is_imported_in_one_place():
     """The allowed exception stays one function, not a module-level import that would load warp for all."""
-    sites = [(line, scope) for imported, line, scope in project_imports(PROJECT["smat_env"]) if imported == "smat_warp"]
-    assert len(sites) == 1 and sites[0][1] == ALLOWED[("smat_env", "smat_warp")], sites
+    sites = [(line, scope) for imported, line, scope in project_imports(PROJECT["smat_env"])
+             if imported == "smat.warp_backend"]
+    assert len(sites) == 1 and sites[0][1] == ALLOWED[("smat_env", "smat.warp_backend")], sites
 
 
 def test_exo_contract_imports_no_project_module():
-    """exo_contract is the floor that the device program stands on: NumPy only, nothing of the project (not
-    even inside a function: reading a checkpoint into an ExoPolicy is exo_export's)."""
-    assert project_imports(PROJECT["exo_contract"]) == []
+    """exo_device.contract is the floor that the device program stands on: NumPy only, nothing of the project (not
+    even inside a function: reading a checkpoint into an ExoPolicy is smat.export's)."""
+    assert project_imports(PROJECT["exo_device.contract"]) == []
 
 
 def test_smat_nets_reads_a_checkpoint_without_the_simulator(tmp_path):
@@ -142,14 +184,14 @@ def test_smat_nets_reads_a_checkpoint_without_the_simulator(tmp_path):
     small checkpoint, read its networks back, and look at what got imported."""
     code = f"""
 import sys
-import smat_nets, smat_train
-human, critic = smat_nets.HumanActor(145), smat_nets.Critic()
-normalizer = dict(human=smat_nets.RunningMeanStd((145,)).state_dict(),
-                  critic=smat_nets.RunningMeanStd((169,)).state_dict())
-ckpt = dict(version=smat_train.CHECKPOINT_VERSION, stage=1, human=human.state_dict(), exo=None,
+import smat.nets, smat.train
+human, critic = smat.nets.HumanActor(145), smat.nets.Critic()
+normalizer = dict(human=smat.nets.RunningMeanStd((145,)).state_dict(),
+                  critic=smat.nets.RunningMeanStd((169,)).state_dict())
+ckpt = dict(version=smat.train.CHECKPOINT_VERSION, stage=1, human=human.state_dict(), exo=None,
             critic=critic.state_dict(), normalizer=normalizer, args={{}}, global_step=0, optimizer=None)
-smat_train.save_checkpoint({str(tmp_path / 'stage1.pt')!r}, ckpt)
-nets = smat_nets.load_networks({str(tmp_path / 'stage1.pt')!r})
+smat.train.save_checkpoint({str(tmp_path / 'stage1.pt')!r}, ckpt)
+nets = smat.nets.load_networks({str(tmp_path / 'stage1.pt')!r})
 assert nets.human is not None and nets.critic is not None
 bad = [m for m in ("mujoco", "gymnasium", "smat_env") if m in sys.modules]
 assert not bad, bad
@@ -159,12 +201,12 @@ assert not bad, bad
 
 
 def test_smat_nets_names_are_the_simulations():
-    """The networks' source reads ``smat_env.<name>`` as the stage scripts' copies do; in smat_nets that is a
+    """The networks' source reads ``smat_env.<name>`` as the stage scripts' copies do; in smat.nets that is a
     namespace of the same objects, taken from the modules without a simulator."""
     import smat_env
-    import smat_nets
+    import smat.nets
 
-    names = vars(smat_nets.smat_env)
+    names = vars(smat.nets.smat_env)
     assert set(names) == {"N_MUSCLES", "EXO_OBS_DIM", "CRITIC_OBS_DIM", "CheckpointError"}
     for name, value in names.items():
         assert value is getattr(smat_env, name), name
@@ -173,16 +215,16 @@ def test_smat_nets_names_are_the_simulations():
 def test_gait_analysis_stands_on_numpy_only_modules():
     """evaluate.py's analysis library imports of the project only what needs no simulator or torch, anywhere
     in the file (a function-level import of smat_env would load MuJoCo as soon as that function ran)."""
-    assert {m for m, _, _ in project_imports(PROJECT["gait_analysis"])} <= {"exo_contract", "smat_spec"}
+    assert {m for m, _, _ in project_imports(PROJECT["smat.gait_analysis"])} <= {"exo_device.contract", "smat.spec"}
 
 
 def test_gait_analysis_runs_without_the_simulator_or_torch():
-    """In a fresh interpreter: import gait_analysis, use it (filter, segment, metrics, lag, the exo policy over
+    """In a fresh interpreter: import smat.gait_analysis, use it (filter, segment, metrics, lag, the exo policy over
     hip states), and look at what got imported."""
     code = """
 import sys
 import numpy as np
-import gait_analysis as ga
+import smat.gait_analysis as ga
 fs = 50.0
 t = np.arange(0, 12, 1 / fs)
 q = 0.4 * np.sin(2 * np.pi * t)

@@ -7,7 +7,7 @@ import numpy as np
 
 import deploy_exo
 import evaluate
-import exo_export
+import smat.export
 import smat_env
 
 
@@ -16,7 +16,7 @@ def test_stage4_policy_exported_deployed_and_analysed(chain, tmp_path):
     assert deploy_exo.main(["--export", str(chain / "stage4.pt"), "--policy", str(policy)]) == 0
     # the exported NumPy policy is the checkpoint's
     np.testing.assert_allclose(smat_env.ExoPolicy.load(policy)(np.linspace(-1, 1, 18)),
-                               exo_export.exo_policy_from_checkpoint(chain / "stage4.pt")(np.linspace(-1, 1, 18)))
+                               smat.export.exo_policy_from_checkpoint(chain / "stage4.pt")(np.linspace(-1, 1, 18)))
     log = tmp_path / "logs" / "S1" / "10Nm.csv"
     log.parent.mkdir(parents=True)
     # --stale-ticks 10: this VM's host sometimes stalls the guest for ~0.1 s (a stall longer than the motor

@@ -1,4 +1,4 @@
-"""learning_curves.py and `evaluate.py curves`: synthetic progress.csv files (with NaN rows, old runs lacking
+"""smat/learning_curves.py and `evaluate.py curves`: synthetic progress.csv files (with NaN rows, old runs lacking
 the newer columns) -> valid PNGs; the numbers drawn are the file's; bad input is one clear error line."""
 
 import math
@@ -10,9 +10,9 @@ import pytest
 from PIL import Image
 
 import evaluate as ev
-import learning_curves as lc
+import smat.learning_curves as lc
 import smat_env
-import smat_spec
+import smat.spec
 
 TERMS = ("r_fwd", "r_muscle", "r_qpos", "r_exo")
 
@@ -56,23 +56,24 @@ def test_control_dt_matches_the_env():
 
 
 def test_run_weights_are_the_envs_without_the_env():
-    """learning_curves reads a run's weights from smat_spec (no simulator): the same as the env's StageConfig."""
+    """smat.learning_curves reads a run's weights from smat.spec (no simulator): the same as the env's
+    StageConfig."""
     for stage in (1, 2, 3, 4):
         for overrides in (None, {}, {"r_exo": 0.0, "r_muscle": 0.5}):
             expected = smat_env.stage_config(stage, weights=overrides).weights
-            assert smat_spec.stage_weights(stage, overrides) == expected
-            assert list(smat_spec.stage_weights(stage, overrides)) == list(expected)  # the panels' order too
+            assert smat.spec.stage_weights(stage, overrides) == expected
+            assert list(smat.spec.stage_weights(stage, overrides)) == list(expected)  # the panels' order too
     for bad in ((1, {"r_nope": 1.0}), (5, None)):
         with pytest.raises(ValueError):
-            smat_spec.stage_weights(*bad)
+            smat.spec.stage_weights(*bad)
         with pytest.raises(ValueError):
             smat_env.stage_config(bad[0], weights=bad[1])
 
 
 def test_importable_without_smat_env_or_torch():
-    code = ("import sys, learning_curves; bad = [m for m in ('smat_env', 'torch', 'mujoco', 'matplotlib.pyplot') "
-            "if m in sys.modules]; assert not bad, bad")
-    subprocess.run([sys.executable, "-c", code], check=True, cwd=lc.Path(lc.__file__).parent)
+    code = ("import sys, smat.learning_curves; bad = [m for m in ('smat_env', 'torch', 'mujoco', "
+            "'matplotlib.pyplot') if m in sys.modules]; assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=lc.Path(lc.__file__).parent.parent)
 
 
 def test_plot_run_new_and_old_runs(tmp_path):

@@ -5,6 +5,7 @@ by stage and setting, and a command line with --help.
 Runs are written by smat_env.RunLogger itself, so the recorded arguments are read back from the same
 TensorBoard text a stage script leaves in its run folder."""
 
+import os
 import subprocess
 import sys
 
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 import evaluate as ev
-import learning_curves as lc
+import smat.learning_curves as lc
 import smat_env
 
 SUMS = dict(r_fwd=(8.0, 12.0), r_muscle=(-3.0, -5.0), r_delta_a=(10.0, 20.0), r_qpos=(15.0, 30.0), r_qvel=(5.0, 9.0),
@@ -35,7 +36,7 @@ def write_run(run_dir, stage, n=6, steps_per_iter=1000, hyper=None):
                  "charts/episodic_return": sum(weights[t] * v for t, v in sums.items())}
         stats.update({f"episode/{t}": v for t, v in sums.items()})
         logger.log((k + 1) * steps_per_iter, k + 1, stats)
-    logger.close()  # draws learning_curve.png through learning_curves.plot_run, as at the end of training
+    logger.close()  # draws learning_curve.png through smat.learning_curves.plot_run, as at the end of training
     return run_dir
 
 
@@ -157,12 +158,13 @@ def test_evaluate_curves_labels_runs_by_stage(tmp_path, capsys):
 
 
 def test_command_line_help_and_errors(tmp_path):
-    def cli(*args):
-        return subprocess.run([sys.executable, str(lc.Path(lc.__file__)), *map(str, args)], capture_output=True,
-                              text=True, timeout=120, cwd=tmp_path)
+    def cli(*args):  # python -m smat.learning_curves, from a folder elsewhere (the repository on PYTHONPATH)
+        env = dict(os.environ, PYTHONPATH=str(lc.Path(lc.__file__).resolve().parent.parent))
+        return subprocess.run([sys.executable, "-m", "smat.learning_curves", *map(str, args)], capture_output=True,
+                              text=True, timeout=120, cwd=tmp_path, env=env)
 
     help_ = cli("--help")
-    assert help_.returncode == 0 and help_.stdout.startswith("usage: learning_curves.py")
+    assert help_.returncode == 0 and help_.stdout.startswith("usage: python -m smat.learning_curves")
     assert "weighted per-step" not in help_.stderr and "--layout {auto,chained,overlaid}" in help_.stdout
     assert "Learning curves of SMAT stage runs" in help_.stdout
     run = write_run(tmp_path / "stage1_gait__1__1700000001", 1)
@@ -173,4 +175,4 @@ def test_command_line_help_and_errors(tmp_path):
                           ((run, run, "--labels", "a"), "1 label(s) for 2 run(s)")):
         bad = cli(*args)
         assert bad.returncode == 2 and message in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
-        assert bad.stderr.startswith("learning_curves.py: error:")
+        assert bad.stderr.startswith("python -m smat.learning_curves: error:")

@@ -1,4 +1,4 @@
-"""smat_nets: the canonical networks are the stage scripts' own (source compared, scripts not run), and the one
+"""smat.nets: the canonical networks are the stage scripts' own (source compared, scripts not run), and the one
 reader of a checkpoint's networks builds what the scripts saved, with clear errors for what does not fit."""
 
 import ast
@@ -12,8 +12,8 @@ import pytest
 import torch
 
 import smat_env
-import smat_nets
-from exo_export import exo_policy_from_checkpoint
+import smat.nets
+from smat.export import exo_policy_from_checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
 # Which copies each stage script holds: Stages 1-2 train pi_h and V_psi, Stages 3-4 also pi_e. (tests/test_copies.py
@@ -29,7 +29,7 @@ EXPECTED = {
 def script_copies(script: str) -> dict[str, str]:
     source = (ROOT / script).read_text()
     return {node.name: ast.get_source_segment(source, node) for node in ast.parse(source).body
-            if isinstance(node, (ast.ClassDef, ast.FunctionDef)) and node.name in smat_nets.NETWORK_CLASSES}
+            if isinstance(node, (ast.ClassDef, ast.FunctionDef)) and node.name in smat.nets.NETWORK_CLASSES}
 
 
 @pytest.mark.parametrize("script", sorted(EXPECTED))
@@ -37,10 +37,10 @@ def test_stage_scripts_copies_are_identical_to_smat_nets(script):
     copies = script_copies(script)
     assert set(copies) == EXPECTED[script]
     for name, text in copies.items():
-        canonical = inspect.getsource(getattr(smat_nets, name)).rstrip("\n")
-        diff = "\n".join(difflib.unified_diff(canonical.splitlines(), text.splitlines(), "smat_nets.py", script,
+        canonical = inspect.getsource(getattr(smat.nets, name)).rstrip("\n")
+        diff = "\n".join(difflib.unified_diff(canonical.splitlines(), text.splitlines(), "smat/nets.py", script,
                                               lineterm=""))
-        assert text == canonical, f"{script}: {name} differs from smat_nets.{name}:\n{diff}"
+        assert text == canonical, f"{script}: {name} differs from smat.nets.{name}:\n{diff}"
 
 
 def _randomised(module, seed):
@@ -52,7 +52,7 @@ def _randomised(module, seed):
 
 
 def _rms(dim, seed):
-    rms = smat_nets.RunningMeanStd((dim,))
+    rms = smat.nets.RunningMeanStd((dim,))
     rng = np.random.default_rng(seed)
     rms.update(torch.from_numpy(rng.normal(rng.normal(0, 1, dim), rng.uniform(0.2, 2, dim), (64, dim))))
     return rms
@@ -60,9 +60,9 @@ def _rms(dim, seed):
 
 def _checkpoint(stage=4, widened=True):
     body = smat_env.HUMAN_OBS_DIM
-    human = _randomised(smat_nets.HumanActor(body + (2 if widened else 0)), 1)
-    exo = _randomised(smat_nets.ExoActor(), 2)
-    critic = _randomised(smat_nets.Critic(), 3)
+    human = _randomised(smat.nets.HumanActor(body + (2 if widened else 0)), 1)
+    exo = _randomised(smat.nets.ExoActor(), 2)
+    critic = _randomised(smat.nets.Critic(), 3)
     norm = {"human": _rms(body, 4).state_dict(), "human_exo_torque": _rms(2, 5).state_dict() if widened else None,
             "exo": _rms(smat_env.EXO_OBS_DIM, 6).state_dict(), "critic": _rms(smat_env.CRITIC_OBS_DIM, 7).state_dict(),
             "reward": _rms(1, 8).state_dict()}
@@ -74,7 +74,7 @@ def _checkpoint(stage=4, widened=True):
 
 def test_networks_from_a_checkpoint_compute_what_was_saved():
     ckpt, human, exo, critic = _checkpoint()
-    nets = smat_nets.networks_from_checkpoint(ckpt, "stage4.pt")
+    nets = smat.nets.networks_from_checkpoint(ckpt, "stage4.pt")
     assert nets.stage == 4 and nets.args == {"seed": 1}
     x = torch.randn(5, smat_env.HUMAN_OBS_DIM + 2)
     e, c = torch.randn(5, smat_env.EXO_OBS_DIM), torch.randn(5, smat_env.CRITIC_OBS_DIM)
@@ -85,13 +85,13 @@ def test_networks_from_a_checkpoint_compute_what_was_saved():
     for rms, key in ((nets.human_rms, "human"), (nets.human_exo_torque_rms, "human_exo_torque"),
                      (nets.exo_rms, "exo"), (nets.critic_rms, "critic")):
         assert torch.equal(rms.mean, ckpt["normalizer"][key]["mean"]) and rms.count == ckpt["normalizer"][key]["count"]
-    only_exo = smat_nets.networks_from_checkpoint(ckpt, "stage4.pt", parts=("exo",))
+    only_exo = smat.nets.networks_from_checkpoint(ckpt, "stage4.pt", parts=("exo",))
     assert only_exo.human is None and only_exo.critic is None and only_exo.exo is not None
 
 
 def test_a_stage_2_checkpoint_has_no_exo_actor_and_no_widened_inputs():
     ckpt, *_ = _checkpoint(stage=2, widened=False)
-    nets = smat_nets.networks_from_checkpoint(ckpt, "stage2.pt")
+    nets = smat.nets.networks_from_checkpoint(ckpt, "stage2.pt")
     assert nets.exo is None and nets.exo_rms is None and nets.human_exo_torque_rms is None
     assert nets.human.mean_net[0].in_features == smat_env.HUMAN_OBS_DIM
 
@@ -107,8 +107,8 @@ def test_a_stage_2_checkpoint_has_no_exo_actor_and_no_widened_inputs():
 def test_what_does_not_fit_is_named(break_it, message):
     ckpt, *_ = _checkpoint()
     break_it(ckpt)
-    with pytest.raises(smat_nets.CheckpointError, match=message):
-        smat_nets.networks_from_checkpoint(ckpt, "stage4.pt")
+    with pytest.raises(smat.nets.CheckpointError, match=message):
+        smat.nets.networks_from_checkpoint(ckpt, "stage4.pt")
 
 
 def test_exported_numpy_policy_matches_the_training_forward_pass(tmp_path):
@@ -116,7 +116,7 @@ def test_exported_numpy_policy_matches_the_training_forward_pass(tmp_path):
     path = tmp_path / "stage4.pt"
     smat_env.save_checkpoint(path, ckpt)
     policy = exo_policy_from_checkpoint(path)
-    nets = smat_nets.load_networks(path, expected_stage=4, parts=("exo",))
+    nets = smat.nets.load_networks(path, expected_stage=4, parts=("exo",))
     obs = np.random.default_rng(9).normal(0, 2, (64, smat_env.EXO_OBS_DIM))
     with torch.no_grad():
         u = nets.exo.mean_net(nets.exo_rms.normalize(torch.from_numpy(obs))).clamp(-1, 1).double().numpy()

@@ -461,7 +461,7 @@ def test_effort_coef_default_is_bitwise_off_and_its_value_lowers_the_mean_excita
     """--human-effort-coef: the paper's default 0 trains the very same weights as an explicit 0; --preset fast's
     0.2 the same as an explicit 0.2, and not the same as 0; a large value pulls every muscle's mean excitation
     down on the same observations (the penalty reaches the loss)."""
-    import smat_nets
+    import smat.nets
 
     assert smat_env.PRESETS["fast"][1]["human_effort_coef"] == 0.2
     assert "human_effort_coef" not in smat_env.PRESETS["paper"][1]
@@ -485,10 +485,10 @@ def test_effort_coef_default_is_bitwise_off_and_its_value_lowers_the_mean_excita
     obs = torch.from_numpy(np.stack([env.reset(seed=s)[0]["human"] for s in range(16)]))  # what pi_h sees
     # the one iteration's update saw the observations through the normaliser's initial statistics (the
     # checkpoint's are updated with that rollout afterwards), so the same here
-    first_normalizer = smat_nets.RunningMeanStd((smat_env.HUMAN_OBS_DIM,))
+    first_normalizer = smat.nets.RunningMeanStd((smat_env.HUMAN_OBS_DIM,))
     excitation = {}
     for name in ("zero", "effort"):
-        nets = smat_nets.load_networks(tmp_path / f"{name}.pt", expected_stage=1, parts=("human",))
+        nets = smat.nets.load_networks(tmp_path / f"{name}.pt", expected_stage=1, parts=("human",))
         with torch.no_grad():
             mean = nets.human.mean_net(first_normalizer.normalize(obs).float())
         excitation[name] = smat_env.muscle_excitation(mean, "sigmoid").mean(0)

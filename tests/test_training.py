@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-import exo_export
+import smat.export
 import smat_env
 from conftest import ROOT, TINY, load, run_script
 
@@ -69,7 +69,7 @@ def test_stage4_widens_the_human_input_by_two(chain):
     # both actors learned in Stage 4
     assert not torch.equal(s3["exo"]["mean_net.0.weight"], s4["exo"]["mean_net.0.weight"])
     assert not torch.equal(s3["human"]["mean_net.2.weight"], s4["human"]["mean_net.2.weight"])
-    policy = exo_export.exo_policy_from_checkpoint(chain / "stage4.pt")
+    policy = smat.export.exo_policy_from_checkpoint(chain / "stage4.pt")
     assert policy(np.zeros(18)).shape == (2,)
 
 

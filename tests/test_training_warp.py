@@ -79,12 +79,12 @@ def test_warp_resume_continues_from_the_saved_step(tmp_path):
 def test_warp_checkpoint_is_evaluated_and_exported_on_the_cpu(warp_chain, tmp_path):
     import deploy_exo
     import evaluate
-    import exo_export
+    import smat.export
 
     policy = tmp_path / "exo_policy.npz"
     assert deploy_exo.main(["--export", str(warp_chain / "stage4.pt"), "--policy", str(policy)]) == 0
     np.testing.assert_allclose(smat_env.ExoPolicy.load(policy)(np.linspace(-1, 1, 18)),
-                               exo_export.exo_policy_from_checkpoint(warp_chain / "stage4.pt")(np.linspace(-1, 1, 18)))
+                               smat.export.exo_policy_from_checkpoint(warp_chain / "stage4.pt")(np.linspace(-1, 1, 18)))
     out = tmp_path / "eval"
     assert evaluate.main(["sim", "--stage2", str(warp_chain / "stage2.pt"), "--stage4", str(warp_chain / "stage4.pt"),
                           "--seconds", "1", "--out-dir", str(out)]) == 0

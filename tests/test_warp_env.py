@@ -1,4 +1,4 @@
-"""The MuJoCo Warp vector env (smat_warp.WarpVecEnv) against the reference simulator SmatEnv, on Warp's
+"""The MuJoCo Warp vector env (smat.warp_backend.WarpVecEnv) against the reference simulator SmatEnv, on Warp's
 CPU device with a few worlds (SMAT_WARP_TEST_DEVICE=cuda runs the same tests on a GPU).
 
 Warp simulates in float32, SmatEnv in float64, so trajectories agree closely for a few control steps and
@@ -18,7 +18,7 @@ pytest.importorskip("mujoco_warp", reason="mujoco_warp is not installed (pip ins
 torch = pytest.importorskip("torch")
 
 import smat_env as se  # noqa: E402
-import smat_warp  # noqa: E402
+import smat.warp_backend  # noqa: E402
 
 DEVICE = os.environ.get("SMAT_WARP_TEST_DEVICE", "cpu")
 PHASES = np.array([0.05, 0.4, 0.72])
@@ -260,7 +260,7 @@ def test_nonfinite_action_raises():
     ("cuda:7", "device 'cuda:7'"),
 ])
 def test_bad_device_is_one_line(device, message):
-    wp, _ = smat_warp.import_warp()
+    wp, _ = smat.warp_backend.import_warp()
     if device.startswith("cuda") and wp.get_cuda_device_count() > 7:
         pytest.skip("this machine has a cuda:7")
     with pytest.raises(ValueError, match=message) as e:

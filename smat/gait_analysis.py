@@ -1,7 +1,7 @@
 """The gait analysis behind evaluate.py, in NumPy and SciPy only: filters, gait-cycle segmentation,
 torque and power metrics, phase lag, cycle statistics and the exo policy run over recorded hip states.
 
-Nothing here needs MuJoCo, gymnasium or torch (the one project import is exo_contract, NumPy only), so
+Nothing here needs MuJoCo, gymnasium or torch (the one project import is exo_device.contract, NumPy only), so
 device logs and open data can be analysed on any machine, and the functions tested on signals of known
 answer. ``evaluate.py`` builds its subcommands on these and re-exports them (``from evaluate import
 phase_lag`` keeps working). Every function documents its units and its definition.
@@ -26,7 +26,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 from scipy import signal as sps
 
-from exo_contract import CONTROL_DT_S, ExoObsHistory
+from exo_device.contract import CONTROL_DT_S, ExoObsHistory
 
 
 class EvaluationError(ValueError):

@@ -1,16 +1,16 @@
 """The SMAT simulation's facts that need no simulator: muscles, observation layouts, reward terms, Table I.
 
 ``smat_env`` builds the environment from these and re-exports them; the modules that only read runs and
-checkpoints take them from here, so that they import neither MuJoCo nor gymnasium: ``smat_nets`` (the
-networks' input and output sizes), ``smat_train`` (episode statistics) and ``learning_curves`` (each run's
-reward weights). Plain Python; the only import is the exo observation's size from ``exo_contract``.
+checkpoints take them from here, so that they import neither MuJoCo nor gymnasium: ``smat.nets`` (the
+networks' input and output sizes), ``smat.train`` (episode statistics) and ``smat.learning_curves`` (each run's
+reward weights). Plain Python; the only import is the exo observation's size from ``exo_device.contract``.
 """
 
 from __future__ import annotations
 
 from typing import Optional
 
-from exo_contract import EXO_OBS_DIM
+from exo_device.contract import EXO_OBS_DIM
 
 # myolegs26's muscles in its actuator order (SmatEnv checks the model against it), r first, then l.
 MUSCLES = tuple(

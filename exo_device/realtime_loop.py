@@ -1,7 +1,7 @@
 """Soft real-time scheduling for the device loop (``deploy_exo.py``): ticks on absolute deadlines, SCHED_FIFO for
 the loop's thread, and a garbage collector kept out of the loop's way. Device-side: the standard library, numpy and
-``x8_motors.SetupError`` only (a scheduling request the OS refuses is a set-up error, like a motor that does not
-answer). Kept apart from the loop itself as the Open Source Leg SDK keeps its SoftRealtimeLoop apart."""
+``exo_device.x8_motors.SetupError`` only (a scheduling request the OS refuses is a set-up error, like a motor that
+does not answer). Kept apart from the loop itself as the Open Source Leg SDK keeps its SoftRealtimeLoop apart."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ from typing import Callable
 
 import numpy as np
 
-from exo_contract import CONTROL_DT_S
-from x8_motors import SetupError
+from exo_device.contract import CONTROL_DT_S
+from exo_device.x8_motors import SetupError
 
 
 class RealTimeLoop:

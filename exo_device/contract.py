@@ -9,7 +9,7 @@ here, so the stage scripts keep importing only ``smat_env`` and all three agree 
 * ``EXO_OBS_LAYOUT`` / ``EXO_OBS_DIM`` / ``ExoObsHistory``: the exo actor's 18-number observation, built the
   same way from the simulator's joints and from the motors' encoders;
 * ``ExoPolicy`` / ``EXO_POLICY_FORMAT``: the trained exo actor as plain NumPy and its ``.npz`` file (a stage
-  checkpoint ``.pt`` is read on the training side, by ``exo_export.py``, which needs torch);
+  checkpoint ``.pt`` is read on the training side, by ``smat/export.py``, which needs torch);
 * ``atomic_write``: how every file of the project is written (tmp file, fsync, rename).
 """
 
@@ -87,7 +87,7 @@ class ExoPolicy:
     MLP 18 -> 128 -> 64 -> 2, tanh hidden layers, linear output (the mean of the Gaussian policy trained by
     the stage scripts). ``o`` is the 18-number observation of ``ExoObsHistory``.
 
-    Files: ``exo_export.exo_policy_from_checkpoint("stage4.pt")`` reads a stage checkpoint (training side, torch);
+    Files: ``smat.export.exo_policy_from_checkpoint("stage4.pt")`` reads a stage checkpoint (training side, torch);
     ``save(path)`` / ``load(path)`` use an ``.npz`` with keys ``format`` (= EXO_POLICY_FORMAT), ``W0 b0 W1
     b1 W2 b2``, ``obs_mean obs_var obs_clip obs_eps``, ``stage`` and ``source``.
     """
@@ -130,12 +130,12 @@ class ExoPolicy:
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ExoPolicy":
         """Read an exported ``.npz``. A stage checkpoint ``.pt`` is refused: reading one needs torch and the
-        training code, so ``exo_export`` does it (this module imports nothing of the project)."""
+        training code, so ``smat.export`` does it (this module imports nothing of the project)."""
         p = Path(path)
         if p.suffix == ".pt":
-            raise ValueError(f"{p} is a stage checkpoint, not an exported policy: export it with 'python exo_export.py "
-                             f"{p} --policy exo_policy.npz' (or 'python deploy_exo.py --export {p}'), or read it "
-                             "with exo_export.exo_policy_from_checkpoint (both need torch)")
+            raise ValueError(f"{p} is a stage checkpoint, not an exported policy: export it with 'python -m "
+                             f"smat.export {p} --policy exo_policy.npz' (or 'python deploy_exo.py --export {p}'), or "
+                             "read it with smat.export.exo_policy_from_checkpoint (both need torch)")
         if not p.exists():
             raise FileNotFoundError(f"exo policy file not found: {p}")
         try:

@@ -2,7 +2,7 @@
 
 The stage scripts import only ``smat_env``, which re-exports every name here; this module is their home, so
 that what reads or writes a run's files needs no simulator (it imports neither ``smat_env`` nor MuJoCo nor
-gymnasium; ``smat_nets`` reads a checkpoint's networks through it):
+gymnasium; ``smat.nets`` reads a checkpoint's networks through it):
 
 * versioned, atomic checkpoints (``save_checkpoint`` / ``load_checkpoint``, errors as ``CheckpointError``,
   ``load_weights``) and what ``--resume`` must match (``check_resume_args``, ``human_excitation_of``);
@@ -31,8 +31,8 @@ from typing import Any, NoReturn, Optional
 
 import numpy as np
 
-from exo_contract import CONTROL_DT_S, atomic_write
-from smat_spec import METRICS, REWARD_TERMS
+from exo_device.contract import CONTROL_DT_S, atomic_write
+from smat.spec import METRICS, REWARD_TERMS
 
 # --------------------------------------------------------------------------------------------------
 # Checkpoints
@@ -494,9 +494,9 @@ class RunLogger:
         """Redraw ``learning_curve.png`` from ``progress.csv`` (a failure to plot never stops training)."""
         t0 = time.time()
         try:
-            import learning_curves  # in the try: it imports matplotlib, whose absence only costs the PNG
+            import smat.learning_curves  # in the try: it imports matplotlib, whose absence only costs the PNG
 
-            learning_curves.plot_run(self.csv_path, self.png_path, title=self._title)
+            smat.learning_curves.plot_run(self.csv_path, self.png_path, title=self._title)
         except Exception as exc:  # matplotlib missing or a broken font cache: say so, keep training
             print(f"warning: could not draw {self.png_path}: {type(exc).__name__}: {exc}", flush=True)
         self._last_plot = time.time()

@@ -1,9 +1,9 @@
 """Learning curves of SMAT stage runs, drawn from the ``progress.csv`` each run writes (one row per PPO iteration).
 
-    python learning_curves.py runs/stage1_gait__1__1700000000 --out stage1_curves.png
-    python learning_curves.py runs/stage1_gait__* runs/stage2_mass__* --out stages.png
+    python -m smat.learning_curves runs/stage1_gait__1__1700000000 --out stage1_curves.png
+    python -m smat.learning_curves runs/stage1_gait__* runs/stage2_mass__* --out stages.png
 
-    from learning_curves import plot_run, plot_runs
+    from smat.learning_curves import plot_run, plot_runs
     plot_run("runs/stage1_gait__1__1700000000/progress.csv", "stage1_curves.png")
     plot_runs([("quick", "runs/quick/progress.csv"), ("paper", "runs/paper/progress.csv")], "compare.png")
 
@@ -21,7 +21,7 @@ not drawn. All are means over the episodes that finished in an iteration.
 
 The weights come from the run's recorded arguments (the ``hyperparameters`` text RunLogger writes to the
 run folder's TensorBoard file: ``exp_name`` gives the stage, ``weights`` the overrides) through
-``smat_spec.stage_weights(stage, ...)`` (Table I, no simulator needed); without them (no TensorBoard file, or
+``smat.spec.stage_weights(stage, ...)`` (Table I, no simulator needed); without them (no TensorBoard file, or
 tensorboard not installed) the stage is read from the folder name (``stage1_gait__1__...``) and the paper's
 Table I weights are used, and where even the stage is unknown the panels show unweighted per-step means and
 say so.
@@ -61,8 +61,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import EngFormatter
 
-from exo_contract import CONTROL_DT_S, atomic_write  # NumPy only: no smat_env, no torch here
-from smat_spec import stage_weights  # Table I without a simulator
+from exo_device.contract import CONTROL_DT_S, atomic_write  # NumPy only: no smat_env, no torch here
+from smat.spec import stage_weights  # Table I without a simulator
 
 STEP_COLUMN = "global_step"
 LENGTH_S_COLUMN = "charts/episodic_length_s"
@@ -293,7 +293,7 @@ def read_hyperparameters(run_dir: str | os.PathLike) -> dict[str, Any]:
 def run_info(progress_csv: str | os.PathLike) -> RunInfo:
     """The stage and reward weights of the run whose ``progress.csv`` (or folder) this is: the stage from the
     recorded ``exp_name`` or the folder name (``stage<N>_...``), the weights from
-    ``smat_spec.stage_weights(stage, <recorded --weights>)``: Table I with the run's overrides."""
+    ``smat.spec.stage_weights(stage, <recorded --weights>)``: Table I with the run's overrides."""
     folder = resolve_progress(progress_csv).parent
     hp = read_hyperparameters(folder)
     match = STAGE_NAME_RE.match(str(hp.get("exp_name") or "")) or STAGE_NAME_RE.match(folder.name)
@@ -452,7 +452,7 @@ def _new_figure(size_in: tuple[float, float]) -> Figure:
 
 
 def _save_png(fig: Figure, png_path: str | os.PathLike) -> Path:
-    """Save atomically (exo_contract.atomic_write: a temporary file beside ``png_path``, fsynced, renamed)."""
+    """Save atomically (exo_device.contract.atomic_write: a temporary file beside ``png_path``, fsynced, renamed)."""
     path = Path(png_path)
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=FIG_DPI))
     return path
@@ -584,10 +584,11 @@ def plot_runs(runs: Sequence[tuple[Optional[str], str | os.PathLike]], png_path:
 # Command line
 # --------------------------------------------------------------------------------------------------
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """``python learning_curves.py RUN [RUN ...] --out FILE.png``; a bad input is one ``error:`` line, exit 2."""
+    """``python -m smat.learning_curves RUN [RUN ...] --out FILE.png``; a bad input is one ``error:`` line, exit
+    2."""
     doc = __doc__.split("\n\n")
     parser = argparse.ArgumentParser(
-        prog="learning_curves.py", formatter_class=argparse.RawDescriptionHelpFormatter,
+        prog="python -m smat.learning_curves", formatter_class=argparse.RawDescriptionHelpFormatter,
         description=doc[0] + "\n\n" + doc[1] + "\n\nOne run: its panels and all its reward terms in one panel "
                     "(as the learning_curve.png a stage run writes). Several: overlaid, or one stage after "
                     "another (--layout).")
@@ -612,7 +613,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             labels = args.labels or [None] * len(args.runs)
             path = plot_runs(list(zip(labels, args.runs)), args.out, title=args.title, layout=args.layout)
     except LearningCurveError as exc:
-        print(f"learning_curves.py: error: {exc}", file=sys.stderr)
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {path}")
     return 0

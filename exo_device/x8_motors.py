@@ -4,13 +4,13 @@ it (MyActuator "Servo Motor Control Protocol" V3 / V4.2).
 * The codec: CAN 2.0 at 1 Mbit/s, standard 11-bit IDs, request 0x140 + id, reply 0x240 + id, DLC 8,
   little-endian. ``encode_*`` builds what the host sends (0xA1 torque current, the 0x92 / 0x9A / 0x9C reads,
   0x80 motor off, 0xB3 comm watchdog), ``decode_*`` reads the motors' replies (``MotorState``, ``MotorStatus``,
-  the multi-turn angle). The frame layouts (``FRAME_*``) are also the simulated motors' (``deploy_sim.py``).
+  the multi-turn angle). The frame layouts (``FRAME_*``) are also the simulated motors' (``exo_device/sim.py``).
 * ``MotorPair``: the right and left motor on one bus. ``start`` (motor off, comm watchdog, status), ``poll`` (one
   tick's readings, a ``MotorSample`` per motor), ``command_current`` (0xA1 to both) and ``motors_off`` (0x80 to
   both, also on leaving its ``with`` block); a frame that cannot be sent raises ``SendFailed``, a motor that
   does not answer at ``start`` ``SetupError`` (the device program's set-up error, defined here for that).
 
-``deploy_exo.py`` (the device program) and ``deploy_sim.py`` (the dry run's simulated motors) import it. It needs
+``deploy_exo.py`` (the device program) and ``exo_device/sim.py`` (the dry run's simulated motors) import it. It needs
 python-can only and imports nothing of the project.
 """
 

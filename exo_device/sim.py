@@ -5,9 +5,9 @@ python-can's in-process ``virtual`` bus, moved by a scripted walking wearer; ``-
 happen ``--inject-at`` seconds after arming (``FaultInjector``). deploy_exo imports this module only on that path
 (``open_bus``, ``run_session``), so the device never loads it; the tests import it directly.
 
-The motor's side of the protocol (SPEC §8) uses the IDs, command bytes and frame layouts of ``x8_motors``, the
-host's codec; the SPEC's worked frames, checked byte for byte in ``tests/test_deploy_codec.py``, keep that codec
-right for both ends.
+The motor's side of the protocol (SPEC §8) uses the IDs, command bytes and frame layouts of
+``exo_device.x8_motors``, the host's codec; the SPEC's worked frames, checked byte for byte in
+``tests/test_deploy_codec.py``, keep that codec right for both ends.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from typing import Callable, Literal, Optional
 import can
 import numpy as np
 
-from exo_contract import CONTROL_DT_S
-from x8_motors import (
+from exo_device.contract import CONTROL_DT_S
+from exo_device.x8_motors import (
     ANGLE_COUNTS_PER_DEG, CMD_MOTOR_OFF, CMD_READ_ANGLE, CMD_READ_STATUS1, CMD_READ_STATUS2, CMD_SET_WATCHDOG,
     CMD_TORQUE, FRAME_ANGLE, FRAME_STATE, FRAME_STATUS1, FRAME_TORQUE, FRAME_U32, INT16_MAX, REPLY_BASE_ID,
     REQUEST_BASE_ID,
@@ -38,7 +38,7 @@ SIM_FAULTS = ("stale_reply", "frozen_encoder", "angle_window", "velocity_window"
 # names, in the same order, as deploy_exo.INJECTABLE_FAULTS (the --inject choices); a test keeps the two equal.
 INJECTABLE_FAULTS = SIM_FAULTS + ("send_failed", "non_finite_output")
 
-OVER_CURRENT_FLAG = 0x0010  # what motor_error sets in 0x9A (one of x8_motors.ERROR_FLAGS)
+OVER_CURRENT_FLAG = 0x0010  # what motor_error sets in 0x9A (one of exo_device.x8_motors.ERROR_FLAGS)
 SIM_WALK_AFTER = ("start", "torque", "polls")  # what starts the simulated wearer's walk (SimulatedX8Motors)
 
 

@@ -2,11 +2,11 @@
 
 The four stage scripts stay self-contained (cleanRL style, importing only ``smat_env``), so each keeps an
 inline copy of its networks. The canonical copies live here and everything else that reads a checkpoint's
-networks uses them: ``evaluate.py`` (the deterministic policy of a checkpoint) and ``exo_export.py`` (the
+networks uses them: ``evaluate.py`` (the deterministic policy of a checkpoint) and ``smat/export.py`` (the
 exo actor as the device's NumPy policy). ``tests/test_nets.py`` and ``tests/test_copies.py`` check that every
 stage script's copies of ``layer_init``, ``HumanActor``, ``ExoActor``, ``Critic`` and ``RunningMeanStd`` are
-identical to these. Reading a checkpoint needs torch only: this module imports ``smat_train``, ``smat_spec``
-and ``exo_contract``, not ``smat_env`` (no MuJoCo, no gymnasium).
+identical to these. Reading a checkpoint needs torch only: this module imports ``smat.train``, ``smat.spec``
+and ``exo_device.contract``, not ``smat_env`` (no MuJoCo, no gymnasium).
 
     nets = load_networks("stage4.pt")            # CheckpointNetworks: stage, args, the actors, critic, normalisers
     u = nets.exo.mean_net(nets.exo_rms.normalize(obs_exo))
@@ -26,9 +26,9 @@ import torch.distributed as dist
 import torch.nn as nn
 from torch.distributions.normal import Normal
 
-from exo_contract import EXO_OBS_DIM
-from smat_spec import CRITIC_OBS_DIM, N_MUSCLES
-from smat_train import CheckpointError, load_checkpoint, load_weights
+from exo_device.contract import EXO_OBS_DIM
+from smat.spec import CRITIC_OBS_DIM, N_MUSCLES
+from smat.train import CheckpointError, load_checkpoint, load_weights
 
 # The classes below are the stage scripts' own, word for word (tests/test_nets.py compares their source), and
 # there they read these four names from smat_env. Here they come from the modules without a simulator, so
@@ -187,7 +187,7 @@ def _normaliser(ckpt: dict, name: str, shape: tuple[int, ...], path: Path) -> Ru
 
 
 def networks_from_checkpoint(ckpt: dict, path: str | os.PathLike, parts: Sequence[str] = PARTS) -> CheckpointNetworks:
-    """Build the networks named in ``parts`` (of ``PARTS``) from a checkpoint dict (``smat_train.load_checkpoint``),
+    """Build the networks named in ``parts`` (of ``PARTS``) from a checkpoint dict (``smat.train.load_checkpoint``),
     with their normalisers, in eval mode. Raises CheckpointError naming what is missing or does not fit."""
     p = Path(path)
     unknown = [x for x in parts if x not in PARTS]
@@ -224,5 +224,5 @@ def networks_from_checkpoint(ckpt: dict, path: str | os.PathLike, parts: Sequenc
 
 def load_networks(path: str | os.PathLike, expected_stage: int | tuple[int, ...] = (1, 2, 3, 4),
                   parts: Sequence[str] = PARTS) -> CheckpointNetworks:
-    """``smat_train.load_checkpoint`` (weights_only, stage and version checked), then ``networks_from_checkpoint``."""
+    """``smat.train.load_checkpoint`` (weights_only, stage and version checked), then ``networks_from_checkpoint``."""
     return networks_from_checkpoint(load_checkpoint(path, expected_stage), path, parts)

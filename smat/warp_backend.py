@@ -11,7 +11,7 @@ stays the reference simulator: tests/test_warp_env.py checks this env against it
 Warp also runs on the CPU (``device="cpu"``): that is for the tests only (a few worlds; it is far slower
 than the CPU vector env, see README.md, "GPU simulation", for measured numbers). The first use compiles
 Warp's kernels (about 1-2 minutes on the CPU, cached afterwards in ``~/.cache/warp``, or
-``$WARP_CACHE_PATH``). ``python smat_warp.py compile`` fills the cache for both
+``$WARP_CACHE_PATH``). ``python -m smat.warp_backend compile`` fills the cache for both
 models (with and without the exo).
 
 Install: ``pip install -r requirements-gpu.txt`` (exact pins of mujoco-warp and warp-lang; a CUDA build
@@ -672,5 +672,5 @@ if __name__ == "__main__":
     if len(sys.argv) >= 2 and sys.argv[1] == "compile":
         compile_kernels(sys.argv[2] if len(sys.argv) > 2 else "cpu")
     else:
-        print("usage: python smat_warp.py compile [cpu|cuda]", file=sys.stderr)
+        print("usage: python -m smat.warp_backend compile [cpu|cuda]", file=sys.stderr)
         raise SystemExit(2)

@@ -5,21 +5,22 @@
 #   python bench/bench_env.py --backend warp --num-envs 1024 4096 8192
 #   python bench/bench_train.py throughput --backend warp
 #   python stage1_gait.py --backend warp ...      (a Stage 1 learning run with the time that is left)
-# writing everything under $OUT (default gpu_out/): gpu_check.log (all output), progress.csv and
-# stage1_curve.png of the learning run, stage1_warp.pt (its checkpoint). The whole run stays inside
-# GPU_CHECK_BUDGET_S (default 530 s).
+# writing everything under $OUT (default gpu_out/ at the repository root): gpu_check.log (all output),
+# progress.csv and stage1_curve.png of the learning run, stage1_warp.pt (its checkpoint). The whole run stays
+# inside GPU_CHECK_BUDGET_S (default 530 s).
 #
-#   bash gpu_check.sh
-#   OUT=gpu_h100 GPU_CHECK_BUDGET_S=1200 bash gpu_check.sh
+#   bash bench/gpu_check.sh
+#   OUT=gpu_h100 GPU_CHECK_BUDGET_S=1200 bash bench/gpu_check.sh
 #
 # GPU_CHECK_DEVICE (default cuda), GPU_CHECK_SIZES (default "1024 4096 8192") and GPU_CHECK_STAGE1_ARGS
 # (extra stage1_gait.py flags, e.g. "--num-envs 2 --num-steps 16") exist to try the script's plumbing on
-# Warp's CPU device: GPU_CHECK_DEVICE=cpu GPU_CHECK_SIZES="4 16" bash gpu_check.sh
+# Warp's CPU device: GPU_CHECK_DEVICE=cpu GPU_CHECK_SIZES="4 16" bash bench/gpu_check.sh
 set -uo pipefail
-cd "$(dirname "$0")"
+SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
+cd "$(dirname "$SELF")/.."  # the repository root: every path below is from there, as is a relative $OUT
 case "${1:-}" in
   "") ;;
-  -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
+  -h|--help) sed -n '2,17p' "$SELF"; exit 0 ;;
   *) echo "gpu_check: no arguments expected, got '$*' (settings are environment variables; see --help)" >&2; exit 2 ;;
 esac
 OUT=${OUT:-$PWD/gpu_out}
@@ -87,7 +88,7 @@ step "stage1_gait --backend warp" $(( $(left) - 20 )) python3 stage1_gait.py --b
 progress=$(ls "$RUN"/*/progress.csv 2>/dev/null | head -1)
 if [[ -n "$progress" ]]; then
   cp "$progress" "$OUT/progress.csv"
-  python3 -c "import sys, learning_curves as lc; lc.plot_run(sys.argv[1], sys.argv[2], title='Stage 1, Warp backend (gpu_check.sh)')" \
+  python3 -c "import sys, smat.learning_curves as lc; lc.plot_run(sys.argv[1], sys.argv[2], title='Stage 1, Warp backend (bench/gpu_check.sh)')" \
     "$OUT/progress.csv" "$OUT/stage1_curve.png" 2>&1 | tee -a "$LOG"
   log "$(( $(wc -l < "$OUT/progress.csv") - 1 )) iterations in progress.csv; last row: $(tail -1 "$OUT/progress.csv" | cut -c1-200)"
 else

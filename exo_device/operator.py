@@ -10,7 +10,7 @@
 ``LoopState``, the loop's states, is defined here, with the display that shows them, so that this module needs
 nothing of ``deploy_exo`` (which imports it; no import loop); ``deploy_exo.DeployLoop`` makes the transitions.
 The calibration dialogue (``--calibrate``, ``deploy_exo.run_calibration``) stays with the loop's parts it is built
-from. Device-side: numpy only, and of the project ``x8_motors``.
+from. Device-side: numpy only, and of the project ``exo_device.x8_motors``.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from x8_motors import SIDES, MotorPair, SetupError
+from exo_device.x8_motors import SIDES, MotorPair, SetupError
 
 # deploy_exo's types (Args, DeployLoop, RealTimeLoop) are named in string annotations only, never imported, not even
 # for type checkers: deploy_exo imports this module, so that would be an import loop (hence the noqa: F821 below).

@@ -1,14 +1,14 @@
 """The training side of deployment: a stage checkpoint (.pt, torch) -> the NumPy exo policy the device runs (.npz).
 
-    python exo_export.py stage4.pt --policy exo_policy.npz    # the same as: python deploy_exo.py --export stage4.pt
+    python -m smat.export stage4.pt --policy exo_policy.npz    # the same as: python deploy_exo.py --export stage4.pt
 
 ``exo_policy_from_checkpoint`` reads the exo actor and its observation normaliser through the training code's own
-networks (``smat_nets``); ``export_policy`` writes the ``.npz`` (``ExoPolicy.save``) and refuses it unless it
+networks (``smat.nets``); ``export_policy`` writes the ``.npz`` (``ExoPolicy.save``) and refuses it unless it
 matches a torch forward pass of the checkpoint's actor on 256 observations (``compare_with_torch``).
 
 Needs torch (requirements.txt). The device has only requirements-device.txt and never imports this module:
 ``deploy_exo.py`` imports it inside the two code paths that read a ``.pt`` (``--export``, and a ``.pt`` given
-as ``--policy``), and ``exo_contract`` (NumPy only) not at all.
+as ``--policy``), and ``exo_device.contract`` (NumPy only) not at all.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ import numpy as np
 import torch
 import tyro
 
-import smat_nets
-from exo_contract import EXO_OBS_DIM, ExoPolicy
+import smat.nets
+from exo_device.contract import EXO_OBS_DIM, ExoPolicy
 
 COMPARE_OBSERVATIONS = 256  # random observations the export is checked on
 COMPARE_TOLERANCE = 1e-4  # largest |u_numpy - u_torch| accepted
@@ -33,7 +33,7 @@ COMPARE_TOLERANCE = 1e-4  # largest |u_numpy - u_torch| accepted
 def exo_policy_from_checkpoint(path: str | os.PathLike) -> ExoPolicy:
     """Read the exo actor and its normaliser from a stage checkpoint (``stage3.pt`` / ``stage4.pt``)."""
     p = Path(path)
-    nets = smat_nets.load_networks(p, expected_stage=(3, 4), parts=("exo",))
+    nets = smat.nets.load_networks(p, expected_stage=(3, 4), parts=("exo",))
     if nets.exo is None:
         raise ValueError(f"{p}: a stage {nets.stage} checkpoint has no exo actor (train Stage 3 first)")
     layers = [nets.exo.mean_net[i] for i in (0, 2, 4)]
@@ -45,8 +45,8 @@ def exo_policy_from_checkpoint(path: str | os.PathLike) -> ExoPolicy:
 
 def compare_with_torch(checkpoint: Path, policy: ExoPolicy) -> float:
     """Max |u_numpy - u_torch| on random observations, torch running the checkpoint's actor and normaliser
-    through the training code's own classes (``smat_nets``, as in the stage scripts)."""
-    nets = smat_nets.load_networks(checkpoint, expected_stage=(3, 4), parts=("exo",))
+    through the training code's own classes (``smat.nets``, as in the stage scripts)."""
+    nets = smat.nets.load_networks(checkpoint, expected_stage=(3, 4), parts=("exo",))
     rms = nets.exo_rms
     rng = np.random.default_rng(0)
     obs = rms.mean.numpy() + np.sqrt(rms.var.numpy()) * rng.normal(size=(COMPARE_OBSERVATIONS, EXO_OBS_DIM)) * 2.0
@@ -55,7 +55,7 @@ def compare_with_torch(checkpoint: Path, policy: ExoPolicy) -> float:
     return float(np.max(np.abs(policy(obs) - u_torch)))
 
 
-def export_policy(checkpoint: Path, out_path: Path, out=None, prog: str = "exo_export") -> int:
+def export_policy(checkpoint: Path, out_path: Path, out=None, prog: str = "smat.export") -> int:
     """Checkpoint (.pt) -> .npz the Pi can run without torch, verified against the training code's forward pass.
     Returns the exit status (0 written, 2 refused); ``prog`` starts the error lines (``deploy_exo`` forwards here)."""
     out = out or sys.stdout
@@ -88,7 +88,7 @@ class ExportArgs:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = tyro.cli(ExportArgs, args=argv)
+    args = tyro.cli(ExportArgs, args=argv, prog="python -m smat.export")
     return export_policy(args.checkpoint, args.policy)
 
 
