@@ -1,10 +1,12 @@
 """deploy_exo.py runs with what the device has (numpy, python-can, tyro): torch, mujoco, gymnasium, scipy and
 matplotlib made unimportable in a subprocess by a meta-path finder installed from a ``sitecustomize`` module.
-A run loads no project module outside ``deploy_exo`` and the ``exo_device`` package."""
+The device's whole install is a copy of ``deploy_exo.py`` and ``exo_device/`` plus requirements-device.txt: a run
+loads no project module outside those two, and a copy of just those two runs the dry run."""
 
 import ast
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -144,6 +146,32 @@ def test_the_device_path_loads_neither_the_simulator_nor_the_export(device_env, 
     assert code == 0, err
     assert loaded(out) == sorted(DEVICE_MODULES + ["exo_device.sim"]), out
     assert all(m == "deploy_exo" or m.split(".")[0] == "exo_device" for m in loaded(out)), out
+
+
+def test_a_copy_of_deploy_exo_and_exo_device_is_the_whole_device_install(device_env, tmp_path):
+    """README's device install, "copy deploy_exo.py and exo_device/ to the Pi", done into a folder of its own, the
+    repository not on the path: the dry run of the policy runs there, loading the copies only."""
+    pi = tmp_path / "pi"
+    pi.mkdir()
+    shutil.copy(ROOT / "deploy_exo.py", pi / "deploy_exo.py")
+    shutil.copytree(ROOT / "exo_device", pi / "exo_device", ignore=shutil.ignore_patterns("__pycache__"))
+    assert sorted(p.name for p in pi.rglob("*")) == sorted(
+        ["deploy_exo.py", "exo_device"] + [p.name for p in (ROOT / "exo_device").glob("*.py")])
+    rng = np.random.default_rng(1)
+    shapes = [(128, EXO_OBS_DIM), (64, 128), (2, 64)]
+    ExoPolicy([(rng.normal(0, 1 / math.sqrt(i), (o, i)), np.zeros(o)) for o, i in shapes], np.zeros(EXO_OBS_DIM),
+              np.ones(EXO_OBS_DIM)).save(pi / "exo_policy.npz")
+    env = dict(device_env, PYTHONPATH=device_env["PYTHONPATH"].split(os.pathsep)[0])  # the blocker only
+    dry = ["--dry-run", "--yes", "--limit", "5", "--duration", "0.3", "--zero-s", "0.2", "--ramp-s", "0.2",
+           "--stale-ticks", "10", "--policy", "exo_policy.npz"]
+    code, out, err = finish(run(env, "deploy_exo.py", *dry, "--log", "run.csv", cwd=pi))
+    assert code == 0 and "stopped (duration), both motors off (0x80)" in out and "Traceback" not in out + err, err
+    assert (pi / "run.csv").read_text().count("\n") > 20
+    code, out, err = finish(run(env, "-c", LOADED_PROJECT_MODULES, *dry, cwd=pi))
+    assert code == 0, err
+    assert loaded(out) == sorted(DEVICE_MODULES + ["exo_device.sim"]), out
+    code, _, err = finish(run(env, "-c", "import smat_env", cwd=pi))
+    assert code == 1 and "No module named 'smat_env'" in err  # the repository is not on the path
 
 
 def test_requirements_device_pins_what_the_device_imports_as_requirements_txt_does():

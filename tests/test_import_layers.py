@@ -179,6 +179,47 @@ def test_exo_contract_imports_no_project_module():
     assert project_imports(PROJECT["exo_device.contract"]) == []
 
 
+# The device side: deploy_exo.py and the exo_device package, all that is copied to the device.
+DEVICE_SIDE = sorted(m for m in PROJECT if m == "deploy_exo" or m.split(".")[0] == "exo_device")
+DEVICE_PACKAGES = {"numpy", "can", "tyro"}  # requirements-device.txt (numpy, python-can, tyro)
+# The two code paths of deploy_exo that read a stage checkpoint (--export; a .pt given as --policy) import the
+# training side's export there, at run time, and say so when torch is missing: never on the device's own path.
+DEVICE_ALLOWED = {("deploy_exo", "smat.export"): {"build_controller", "main"}}
+
+
+def test_the_device_side_imports_nothing_of_the_training_side():
+    """deploy_exo and exo_device/* import, anywhere in the file, only the standard library, what
+    requirements-device.txt installs and each other: neither torch, MuJoCo, smat_env nor smat.* (the one exception
+    being the export above, inside its two functions)."""
+    assert DEVICE_SIDE[:2] == ["deploy_exo", "exo_device"] and "exo_device.contract" in DEVICE_SIDE
+    problems, allowed_seen = [], set()
+    for module in DEVICE_SIDE:
+        for name, line, scope in all_imports(PROJECT[module]):
+            top, hit = name.split(".")[0], project_module(name)
+            where = f"{PROJECT[module].relative_to(ROOT)}:{line} ({scope}): import {name}"
+            if hit is not None:
+                if hit in DEVICE_SIDE:
+                    continue
+                if scope in DEVICE_ALLOWED.get((module, hit), ()):
+                    allowed_seen.add(scope)
+                    continue
+                problems.append(f"{where}: the training side")
+            elif top not in sys.stdlib_module_names and top not in DEVICE_PACKAGES:
+                problems.append(f"{where}: not in requirements-device.txt")
+    assert not problems, "\n".join(problems)
+    assert allowed_seen == DEVICE_ALLOWED[("deploy_exo", "smat.export")], allowed_seen  # the exception is still there
+
+
+def test_the_training_side_uses_only_the_contract_of_the_device_package():
+    """smat_env, smat.* and evaluate may import exo_device.contract (the NumPy policy contract), nothing else of
+    the device side: the motors, the loop and the operator are the device's."""
+    users = {m: sorted({i for i, _, _ in project_imports(p) if i in DEVICE_SIDE}) for m, p in PROJECT.items()
+             if m not in DEVICE_SIDE and m not in ("bench_deploy",)}  # the deployment benchmark times the device loop
+    wrong = {m: [i for i in used if i != "exo_device.contract"] for m, used in users.items()}
+    assert not {m: w for m, w in wrong.items() if w}, wrong
+    assert "exo_device.contract" in users["smat_env"]
+
+
 def test_smat_nets_reads_a_checkpoint_without_the_simulator(tmp_path):
     """Reading a checkpoint's networks needs torch, not MuJoCo or gymnasium: in a fresh interpreter, write a
     small checkpoint, read its networks back, and look at what got imported."""
