@@ -201,6 +201,17 @@ def run_summary(cols: dict[str, np.ndarray]) -> dict[str, Optional[float]]:
     return out
 
 
+def summary_line(label: str, sm: dict[str, Optional[float]]) -> str:
+    """``run_summary``'s numbers as one line, first -> last: iterations, steps, episode length, return, forward
+    speed and imitation RMSE ("—" where a run has none)."""
+    g = lambda v, nd: "—" if v is None else f"{v:.{nd}f}"  # noqa: E731
+    return (f"{label}: {sm['iterations']:.0f} iterations, {sm['last_step']:,.0f} steps | episode "
+            f"{g(sm['length_s_first'], 2)} -> {g(sm['length_s_last'], 2)} s | return "
+            f"{g(sm['charts/episodic_return_first'], 3)} -> {g(sm['charts/episodic_return_last'], 3)} | speed "
+            f"{g(sm['episode/forward_speed_m_s_first'], 2)} -> {g(sm['episode/forward_speed_m_s_last'], 2)} m/s"
+            f" | imitation RMSE {g(sm['episode/imitation_rmse_rad_first'], 3)} -> "
+            f"{g(sm['episode/imitation_rmse_rad_last'], 3)} rad")
+
 def length_steps(cols: dict[str, np.ndarray]) -> Optional[np.ndarray]:
     """Mean episode length in control steps per iteration (``charts/episodic_length``, or the seconds column
     / CONTROL_DT_S); None if neither has a value."""

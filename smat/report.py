@@ -1,19 +1,23 @@
-"""Output helpers shared by every analysis: atomic JSON / Markdown / PNG writers, number formats, Markdown
-tables and the pyplot-free figures (Agg canvas: files only, headless, no global backend change)."""
+"""Input and output helpers shared by every analysis: the CSV column reader of the logs and data sets
+(``read_csv_columns``), atomic JSON / Markdown / PNG writers, number formats, Markdown tables and the pyplot-free
+figures (Agg canvas: files only, headless, no global backend change)."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
+import re
 import sys
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Optional, Sequence
+from typing import Any, Collection, Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from exo_device.contract import atomic_write
+from smat.gait_analysis import EvaluationError
 
 FIG_DPI = 150
 FIG7_SIZE_IN = (6.4, 7.2)  # 960 x 1080 px
@@ -21,6 +25,70 @@ FIG6_SIZE_IN = (6.4, 6.0)  # 960 x 900 px
 CONDITION_COLORS = {0.0: "tab:blue", 10.0: "tab:green", 15.0: "tab:red"}  # the paper's Fig. 7
 SPEED_COLORS = {0.6: "tab:blue", 1.2: "tab:green", 1.8: "tab:red"}  # the paper's Fig. 6
 CYCLE_XLABEL = "Gait cycle (%, 0 = peak hip flexion)"
+
+
+def read_csv_columns(path: Path, columns: Mapping[str, str], *, text: Collection[str] = (),
+                     what: str = "", optional: Collection[str] = ()) -> dict[str, np.ndarray]:
+    """Read the named columns of a CSV file with a header row.
+
+    ``columns`` maps our key -> header name (matched case-insensitively, surrounding spaces ignored);
+    keys in ``text`` stay strings, the others become float64 (empty cell -> NaN). Blank lines and lines
+    starting with ``#`` are skipped. Missing columns or a non-numeric cell raise EvaluationError naming
+    the file, the column and (``what``) what kind of file was expected; keys in ``optional`` may be missing
+    (they are then left out of the result).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise EvaluationError(f"{path}: file not found")
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            numbered = [(i, ln) for i, ln in enumerate(f, start=1) if ln.strip() and not ln.lstrip().startswith("#")]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise EvaluationError(f"{path}: cannot read as a text CSV ({exc})") from exc
+    if not numbered:
+        raise EvaluationError(f"{path}: empty file (no header row)")
+    rows = list(csv.reader(ln for _, ln in numbered))
+    header = [h.strip().lower() for h in rows[0]]
+    index = {h: i for i, h in enumerate(header)}
+    columns = {k: v for k, v in columns.items() if not (k in optional and v.lower() not in index)}
+    missing = [name for name in columns.values() if name.lower() not in index]
+    if missing:
+        kind = f" for {what}" if what else ""
+        raise EvaluationError(f"{path}: missing column(s) {', '.join(repr(m) for m in missing)}{kind}; "
+                              f"the header has {', '.join(repr(h) for h in rows[0][:20])}"
+                              f"{' ...' if len(rows[0]) > 20 else ''}")
+    idx = {key: index[name.lower()] for key, name in columns.items()}
+    need = max(idx.values()) + 1
+    cols: dict[str, list] = {key: [] for key in columns}
+    for (lineno, _), row in zip(numbered[1:], rows[1:]):
+        if len(row) < need:
+            raise EvaluationError(f"{path}, line {lineno}: {len(row)} fields, the header has {len(header)}")
+        for key, j in idx.items():
+            cell = row[j].strip()
+            if key in text:
+                cols[key].append(cell)
+                continue
+            try:
+                cols[key].append(float(cell) if cell else math.nan)
+            except ValueError:
+                raise EvaluationError(f"{path}, line {lineno}: column {columns[key]!r} has a non-numeric "
+                                      f"value {cell!r}") from None
+    if not rows[1:]:
+        raise EvaluationError(f"{path}: no data rows under the header")
+    return {k: np.asarray(v, dtype=object if k in text else np.float64) for k, v in cols.items()}
+
+
+def natural_key(name: str) -> list:
+    # "S2" sorts before "S10"
+    return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", name)]
+
+
+def table_color(table: Mapping[float, str], value: float, i: int) -> str:
+    """The colour ``table`` gives ``value`` (a torque limit, a speed), else the i-th of the others."""
+    for k, c in table.items():
+        if abs(k - value) < 1e-6:
+            return c
+    return f"C{(i + 3) % 10}"
 
 
 def _jsonable(obj: Any) -> Any:
