@@ -10,6 +10,7 @@ only, so that warp and mujoco_warp stay optional.
 """
 
 import ast
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -218,6 +219,23 @@ def test_the_training_side_uses_only_the_contract_of_the_device_package():
     wrong = {m: [i for i in used if i != "exo_device.contract"] for m, used in users.items()}
     assert not {m: w for m, w in wrong.items() if w}, wrong
     assert "exo_device.contract" in users["smat_env"]
+
+
+def test_the_architecture_picture_reads_the_same_imports(tmp_path):
+    """docs/import_graph.py draws docs/architecture_imports.png from the code: its graph is the one read here (the
+    same modules, the same imports, module level or inside a function; bench/ and the packages' docstring-only
+    __init__ files aside), and it draws."""
+    spec = importlib.util.spec_from_file_location("import_graph", ROOT / "docs" / "import_graph.py")
+    drawing = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(drawing)
+    drawn = drawing.import_graph()
+    assert set(drawn) == {m for m in PROJECT if not PROJECT[m].is_relative_to(ROOT / "bench")} - set(PACKAGES)
+    for module, targets in drawn.items():
+        sites = [(m, s) for m, _, s in project_imports(PROJECT[module]) if m not in PACKAGES]
+        assert targets == {m: any(x == m and s == "<module>" for x, s in sites) for m, _ in sites}, module
+    assert drawn["smat_env"]["smat.warp_backend"] is False and drawing.RUNTIME_BACKEND == next(iter(ALLOWED))
+    out = drawing.draw(drawn, tmp_path / "imports.png")
+    assert out.stat().st_size > 50_000
 
 
 def test_smat_nets_reads_a_checkpoint_without_the_simulator(tmp_path):
