@@ -887,8 +887,10 @@ class Args:
     """Per-hip torque limit in N·m, 0 to 25 (the X8-25 peak). Required to run; the paper used 10 and 15."""
     controller: Literal["policy", "dofc", "zero"] = "policy"
     """policy: the trained exo actor; dofc: delayed output feedback (Lim et al. 2019); zero: no assist."""
-    policy: Path = Path("exo_policy.npz")
-    """Exported exo policy (.npz, see --export) or a stage checkpoint (.pt, needs torch)."""
+    policy: Optional[Path] = None
+    """Exported exo policy (.npz, see --export) or a stage checkpoint (.pt, needs torch). None: the first of
+    DEFAULT_POLICIES that exists (exo_policy.npz here, the main job's smat_run/exo_policy.npz, the shipped
+    checkpoints/exo_policy.npz); with --export, the file written (default exo_policy.npz)."""
     export: Optional[Path] = None
     """Export this stage checkpoint (.pt, needs torch) to --policy, check it against torch, and exit."""
     dry_run: bool = False
@@ -992,6 +994,20 @@ def setting_value(args: Args, flag: str):
     return getattr(args, _SETTING_FIELDS.get(flag, flag[2:].replace("-", "_")))
 
 
+# Where the policy comes from when --policy is not given, first found wins: a file beside the command (the device:
+# copied there), the main job's export (run_smat.sh), the shipped export of checkpoints/stage4.pt.
+DEFAULT_POLICIES = (Path("exo_policy.npz"), Path("smat_run") / "exo_policy.npz",
+                    Path(__file__).resolve().parent / "checkpoints" / "exo_policy.npz")
+
+
+def default_policy(for_export: bool = False) -> Path:
+    """--policy left out: the file --export writes (exo_policy.npz), or the first of DEFAULT_POLICIES that exists
+    (the first one when none does, so that the error names it)."""
+    if for_export:
+        return DEFAULT_POLICIES[0]
+    return next((p for p in DEFAULT_POLICIES if p.exists()), DEFAULT_POLICIES[0])
+
+
 def validate(args: Args) -> None:
     """Refuse unsafe or inconsistent settings with a message naming the problem."""
     running = args.export is None and not args.calibrate
@@ -1040,12 +1056,13 @@ def validate(args: Args) -> None:
             raise ConfigError("--inject works only with --dry-run: faults are never injected on the device")
         if not (math.isfinite(args.inject_at_s) and args.inject_at_s >= 0):
             raise ConfigError(f"--inject-at must be a non-negative number of seconds, got {args.inject_at_s}")
+    if args.policy is None:
+        args.policy = default_policy(for_export=args.export is not None)
     if args.controller == "policy" and running and not args.policy.exists():
-        # name the main job's outputs (run_smat.sh writes smat_run/), so following the hint does not fail again
-        found = Path("smat_run/exo_policy.npz")
-        hint = (f"the main job's export is {found}: pass --policy {found}" if found.exists() and found != args.policy
-                else f"export one with 'python deploy_exo.py --export smat_run/stage4.pt --policy {args.policy}', "
-                     "smat_run/ being the main job's outputs")
+        # name a file that exists or the one command that makes it, so following the hint does not fail again
+        found = next((p for p in DEFAULT_POLICIES if p.exists() and p != args.policy), None)
+        hint = (f"pass --policy {found}" if found is not None
+                else f"export one with 'python deploy_exo.py --export checkpoints/stage4.pt --policy {args.policy}'")
         raise ConfigError(f"exo policy file not found: {args.policy} ({hint})")
 
 

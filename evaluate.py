@@ -535,6 +535,30 @@ def run_effect(args: EffectArgs) -> dict[str, Any]:
 # Command line
 # ==================================================================================================
 # name -> (options dataclass, runner). Add a job here.
+@dataclass
+class VerdictArgs:
+    """The main job's closing table: what the Stage 4 does, each line against the paper (smat/verdict.py)."""
+
+    effect: Path = Path("runs/eval/effect/effect_metrics.json")
+    """effect_metrics.json written by `evaluate.py effect`"""
+    dry_run_log: Optional[Path] = None
+    """a deploy_exo.py --dry-run log (CSV) whose fault ticks are counted"""
+    out: Optional[Path] = None
+    """Markdown file to write the table to (None: print only)"""
+
+
+def run_verdict(args: VerdictArgs) -> dict[str, Any]:
+    from smat import verdict
+
+    effect = verdict.load_effect(args.effect)
+    dry = verdict.dry_run_faults(args.dry_run_log) if args.dry_run_log is not None else None
+    md = verdict.verdict_markdown(effect, dry, source=f"`{effect.get('command', args.effect)}`")
+    if args.out is not None:
+        write_text(args.out, md)
+    print(md)
+    return {"markdown": md}
+
+
 SUBCOMMANDS: dict[str, tuple[type, Callable[[Any], dict]]] = {
     "sim": (SimArgs, run_sim),
     "effect": (EffectArgs, run_effect),
@@ -543,6 +567,7 @@ SUBCOMMANDS: dict[str, tuple[type, Callable[[Any], dict]]] = {
     "dataset": (DatasetArgs, run_dataset),
     "video": (VideoArgs, run_video),
     "curves": (CurvesArgs, run_curves),
+    "verdict": (VerdictArgs, run_verdict),
 }
 
 

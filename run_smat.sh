@@ -1,56 +1,108 @@
 #!/usr/bin/env bash
-# SMAT end to end: Stage 1 -> 2 -> 3 -> 4, the simulation evaluation, then the device side on its outputs:
-# the Stage 4 exo policy exported for the device, a dry run of deploy_exo.py on simulated motors, and the
-# trial analysis of that run's log.
+# SMAT end to end.
 #
-#   bash run_smat.sh                     # small budget with --preset fast (the CPU setting)
+#   bash run_smat.sh                     # the shipped chain (~15 min on 2 cores): what the project does, on the
+#                                        # checkpoints it ships, ending on the verdict table
+#   bash run_smat.sh scratch             # Stages 1 -> 4 from zero at a small budget (--preset fast), then the same
 #   bash run_smat.sh paper               # the paper's budgets and PPO settings (~320 M + 160 M + 1.1 M + 66 M)
 #   BACKEND=warp bash run_smat.sh paper  # the same on one GPU (MuJoCo Warp; pip install -r requirements-gpu.txt)
 #   OUT=myrun bash run_smat.sh           # where checkpoints, logs and the evaluation go (default: smat_run/)
+#   FRESH=1 bash run_smat.sh             # start over: replace what an earlier run of this command wrote
 #
-# The small budget uses `--preset fast` on every stage (smat_env.PRESETS; docs/fast_preset.md): 32 envs x
-# 32 steps, 4 minibatches, 5 epochs, an adaptive learning rate, squashed muscle excitations, a wider
-# r_qvel kernel, effort that costs, no leg-against-leg contacts. `paper` keeps every script's defaults
-# (32 x 2048, minibatch 16384, 20 epochs, KL 0.01, lr 5e-5 / 3e-5). With BACKEND=warp the batch stays the
-# paper's 65,536 samples, spread as 4096 worlds x 16 steps (docs/gpu.md, "Training on a GPU").
-# The pipeline writes its outputs afresh: each stage replaces its checkpoint in $OUT (--overwrite).
+# Every mode continues where it stopped: run the same command again and each stage goes on from its checkpoint
+# (--resume; a finished one is left as it is), each evaluation that has its output is skipped. FRESH=1 replaces
+# them (--overwrite).
+#
+# shipped (the default), seven steps:
+#   1. the shipped humans walk: bench/bench_train.py walks on checkpoints/stage2.pt and stage4.pt
+#   2. training works: a short Stage 3 from checkpoints/stage2.pt, 3. then a short Stage 4 from it (into $OUT;
+#      a demonstration of the scripts and the hand-off, not a trained exo), their learning curves
+#   4. the evaluation of the shipped checkpoints: evaluate.py effect (Stage 2, SMAT, control (f), the fault
+#      case, the exo on the Stage 2 human at 10 and 15 N m; 30 episodes each), sim and ablation
+#   5. the shipped Stage 4's exo exported for the device, 6. a 20 s dry run of deploy_exo.py with it on
+#      simulated motors, 7. the trial analysis of its log, then the verdict table
+# scratch / paper: Stages 1 -> 4 into $OUT at that budget, then steps 4-7 on $OUT's checkpoints.
 set -euo pipefail
 cd "$(dirname "$0")"
-budget="${1:-small}"
+mode="${1:-shipped}"
 out="${OUT:-smat_run}"
 backend="${BACKEND:-cpu}"
-case "$budget" in
-  small)
-    s1=614400; s2=61440; s3=61440; s4=122880
-    preset=(--preset fast) ;;
-  paper)
-    s1=320000000; s2=160000000; s3=1100000; s4=66000000
-    preset=() ;;
-  *) echo "usage: bash run_smat.sh [small|paper]  (env: OUT=dir, BACKEND=cpu|warp)" >&2; exit 2 ;;
+fresh="${FRESH:-0}"
+case "$mode" in
+  shipped) ;;
+  scratch) s1=614400; s2=61440; s3=65536; s4=131072; preset=(--preset fast) ;;
+  paper)   s1=320000000; s2=160000000; s3=1114112; s4=66000000; preset=() ;;
+  *) echo "usage: bash run_smat.sh [shipped|scratch|paper]  (env: OUT=dir, BACKEND=cpu|warp, FRESH=1)" >&2; exit 2 ;;
 esac
 case "$backend" in
   cpu) sizes=() ;;
   warp) sizes=(--num-envs 4096 --num-steps 16) ;;  # the paper's 65,536 samples per iteration
   *) echo "BACKEND must be cpu or warp, got '$backend'" >&2; exit 2 ;;
 esac
-if [ "$backend" = warp ] && [ "$budget" = small ]; then
+if [ "$backend" = warp ] && [ "$mode" = scratch ]; then
   sizes=(--num-envs 1024 --num-steps 8)  # 8,192 samples per iteration
 fi
-mkdir -p "$out"
-common=(--run-dir "$out/runs" --backend "$backend" "${preset[@]}" "${sizes[@]}" --overwrite)
-python stage1_gait.py     --total-timesteps "$s1" --save "$out/stage1.pt" "${common[@]}"
-python stage2_mass.py     --total-timesteps "$s2" --load "$out/stage1.pt" --save "$out/stage2.pt" "${common[@]}"
-python stage3_exo.py      --total-timesteps "$s3" --load "$out/stage2.pt" --save "$out/stage3.pt" "${common[@]}"
-python stage4_coadapt.py  --total-timesteps "$s4" --load "$out/stage3.pt" --save "$out/stage4.pt" "${common[@]}"
-python evaluate.py curves "$out"/runs/stage1_gait__* "$out"/runs/stage2_mass__* "$out"/runs/stage3_exo__* \
-  "$out"/runs/stage4_coadapt__* --out "$out/eval/learning_curves.png"
-python evaluate.py sim --stage2 "$out/stage2.pt" --stage4 "$out/stage4.pt" --stage1 "$out/stage1.pt" --out-dir "$out/eval"
-# the device side on these outputs: export the exo actor, rehearse on simulated motors, analyse the log
-python deploy_exo.py --export "$out/stage4.pt" --policy "$out/exo_policy.npz"
+if [ "$fresh" = 1 ]; then again=(--overwrite); else again=(--resume); fi
+mkdir -p "$out/eval"
+t0=$(date +%s)
+# step N/7 with the time so far and an estimate of what is left (the quiet 2-core machine's step times, s)
+est=(20 60 60 420 10 25 5)
+step() {
+  local k=$1; shift
+  local left=0 i
+  for ((i = k - 1; i < 7; i++)); do left=$((left + est[i])); done
+  printf '\n=== step %d/7: %s  (%d s so far, ~%d min left) ===\n' "$k" "$*" $(( $(date +%s) - t0 )) $(( (left + 59) / 60 ))
+}
+done_already() {  # an evaluation's output exists and FRESH is not set: skip it
+  [ "$fresh" != 1 ] && [ -e "$1" ] && echo "  (skipped: $1 exists; FRESH=1 redoes it)"
+}
+
+if [ "$mode" = shipped ]; then
+  stage2=checkpoints/stage2.pt; stage4=checkpoints/stage4.pt; control_f=checkpoints/chain_seed1/control_f/stage4.pt
+  step 1 "the shipped humans walk (deterministic, 10 x 10 s each)"
+  python bench/bench_train.py walks --checkpoint "$stage2" "$stage4" --episodes 10
+  # a short Stage 3 -> 4 into $OUT: the scripts, their logs and the checkpoint hand-off at work (4 iterations
+  # of 2,048 samples each: a demonstration, not a trained exo; the shipped Stage 4 took 14 of 65,536)
+  small=(--num-envs 8 --num-steps 256 --minibatch-size 1024 --total-timesteps 8192 --run-dir "$out/runs" --env-workers 2)
+  step 2 "a short Stage 3 from $stage2"
+  python stage3_exo.py --load "$stage2" --save "$out/stage3.pt" --run-name stage3_exo "${small[@]}" "${again[@]}"
+  step 3 "a short Stage 4 from it, and the learning curves"
+  python stage4_coadapt.py --load "$out/stage3.pt" --save "$out/stage4.pt" --run-name stage4_coadapt "${small[@]}" "${again[@]}"
+  python evaluate.py curves "$out/runs/stage3_exo" "$out/runs/stage4_coadapt" --out "$out/eval/learning_curves.png"
+else
+  common=(--run-dir "$out/runs" --backend "$backend" "${preset[@]}" "${sizes[@]}" "${again[@]}")
+  echo "=== Stages 1 -> 4 ($mode budget) into $out/ ==="
+  python stage1_gait.py     --total-timesteps "$s1" --save "$out/stage1.pt" --run-name stage1_gait "${common[@]}"
+  python stage2_mass.py     --total-timesteps "$s2" --load "$out/stage1.pt" --save "$out/stage2.pt" --run-name stage2_mass "${common[@]}"
+  python stage3_exo.py      --total-timesteps "$s3" --load "$out/stage2.pt" --save "$out/stage3.pt" --run-name stage3_exo "${common[@]}"
+  python stage4_coadapt.py  --total-timesteps "$s4" --load "$out/stage3.pt" --save "$out/stage4.pt" --run-name stage4_coadapt "${common[@]}"
+  python evaluate.py curves "$out/runs/stage1_gait" "$out/runs/stage2_mass" "$out/runs/stage3_exo" \
+    "$out/runs/stage4_coadapt" --out "$out/eval/learning_curves.png"
+  stage2="$out/stage2.pt"; stage4="$out/stage4.pt"; control_f=""
+fi
+
+step 4 "the evaluation: the device effect (30 episodes per condition), sim, ablation"
+if ! done_already "$out/eval/effect/effect_metrics.json"; then
+  python evaluate.py effect --smat "$stage4" --stage2 "$stage2" ${control_f:+--control-f "$control_f"} \
+    --out-dir "$out/eval/effect"
+fi
+if ! done_already "$out/eval/sim/sim_metrics.json"; then
+  python evaluate.py sim --stage2 "$stage2" --stage4 "$stage4" --out-dir "$out/eval/sim"
+fi
+if ! done_already "$out/eval/ablation/ablation_metrics.json"; then
+  python evaluate.py ablation --checkpoint "SMAT (Stage 3 + Stage 4)=$stage4" --out-dir "$out/eval/ablation"
+fi
+step 5 "the Stage 4 exo exported for the device ($stage4 -> $out/exo_policy.npz)"
+python deploy_exo.py --export "$stage4" --policy "$out/exo_policy.npz"
+step 6 "a 20 s dry run of deploy_exo.py on simulated motors at 10 N·m"
 mkdir -p "$out/trial_logs/sim"
-python deploy_exo.py --limit 10 --dry-run --yes --policy "$out/exo_policy.npz" --duration 20 \
-  --log "$out/trial_logs/sim/10Nm.csv"
+if ! done_already "$out/trial_logs/sim/10Nm.csv"; then
+  python deploy_exo.py --limit 10 --dry-run --yes --policy "$out/exo_policy.npz" --duration 20 \
+    --log "$out/trial_logs/sim/10Nm.csv"
+fi
+step 7 "the trial analysis of its log, and the verdict"
 python evaluate.py trial --logs-dir "$out/trial_logs" --out-dir "$out/eval/trial" --min-cycles 1
-# end on the simulation's verdict (does the human walk at this budget?), not on the dry run's table above
-grep -m1 '^Verdict:' "$out/eval/sim_table.md"
-echo "done: checkpoints, exo_policy.npz and runs/ in $out/, evaluation in $out/eval/"
+# end on the verdict: the shipped (or this run's) Stage 4 against the paper, line by line
+python evaluate.py verdict --effect "$out/eval/effect/effect_metrics.json" --dry-run-log "$out/trial_logs/sim/10Nm.csv" \
+  --out "$out/eval/verdict.md"
+echo "done in $(( $(date +%s) - t0 )) s: checkpoints, exo_policy.npz and runs/ in $out/, evaluation in $out/eval/"

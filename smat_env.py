@@ -70,8 +70,8 @@ from smat.train import (  # noqa: F401  (re-exported: the stage scripts call the
     BATCH_DEFAULTS, CHECKPOINT_KEYS, CHECKPOINT_OPTIONAL_KEYS, CHECKPOINT_VERSION, PRESETS, RESUME_MUST_MATCH,
     SATURATED_U, STAGE_SCRIPTS, CheckpointError, EpisodeLog, RunLogger, StopRequest, check_preset, check_resume_args,
     episode_statistics, exit_on_checkpoint_error, exo_saturation, human_excitation_of, keep_checkpoint,
-    load_checkpoint, load_weights, loaded_from, preset_args, preset_summary, resolve_device, save_checkpoint,
-    signal_name, usage_error,
+    load_checkpoint, load_weights, loaded_from, merge_dict_flags, preset_args, preset_summary, resolve_device,
+    save_checkpoint, signal_name, usage_error,
 )
 
 # Offscreen rendering needs a GL backend chosen before mujoco is imported; EGL works headless.

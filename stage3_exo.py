@@ -343,7 +343,8 @@ def revive_constant_critic_inputs(critic: Critic, critic_rms: RunningMeanStd, th
 
 if __name__ == "__main__":
     # --preset fills the defaults, then the flags given override them
-    args = tyro.cli(Args, default=smat_env.preset_args(Args, STAGE, sys.argv[1:]), description=__doc__)
+    argv = smat_env.merge_dict_flags(sys.argv[1:])  # --env a 1 --env b 2 -> --env a 1 b 2 (tyro keeps the last)
+    args = tyro.cli(Args, default=smat_env.preset_args(Args, STAGE, argv), args=argv, description=__doc__)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))

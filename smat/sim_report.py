@@ -155,7 +155,7 @@ def sim_figures(runs: dict[str, dict]) -> dict[str, Figure]:
     act = {k: v for k, v in runs.items() if k in ("Stage 2", "Stage 4")}
     if act:
         fig, axes = new_figure(4, 1, size_in=(6.4, 8.0),
-                               title=_fig_title("Fig. 4 — hip muscle activation, Stage 2 vs 4", act))
+                               title=_fig_title("Fig. 4 — hip muscle activation, " + " vs ".join(act), act))
         for ax, (letter, mus) in zip(axes[:, 0], zip("abcd", SIM_HIP_MUSCLES)):
             _gait_axes_plot(ax, act, mus, "Activation (–)", f"({letter}) {mus}")
         _xlabel(axes[-1, 0], act)

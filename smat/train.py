@@ -317,6 +317,55 @@ PRESETS: dict[str, dict[int, dict[str, Any]]] = {
 }
 
 
+DICT_FLAGS = ("--env", "--weights")  # KEY VALUE ... flags: a second occurrence would replace the first in tyro
+
+
+def merge_dict_flags(argv: list[str]) -> list[str]:
+    """``argv`` with repeated ``--env`` / ``--weights`` flags merged into their first occurrence
+    (``--env a 1 --env b 2`` -> ``--env a 1 b 2``), since tyro keeps only the last; the same key given twice
+    with different values is a usage error naming it."""
+    out: list[str] = []
+    first: dict[str, int] = {}  # flag -> index in out where its KEY VALUE pairs end
+    seen: dict[str, dict[str, str]] = {}
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg not in DICT_FLAGS:
+            out.append(arg)
+            i += 1
+            continue
+        j = i + 1
+        while j < len(argv) and not argv[j].startswith("--"):
+            j += 1
+        pairs = argv[i + 1:j]
+        for key, value in zip(pairs[0::2], pairs[1::2]):
+            old = seen.setdefault(arg, {}).get(key)
+            if old is not None and not _same_value(old, value):
+                usage_error(f"{arg} {key} is given twice, as {old} and {value}: give it once")
+            seen[arg][key] = value
+        if arg in first:
+            at = first[arg]
+            out[at:at] = pairs
+            for flag in first:
+                if first[flag] >= at and flag != arg:
+                    first[flag] += len(pairs)
+            first[arg] += len(pairs)
+        else:
+            out.append(arg)
+            out.extend(pairs)
+            first[arg] = len(out)
+        i = j
+    return out
+
+
+def _same_value(a: str, b: str) -> bool:
+    """Two command-line values equal as numbers (1 and 1.0) or, failing that, as text."""
+    try:
+        return float(a) == float(b)
+    except ValueError:
+        return a == b
+
+
 def preset_args(args_class: type, stage: int, argv: list[str]):
     """The default ``args_class()`` of a stage script with the preset named by ``--preset`` in ``argv``
     applied (the paper's when none is given): tyro then parses the flags over these defaults, so explicit
@@ -482,7 +531,7 @@ class RunLogger:
         eta = elapsed / done * (self.num_iterations - iteration) if done > 0 else float("nan")
         total = f"/{self.num_iterations}" if self.num_iterations else ""
         print(f"iter {iteration}{total} | step {global_step:,d} | {_clock(elapsed)} elapsed, ETA {_clock(eta)} | "
-              f"SPS {g('charts/SPS'):.0f} | episodes {g('charts/episodes'):.0f}: "
+              f"SPS {g('charts/SPS'):.0f} | training episodes (sampled, terminations on) {g('charts/episodes'):.0f}: "
               f"{g('charts/episodic_length_s'):.2f} s, return {g('charts/episodic_return'):.3f}, "
               f"{g('episode/forward_speed_m_s'):.2f} m/s | approx_kl {g('losses/approx_kl'):.4f} | "
               f"clipfrac {g('losses/clipfrac'):.3f} | explained_var {g('losses/explained_variance'):.3f}",

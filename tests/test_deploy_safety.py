@@ -2,6 +2,7 @@
 
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -324,17 +325,33 @@ def test_bad_input_is_refused_with_a_clear_message(argv, message, capsys):
     assert message in err and "Traceback" not in err
 
 
-def test_a_missing_policy_hint_names_the_main_jobs_outputs(tmp_path, monkeypatch, capsys):
-    """Following the hint must not give a second error: it names smat_run/ (run_smat.sh's outputs), and the
-    export there when one exists."""
+def test_the_default_policy_and_a_missing_policys_hint(tmp_path, monkeypatch, capsys):
+    """--policy left out: exo_policy.npz here, else the main job's smat_run/exo_policy.npz, else the shipped
+    checkpoints/exo_policy.npz; a hint names a file that exists or the one command that makes it."""
     monkeypatch.chdir(tmp_path)
-    assert d.main(["--limit", "10"]) == 2
-    assert "--export smat_run/stage4.pt --policy exo_policy.npz" in capsys.readouterr().err
-    (tmp_path / "smat_run").mkdir()
-    (tmp_path / "smat_run" / "exo_policy.npz").write_bytes(b"")
-    assert d.main(["--limit", "10"]) == 2
-    assert "the main job's export is smat_run/exo_policy.npz: pass --policy smat_run/exo_policy.npz" in \
-        capsys.readouterr().err
+    here, run, shipped = Path("exo_policy.npz"), Path("smat_run/exo_policy.npz"), tmp_path / "ckpt" / "exo_policy.npz"
+    monkeypatch.setattr(d, "DEFAULT_POLICIES", (here, run, shipped))
+    assert d.main(["--limit", "10"]) == 2  # none exists
+    assert "--export checkpoints/stage4.pt --policy exo_policy.npz" in capsys.readouterr().err
+    chosen = []
+    for made in (shipped, run, here):  # each one made wins over those made before it
+        made.parent.mkdir(parents=True, exist_ok=True)
+        made.write_bytes(b"")
+        args = d.Args(limit_nm=10.0)
+        d.validate(args)
+        chosen.append(args.policy)
+    assert chosen == [shipped, run, here]
+    assert d.main(["--limit", "10", "--policy", "missing.npz"]) == 2
+    assert "pass --policy exo_policy.npz" in capsys.readouterr().err
+    args = d.Args(export=Path("s4.pt"))
+    d.validate(args)
+    assert args.policy == here  # what --export writes when --policy is left out
+
+
+def test_the_shipped_policy_exists_and_loads():
+    """checkpoints/exo_policy.npz, the device's default on a fresh clone, is an exported policy."""
+    policy = ExoPolicy.load(d.DEFAULT_POLICIES[2])
+    assert policy(np.zeros(EXO_OBS_DIM)).shape == (2,)
 
 
 def test_limit_at_the_peak_and_zero_are_accepted():

@@ -333,9 +333,16 @@ def _provided(path, made):
 def main_job_commands():
     """run_smat.sh's python commands as the main job runs them at the default OUT (smat_run)."""
     text = (ROOT / "run_smat.sh").read_text().replace("\\\n", " ")
-    common = re.search(r"^common=\((.*)\)$", text, re.M).group(1)
-    text = text.replace('"${common[@]}"', common)
+    for name, value in re.findall(r"^\s*(\w+)=\((.*)\)$", text, re.M):  # one-line arrays, e.g. common=(...)
+        text = text.replace(f'"${{{name}[@]}}"', value)
     text = re.sub(r'"\$\{\w+\[@\]\}"', "", text)
+    # plain variables set to a path (the shipped mode's checkpoints), the first assignment of each
+    paths: dict[str, str] = {}
+    for name, value in re.findall(r"(?:^|[;\s])(\w+)=([\w./-]+\.pt)(?=[;\s]|$)", text, re.M):
+        paths.setdefault(name, value)
+    text = re.sub(r"\$\{(\w+):\+([^}]*)\}", lambda m: m.group(2) if m.group(1) in paths else "", text)
+    for name, value in paths.items():
+        text = text.replace(f'"${name}"', value).replace(f"${name}", value)
     text = text.replace('"$out"', MAIN_JOB).replace("$out", MAIN_JOB)
     text = re.sub(r"\$\{?\w+\}?", "0", text)
     cmds = []

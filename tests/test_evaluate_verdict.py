@@ -1,11 +1,12 @@
 """The simulation's verdict (does the human walk at this budget?): one line, first in sim_table.md, last in what
 `evaluate.py sim` prints, and repeated by run_smat.sh after the dry run's trial table so the job ends on it."""
 
+import json
 import re
-import subprocess
 from pathlib import Path
 
 import evaluate
+from smat.verdict import verdict_markdown
 from test_evaluate_sim import _figure_runs, falling_run, synthetic_run
 
 ROOT = Path(evaluate.__file__).resolve().parent
@@ -55,13 +56,15 @@ def test_the_table_opens_with_the_verdict_line_run_smat_repeats():
 
 
 def test_run_smat_ends_on_the_verdict_after_the_trial_analysis(tmp_path):
+    """run_smat.sh's last command is `evaluate.py verdict` on its effect result and dry-run log, after the trial
+    analysis; the table it prints ends on one 'Verdict:' line."""
     lines = [ln for ln in (ROOT / "run_smat.sh").read_text().splitlines() if ln.strip() and not ln.startswith("#")]
     trial = next(i for i, ln in enumerate(lines) if ln.startswith("python evaluate.py trial"))
-    grep = next(i for i, ln in enumerate(lines) if "'^Verdict:'" in ln)
-    assert trial < grep == len(lines) - 2 and lines[-1].startswith('echo "done:')
-    assert '"$out/eval/sim_table.md"' in lines[grep]
-    # the pattern run_smat.sh greps finds the line sim_markdown writes (grep itself, as the script runs it)
-    table = tmp_path / "sim_table.md"
-    table.write_text(evaluate.sim_markdown(result(**{"Stage 1": falling_run()})))
-    out = subprocess.run(["grep", "-m1", "^Verdict:", str(table)], capture_output=True, text=True, check=True)
-    assert out.stdout.startswith("Verdict: the human does not walk yet")
+    verdict = next(i for i, ln in enumerate(lines) if ln.startswith("python evaluate.py verdict"))
+    assert trial < verdict and lines[-1].startswith('echo "done')
+    assert '--effect "$out/eval/effect/effect_metrics.json"' in lines[verdict]
+    effect = json.loads((ROOT / "docs/effect_stage4_ramp/effect_metrics.json").read_text())
+    md = verdict_markdown(effect, {"ticks": 1000, "fault_ticks": 0, "states": ["assist"], "seconds": 20.0})
+    verdicts = [ln for ln in md.splitlines() if ln.startswith("Verdict:")]
+    assert len(verdicts) == 1 and md.rstrip().endswith(verdicts[0])
+    assert "| dry run (20 s on simulated motors): fault ticks | 0 of 1000 |" in md

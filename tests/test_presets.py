@@ -177,6 +177,15 @@ def test_a_paper_stage_inherits_the_loaded_checkpoints_env_settings(fast_chain, 
     assert "was trained with qvel_kernel 1" in lines[0]
 
 
+def test_repeated_env_and_weights_flags_merge():
+    m = smat_env.merge_dict_flags
+    assert m(["--env", "a", "1", "--seed", "2", "--env", "b", "2", "--weights", "r_exo", "0", "--env", "c", "-3"]) == \
+        ["--env", "a", "1", "b", "2", "c", "-3", "--seed", "2", "--weights", "r_exo", "0"]
+    assert m(["--env", "a", "1", "--env", "a", "1.0"]) == ["--env", "a", "1", "a", "1.0"]  # the same value: fine
+    with pytest.raises(SystemExit):
+        m(["--env", "a", "1", "--env", "a", "2"])
+
+
 def test_adaptive_learning_rate_moves(fast_chain):
     rows = list(csv.DictReader(open(next((fast_chain / "runs").glob("stage1_gait*/progress.csv")))))
     assert float(rows[-1]["charts/learning_rate"]) != pytest.approx(3e-4)  # x1.5 or /1.5 steps were taken

@@ -1,0 +1,98 @@
+"""The main job's closing verdict: one table of what the shipped (or just trained) checkpoints do, each line against
+the paper's number, read from the files the job wrote (``evaluate.py effect``'s JSON, the dry run's log).
+
+``evaluate.py verdict --effect EFFECT_JSON [--dry-run-log LOG_CSV]`` prints it and writes it as Markdown.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any, Optional
+
+from smat.effect import PAPER_EFFECT, fmt_ci
+from smat.gait_analysis import EvaluationError
+
+WALK_GOAL = 0.9  # walks in at least 9 of 10 deterministic episodes (issue #30's goal)
+
+
+def dry_run_faults(log_csv: Path) -> dict[str, Any]:
+    """Ticks, ticks in the ``fault`` state and the states seen in a deploy_exo.py log (its ``state`` column)."""
+    with open(log_csv, newline="") as f:
+        reader = csv.DictReader(f)
+        if reader.fieldnames is None or "state" not in reader.fieldnames:
+            raise EvaluationError(f"{log_csv}: not a deploy_exo.py log (no 'state' column)")
+        states = [row["state"] for row in reader]
+    return {"ticks": len(states), "fault_ticks": sum(s == "fault" for s in states),
+            "states": sorted(set(states)), "seconds": len(states) * 0.02}
+
+
+def verdict(effect: dict[str, Any], dry_run: Optional[dict[str, Any]] = None) -> tuple[str, list[list[str]]]:
+    """(one-line verdict, table rows [what, measured, paper, mark, met]) from an effect result and a dry-run
+    summary. The marks are issue #30's goals."""
+    conds = effect["conditions"]
+    n = effect["episodes"]
+    rows: list[list[str]] = []
+    smat = conds.get("SMAT")
+    if smat is None:
+        raise EvaluationError("the effect result has no 'SMAT' condition (evaluate.py effect --smat ...)")
+    band = effect["speed_band_m_s"]
+    walks_ok = smat["walks"] >= WALK_GOAL * n
+    rows.append(["Stage 4 walks at 25 N·m (deterministic, 10 s episodes)", f"{smat['walks']}/{n}, falls "
+                 f"{smat['falls']}", "walks (no count)", f">= {WALK_GOAL:.0%}", "yes" if walks_ok else "no"])
+    speed_ok = smat["speed_m_s"]["mean"] is not None and band[0] <= smat["speed_m_s"]["mean"] <= band[1]
+    rows.append(["its speed (m/s)", fmt_ci(smat["speed_m_s"], 2), "1.25 (v*)", f"{band[0]:.2f}–{band[1]:.2f}",
+                 "yes" if speed_ok else "no"])
+    if "Stage 2" in conds:
+        s2 = conds["Stage 2"]
+        rows.append(["Stage 2 human walks (no torque)", f"{s2['walks']}/{n}", "walks", f">= {WALK_GOAL:.0%}",
+                     "yes" if s2["walks"] >= WALK_GOAL * n else "no"])
+        ch = smat["right_four_change_pct_vs_baseline"]
+        met = ch and ch["mean"] is not None and ch["ci"][1] < 0
+        rows.append(["right hip four vs Stage 2 (%)", fmt_ci(ch, 1), f"{PAPER_EFFECT['right_four_change_pct']:.1f}",
+                     "interval < 0", "lower" if met else "not lower"])
+    for ctrl, eff in effect.get("device_effect", {}).items():
+        met = eff["mean"] is not None and eff["ci"][1] < 0
+        rows.append([f"device effect: right hip four vs {ctrl} (%)", fmt_ci(eff, 1), "— (no control in the paper)",
+                     "interval < 0", "lower" if met else "not lower"])
+    prof = smat["u_profile_heel_strike"] or {}
+    peak, at = prof.get("flexion_peak"), prof.get("flexion_peak_pct")
+    peak_ok = bool(peak and at) and 0.7 <= peak["mean"] <= 0.9 and 60 <= at["mean"] <= 80
+    rows.append(["assistance: flexion peak of the cycle-mean û, at % from heel strike",
+                 f"{fmt_ci(peak, 2)} at {fmt_ci(at, 0)}", f"{PAPER_EFFECT['flexion_peak']:.2f} at "
+                 f"{PAPER_EFFECT['flexion_peak_pct']:.0f}", "0.7–0.9 at 60–80 %",
+                 "yes" if peak_ok else "no"])
+    ppf = smat["positive_power_fraction"]
+    ppf_ok = ppf is not None and ppf["mean"] is not None and ppf["mean"] >= 0.88
+    rows.append(["positive-power fraction of the exo's work", fmt_ci(ppf, 2), "0.90", ">= 0.88",
+                 "yes" if ppf_ok else "no"])
+    cut = next((c for label, c in conds.items() if c.get("cut_s") is not None), None)
+    if cut is not None:
+        rows.append([f"device switched off at {cut['cut_s']:g} s (the fault case): walks", f"{cut['walks']}/{n}",
+                     "— (not in the paper)", ">= 80 %", "yes" if cut["walks"] >= 0.8 * n else "no"])
+    if dry_run is not None:
+        ok = dry_run["fault_ticks"] == 0
+        rows.append([f"dry run ({dry_run['seconds']:.0f} s on simulated motors): fault ticks",
+                     f"{dry_run['fault_ticks']} of {dry_run['ticks']}", "—", "0", "yes" if ok else "no"])
+    failed = [r[0] for r in rows if r[4] in ("no", "not lower")]
+    line = ("Verdict: every line meets its mark." if not failed else
+            f"Verdict: {len(rows) - len(failed)} of {len(rows)} lines meet their mark; not met: " + "; ".join(failed)
+            + ".")
+    return line, rows
+
+
+def verdict_markdown(effect: dict[str, Any], dry_run: Optional[dict[str, Any]] = None, source: str = "") -> str:
+    from smat.report import markdown_table
+
+    line, rows = verdict(effect, dry_run)
+    head = "# SMAT: the verdict\n\n" + (f"From {source}.\n\n" if source else "")
+    return (head + markdown_table(["what", "this run [95 % interval]", "paper", "mark", "met"], rows) + "\n" + line
+            + "\n")
+
+
+def load_effect(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise EvaluationError(f"no effect result at {path}: run `python evaluate.py effect ...` first") from None
