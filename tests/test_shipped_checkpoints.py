@@ -52,3 +52,35 @@ def test_each_shipped_stage_was_trained_from_the_shipped_stage_before():
                                            "global_step": before["global_step"]}, (stage, ckpt.get("loaded_from"))
         if stage == 3:
             assert all(torch.equal(v, before["human"][k]) for k, v in ckpt["human"].items())
+
+
+def _numbers_match(a, b, path="") -> list[str]:
+    """Where two JSON trees differ: floats beyond a relative 1e-6, anything else unequal."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        if set(a) != set(b):
+            return [f"{path}: keys {sorted(set(a) ^ set(b))}"]
+        return [d for k in a for d in _numbers_match(a[k], b[k], f"{path}.{k}")]
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return [f"{path}: {len(a)} items against {len(b)}"]
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _numbers_match(x, y, f"{path}[{i}]")]
+    if isinstance(a, float) or isinstance(b, float):
+        return [] if a == pytest.approx(b, rel=1e-6, abs=1e-9) else [f"{path}: {a} against {b}"]
+    return [] if a == b else [f"{path}: {a!r} against {b!r}"]
+
+
+def test_the_shipped_walking_sim_docs_are_what_the_code_produces(tmp_path, monkeypatch):
+    """docs/walking_sim/ (the README quotes its numbers) is what its committed command writes today:
+    `python evaluate.py sim --stage1 checkpoints/stage1.pt --stage2 checkpoints/stage2.pt --out-dir docs/walking_sim`
+    rerun here into a temporary folder; every number equal (deterministic policies, named seeds)."""
+    import json
+
+    import evaluate
+
+    monkeypatch.chdir(ROOT)  # the recorded checkpoint paths are relative to the repository
+    assert evaluate.main(["sim", "--stage1", "checkpoints/stage1.pt", "--stage2", "checkpoints/stage2.pt",
+                          "--out-dir", str(tmp_path)]) == 0
+    fresh = json.loads((tmp_path / "sim_metrics.json").read_text())
+    shipped = json.loads((ROOT / "docs" / "walking_sim" / "sim_metrics.json").read_text())
+    problems = _numbers_match(fresh, shipped)
+    assert not problems, "docs/walking_sim is stale (rerun its command):\n" + "\n".join(problems[:20])
