@@ -292,6 +292,13 @@ def reads_and_writes(script, args):
             reads += o.get("--policy", [])  # --root is the reader's own copy of the dataset
         elif job == "curves":
             reads += rest
+        elif job == "effect":
+            reads += [v for f in ("--smat", "--stage2", "--control-b", "--control-f") for v in o.get(f, [])]
+            for cond in o.get("--condition", []):
+                human, *opts = cond.split("=", 1)[-1].split(",")
+                reads += [human] + [x.split("=", 1)[1] for x in opts if x.startswith("exo=") and x != "exo=none"]
+        elif job == "verdict":
+            reads += o.get("--effect", []) + o.get("--dry-run-log", [])
         writes += o.get("--out-dir", []) + o.get("--out", [])
     elif name == "bench_train.py":
         reads += o.get("--checkpoint", []) + [v.split("=", 1)[-1] for v in o.get("--run", [])]
@@ -301,7 +308,8 @@ def reads_and_writes(script, args):
             reads += o["--export"]
             writes.append(first("--policy", "exo_policy.npz"))
         elif first("--controller", "policy") == "policy" and "--calibrate" not in o:
-            reads.append(first("--policy", "exo_policy.npz"))
+            # without --policy, in a clone: the shipped export (deploy_exo.DEFAULT_POLICIES' first that exists)
+            reads.append(first("--policy", "checkpoints/exo_policy.npz"))
         writes += o.get("--log", [])
     elif name == "bench_deploy.py":
         reads += o.get("--policy", [])
@@ -423,6 +431,7 @@ def run(script, args, cwd):
 def test_readme_uses_run_on_a_tiny_main_job(chain, tmp_path):
     out = tmp_path / MAIN_JOB
     out.mkdir()
+    (tmp_path / "checkpoints").symlink_to(ROOT / "checkpoints")  # the uses start from the shipped checkpoints
     for n in range(1, 5):
         shutil.copy(chain / f"stage{n}.pt", out / f"stage{n}.pt")
     export = [c for c in main_job_commands() if Path(c[0]).name == "deploy_exo.py" and "--export" in c[1]]

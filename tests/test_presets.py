@@ -528,11 +528,16 @@ def test_exo_bound_loss_is_zero_inside_the_clip_and_quadratic_past_it():
 
 
 def test_exo_bound_coef_default_is_bitwise_off_and_its_value_pulls_the_exo_mean_inside(tmp_path):
-    """Stage 4 from the shipped Stage 3, whose pi_e's mean sits far past the clip (mean |mean| 3.6): the
-    default trains the very same weights as an explicit 0, and a large coefficient lowers the bound loss of
-    the updated pi_e on the same rollout (the penalty reaches the loss); Stage 3 records it too."""
+    """Stage 4 from a Stage 3 whose pi_e's mean sits far past the clip (the earlier fast-preset Stage 3's: mean
+    |mean| 3.6; made here from the shipped Stage 3 by setting pi_e's output to +-3.6): the default trains the very
+    same weights as an explicit 0, and a large coefficient lowers the bound loss of the updated pi_e on the same
+    rollout (the penalty reaches the loss); Stage 3 records it too."""
+    saturated = load(ROOT / "checkpoints" / "stage3.pt")
+    saturated["exo"]["mean_net.4.weight"] = torch.zeros_like(saturated["exo"]["mean_net.4.weight"])
+    saturated["exo"]["mean_net.4.bias"] = torch.tensor([3.6, -3.6])
+    torch.save(saturated, tmp_path / "stage3_saturated.pt")
     common = ["--preset", "fast", *TINY, "--lr-schedule", "constant", "--learning-rate", "1e-3", "--update-epochs",
-              "20", "--run-dir", tmp_path / "runs", "--load", ROOT / "checkpoints" / "stage3.pt"]
+              "20", "--run-dir", tmp_path / "runs", "--load", tmp_path / "stage3_saturated.pt"]
     for name, extra in (("default", []), ("zero", ["--exo-bound-coef", "0"]), ("bound", ["--exo-bound-coef", "100"])):
         run_script("stage4_coadapt", *common, *extra, "--save", tmp_path / f"{name}.pt", "--run-name", name,
                    cwd=tmp_path)
@@ -541,7 +546,7 @@ def test_exo_bound_coef_default_is_bitwise_off_and_its_value_pulls_the_exo_mean_
     assert ckpt["default"]["args"]["exo_bound_coef"] == 0.0 and ckpt["bound"]["args"]["exo_bound_coef"] == 100.0
     logged = {n: next(csv.DictReader(open(tmp_path / "runs" / n / "progress.csv"))) for n in ("zero", "bound")}
     before = float(logged["zero"]["exo/bound_loss"])
-    assert float(logged["zero"]["exo/mean_abs_mean"]) > 1.5 and before > 0.5  # where the shipped Stage 3 left it
+    assert float(logged["zero"]["exo/mean_abs_mean"]) > 1.5 and before > 0.5  # far past the clip
     assert float(logged["bound"]["exo/bound_loss"]) < 0.5 * before, logged
 
 

@@ -48,8 +48,11 @@ def test_each_shipped_stage_was_trained_from_the_shipped_stage_before():
     assert stages == list(range(1, len(stages) + 1)), stages  # no gap in the chain
     for stage in stages[1:]:
         ckpt, before = load(stage), load(stage - 1)
-        assert ckpt.get("loaded_from") == {"path": f"checkpoints/stage{stage - 1}.pt", "stage": stage - 1,
-                                           "global_step": before["global_step"]}, (stage, ckpt.get("loaded_from"))
+        source = ckpt.get("loaded_from") or {}
+        assert source.get("stage") == stage - 1 and source.get("global_step") == before["global_step"], (stage, source)
+        # the shipped Stage N itself, or the committed copy of it its run loaded (checkpoints/chain_seed1/...)
+        shipped = ROOT / "checkpoints" / f"stage{stage - 1}.pt"
+        assert (ROOT / source["path"]).read_bytes() == shipped.read_bytes(), (stage, source)
         if stage == 3:
             assert all(torch.equal(v, before["human"][k]) for k, v in ckpt["human"].items())
 
