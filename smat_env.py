@@ -1739,6 +1739,9 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
         usage_error(f"--saturation-frac must be in [0, 1), got {saturation}")
     for name in ("tau_max_nm", "exo_reward", "exo_torque_scale"):  # Stage 3/4 flags that go straight into StageConfig
         if hasattr(args, name):
+            if name in env:  # both would reach the env: one clear line instead of a TypeError at the env's start
+                usage_error(f"--env {name}: this stage sets it with its own flag --{name.replace('_', '-')}; "
+                            f"give that instead")
             settings[name] = getattr(args, name)
     try:  # the environment settings themselves (e.g. tau_max above the motor's peak)
         stage_config(stage, weights=args.weights, **settings)

@@ -325,37 +325,27 @@ def merge_dict_flags(argv: list[str]) -> list[str]:
     (``--env a 1 --env b 2`` -> ``--env a 1 b 2``), since tyro keeps only the last; the same key given twice
     with different values is a usage error naming it."""
     out: list[str] = []
-    first: dict[str, int] = {}  # flag -> index in out where its KEY VALUE pairs end
-    seen: dict[str, dict[str, str]] = {}
+    pairs: dict[str, list[str]] = {}  # flag -> its KEY VALUE tokens, all occurrences together
     i = 0
     while i < len(argv):
         arg = argv[i]
+        i += 1
         if arg not in DICT_FLAGS:
             out.append(arg)
-            i += 1
             continue
-        j = i + 1
+        j = i
         while j < len(argv) and not argv[j].startswith("--"):
             j += 1
-        pairs = argv[i + 1:j]
-        for key, value in zip(pairs[0::2], pairs[1::2]):
-            old = seen.setdefault(arg, {}).get(key)
-            if old is not None and not _same_value(old, value):
-                usage_error(f"{arg} {key} is given twice, as {old} and {value}: give it once")
-            seen[arg][key] = value
-        if arg in first:
-            at = first[arg]
-            out[at:at] = pairs
-            for flag in first:
-                if first[flag] >= at and flag != arg:
-                    first[flag] += len(pairs)
-            first[arg] += len(pairs)
-        else:
-            out.append(arg)
-            out.extend(pairs)
-            first[arg] = len(out)
+        given = dict(zip(pairs.get(arg, [])[0::2], pairs.get(arg, [])[1::2]))
+        for key, value in zip(argv[i:j:2], argv[i + 1:j:2]):
+            if key in given and not _same_value(given[key], value):
+                usage_error(f"{arg} {key} is given twice, as {given[key]} and {value}: give it once")
+            given[key] = value
+        if arg not in pairs:
+            out.append(arg)  # the flag stays where it first came; its pairs are filled in below
+        pairs.setdefault(arg, []).extend(argv[i:j])
         i = j
-    return out
+    return [t for arg in out for t in ([arg, *pairs[arg]] if arg in pairs else [arg])]
 
 
 def _same_value(a: str, b: str) -> bool:

@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 from typing import Any, Optional
 
+from exo_device.contract import CONTROL_DT_S
 from smat.effect import PAPER_EFFECT, fmt_ci
 from smat.gait_analysis import EvaluationError
 
@@ -18,14 +19,15 @@ WALK_GOAL = 0.9  # walks in at least 9 of 10 deterministic episodes (issue #30's
 
 
 def dry_run_faults(log_csv: Path) -> dict[str, Any]:
-    """Ticks, ticks in the ``fault`` state and the states seen in a deploy_exo.py log (its ``state`` column)."""
+    """Ticks, ticks in the ``fault`` state, the states seen and the seconds (ticks x the 50 Hz period) of a
+    deploy_exo.py log (its ``state`` column)."""
     with open(log_csv, newline="") as f:
         reader = csv.DictReader(f)
         if reader.fieldnames is None or "state" not in reader.fieldnames:
             raise EvaluationError(f"{log_csv}: not a deploy_exo.py log (no 'state' column)")
         states = [row["state"] for row in reader]
     return {"ticks": len(states), "fault_ticks": sum(s == "fault" for s in states),
-            "states": sorted(set(states)), "seconds": len(states) * 0.02}
+            "states": sorted(set(states)), "seconds": len(states) * CONTROL_DT_S}
 
 
 def verdict(effect: dict[str, Any], dry_run: Optional[dict[str, Any]] = None) -> tuple[str, list[list[str]]]:

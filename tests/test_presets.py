@@ -182,8 +182,19 @@ def test_repeated_env_and_weights_flags_merge():
     assert m(["--env", "a", "1", "--seed", "2", "--env", "b", "2", "--weights", "r_exo", "0", "--env", "c", "-3"]) == \
         ["--env", "a", "1", "b", "2", "c", "-3", "--seed", "2", "--weights", "r_exo", "0"]
     assert m(["--env", "a", "1", "--env", "a", "1.0"]) == ["--env", "a", "1", "a", "1.0"]  # the same value: fine
-    with pytest.raises(SystemExit):
-        m(["--env", "a", "1", "--env", "a", "2"])
+    for twice in (["--env", "a", "1", "--env", "a", "2"], ["--env", "a", "1", "a", "2"]):
+        with pytest.raises(SystemExit):
+            m(twice)
+
+
+@pytest.mark.parametrize("name", ["tau_max_nm", "exo_torque_scale"])
+def test_an_env_setting_with_its_own_flag_is_one_error_line(tmp_path, name):
+    """--env tau_max_nm / exo_torque_scale in Stage 4 would reach the env twice (its own flag too): refused."""
+    proc = run_script("stage4_coadapt", *TINY, "--env", name, "0", "--save", tmp_path / "s.pt", "--run-dir",
+                      tmp_path / "runs", cwd=tmp_path, check=False)
+    flag = "--" + name.replace("_", "-")
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+        f"error: --env {name}: this stage sets it with its own flag {flag}; give that instead"], proc.stderr
 
 
 def test_adaptive_learning_rate_moves(fast_chain):
