@@ -115,8 +115,16 @@ import deploy_exo
 
 code = deploy_exo.main(sys.argv[1:])
 root = Path(deploy_exo.__file__).resolve().parent
-print("project modules loaded:", sorted(name for name, m in list(sys.modules.items())
-                                        if root in Path(getattr(m, "__file__", None) or "/").resolve().parents))
+# A virtual environment may live inside the repository (CI makes .venv there): its packages are not the project's.
+venv = Path(sys.prefix).resolve()
+
+
+def is_project(m):
+    parents = Path(getattr(m, "__file__", None) or "/").resolve().parents
+    return root in parents and venv not in parents
+
+
+print("project modules loaded:", sorted(name for name, m in list(sys.modules.items()) if is_project(m)))
 sys.exit(code)
 """
 DEVICE_MODULES = ["deploy_exo", "exo_device", "exo_device.contract", "exo_device.operator", "exo_device.realtime_loop",
