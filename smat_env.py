@@ -43,6 +43,7 @@ import atexit
 import contextlib
 import copy
 import dataclasses
+import hashlib
 import io
 import math
 import multiprocessing as mp
@@ -616,7 +617,56 @@ def _load_human_spec() -> mujoco.MjSpec:
         return myo_sim.load_spec("myolegs26")
 
 
+MODEL_CACHE_VAR = "SMAT_MODEL_CACHE"  # the folder of compiled models; "0" compiles every time
+
+
+def model_cache_path(exo_attached: bool, leg_self_collision: bool = True) -> Optional[Path]:
+    """Where ``build_model`` keeps this model compiled (an MJB file), or None when ``$SMAT_MODEL_CACHE`` is 0.
+
+    Compiling from the spec takes ~2 s of CPU (mostly MuJoCo deleting ~1,100 unused elements one by one), paid
+    by every process that builds an env: each training start, each env worker, each evaluation. The file name
+    is a hash of everything the compiled model depends on: MuJoCo's version, this file (build_model's code),
+    assets/ and myo_sim's model files, and the two switches; anything else changed, a new file is compiled.
+    Default folder: ``$XDG_CACHE_HOME/smat`` (``~/.cache/smat``)."""
+    where = os.environ.get(MODEL_CACHE_VAR, "")
+    if where == "0":
+        return None
+    folder = Path(where) if where else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "smat"
+    key = hashlib.sha256(f"mujoco {mujoco.__version__} exo {bool(exo_attached)} legs {bool(leg_self_collision)}"
+                         .encode())
+    key.update(Path(__file__).read_bytes())
+    myo_root = Path(myo_sim.__file__).resolve().parent
+    for root in (ASSETS_DIR, myo_root):
+        for f in sorted(p for p in root.rglob("*") if p.is_file() and "__pycache__" not in p.parts):
+            key.update(f"{f.relative_to(root)} {f.stat().st_size}".encode())
+            if f.suffix in (".py", ".xml"):  # the meshes are large: their names and sizes stand for them
+                key.update(f.read_bytes())
+    return folder / f"model_{key.hexdigest()[:24]}.mjb"
+
+
 def build_model(exo_attached: bool, leg_self_collision: bool = True) -> mujoco.MjModel:
+    """The compiled model of ``compile_model``, read from its MJB file when one is cached (``model_cache_path``).
+
+    A file that cannot be read is compiled again; one that cannot be written (a read-only home) is not kept."""
+    path = model_cache_path(exo_attached, leg_self_collision)
+    if path is not None and path.is_file():
+        try:
+            return mujoco.MjModel.from_binary_path(str(path))
+        except (ValueError, OSError):  # a truncated or foreign file: compile below and replace it
+            pass
+    model = compile_model(exo_attached, leg_self_collision)
+    if path is not None:
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            mujoco.mj_saveModel(model, str(tmp), None)
+            os.replace(tmp, path)  # atomic: env workers starting together never read a half-written file
+        except OSError:
+            tmp.unlink(missing_ok=True)
+    return model
+
+
+def compile_model(exo_attached: bool, leg_self_collision: bool = True) -> mujoco.MjModel:
     """Compile myolegs26 with a walkable scene and, if ``exo_attached``, the hip exoskeleton.
 
     Scene fix (SPEC Sec. 2): the shipped floor plane sits at z = -0.4 and the model stands on an invisible

@@ -1,10 +1,21 @@
 """Shared test setup: the repository root on sys.path (tests import smat_env, the stage scripts, deploy_exo,
-evaluate), EGL for offscreen rendering, and the session fixture ``chain``: tiny Stage 1 -> 4 checkpoints
-plus the ablation checkpoints, trained once and used by the training and evaluation tests."""
+evaluate), EGL for offscreen rendering, ``run_script`` / ``run_python`` (a script's command line, run the way
+``python X.py ...`` runs it), and the session fixture ``chain``: tiny Stage 1 -> 4 checkpoints plus the ablation
+checkpoints, trained once and used by the training and evaluation tests.
 
+``run_python`` runs a script as ``__main__`` inside the test process (runpy, with its argv, working directory,
+stdout, stderr, warnings and exit status as a ``python X.py`` process would have them) unless the test needs a
+process of its own (other environment variables, a launcher such as torchrun, ``in_subprocess=True``): a tiny
+training run then costs its one PPO iteration, not ~7 s of importing torch and compiling the model again."""
+
+import contextlib
+import io
 import os
+import runpy
 import subprocess
 import sys
+import traceback
+import warnings
 from pathlib import Path
 
 import pytest
@@ -21,11 +32,68 @@ if str(ROOT) not in sys.path:
 TINY = ["--num-envs", "2", "--num-steps", "32", "--total-timesteps", "64", "--env-workers", "0"]
 
 
-def run_script(name, *args, cwd, check=True, env_extra=None, module_runner=None):
+WARNING_FILTERS = list(warnings.filters)  # Python's own, as a fresh interpreter has them (before pytest's)
+
+
+def _exit_status(code, err):
+    """The exit status of ``sys.exit(code)`` as the interpreter gives it (a message goes to stderr, status 1)."""
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code
+    print(code, file=err)
+    return 1
+
+
+def _run_in_process(script, args, cwd):
+    """``python script *args`` in this process: a fresh ``__main__`` namespace, the project's modules already
+    imported (and their compiled models cached), everything the script changes in the process put back."""
+    cmd = [sys.executable, str(script), *args]
+    out, err = io.StringIO(), io.StringIO()
+    saved_argv, saved_cwd, saved_threads = sys.argv, os.getcwd(), torch.get_num_threads()
+    saved_main = sys.modules.get("__main__")
+    try:
+        os.chdir(cwd)
+        sys.argv = [str(script), *args]
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings():
+            warnings.filters[:] = WARNING_FILTERS
+            warnings.showwarning = lambda m, c, f, n, line=None: err.write(warnings.formatwarning(m, c, f, n, line))
+            try:
+                runpy.run_path(str(script), run_name="__main__")
+                code = 0
+            except SystemExit as stop:
+                code = _exit_status(stop.code, err)
+            except KeyboardInterrupt:
+                raise
+            except BaseException:  # an uncaught exception: its traceback on stderr, status 1
+                traceback.print_exc(file=err)
+                code = 1
+    finally:
+        sys.argv = saved_argv
+        os.chdir(saved_cwd)
+        torch.set_num_threads(saved_threads)
+        if saved_main is not None:
+            sys.modules["__main__"] = saved_main
+    return subprocess.CompletedProcess(cmd, code, out.getvalue(), err.getvalue())
+
+
+def run_python(script, *args, cwd, env_extra=None, module_runner=None, in_subprocess=False, timeout=600):
+    """``python script *args`` from ``cwd``, as a CompletedProcess (returncode, stdout, stderr). In this process
+    unless ``env_extra``, ``module_runner`` (a launcher such as torchrun) or ``in_subprocess`` asks for one."""
+    args = [str(a) for a in args]
+    if env_extra is None and module_runner is None and not in_subprocess:
+        return _run_in_process(Path(script), args, cwd)
     env = dict(os.environ, PYTHONPATH=str(ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     env.update(env_extra or {})
-    cmd = (module_runner or [sys.executable]) + [str(ROOT / f"{name}.py"), *map(str, args)]
-    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    cmd = (module_runner or [sys.executable]) + [str(script), *args]
+    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout,
+                          stdin=subprocess.DEVNULL)
+
+
+def run_script(name, *args, cwd, check=True, env_extra=None, module_runner=None, in_subprocess=False):
+    """A project script (``name``.py at the repository root) run by ``run_python``; ``check``: fail unless 0."""
+    proc = run_python(ROOT / f"{name}.py", *args, cwd=cwd, env_extra=env_extra, module_runner=module_runner,
+                      in_subprocess=in_subprocess)
     if check and proc.returncode != 0:
         raise AssertionError(f"{name} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
     return proc

@@ -478,3 +478,29 @@ def test_vec_env_shared_mjdata_is_bitwise_separate_envs():
     np.testing.assert_array_equal(got[0], want[0])
     for g, w in zip(got[1:], want[1:]):
         np.testing.assert_array_equal(g, w)
+
+
+def test_the_compiled_model_cache_is_the_compiled_model(tmp_path, monkeypatch):
+    """build_model keeps its compile in $SMAT_MODEL_CACHE: the cached file steps bitwise like a fresh compile, a
+    damaged file is compiled again and replaced, each switch has a file of its own, and 0 keeps nothing."""
+    monkeypatch.setenv(se.MODEL_CACHE_VAR, str(tmp_path / "cache"))
+    path = se.model_cache_path(False)
+    assert path.parent == tmp_path / "cache" and path != se.model_cache_path(False, leg_self_collision=False) \
+        and path != se.model_cache_path(True)
+    fresh = se.build_model(False)  # compiles and writes the file
+    assert path.is_file() and [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary file left
+    cached = se.build_model(False)
+
+    def rollout(model):
+        data, rng, qpos = mujoco.MjData(model), np.random.default_rng(0), []
+        for _ in range(100):
+            data.ctrl[:] = rng.uniform(0.0, 1.0, model.nu)
+            mujoco.mj_step(model, data)
+            qpos.append(data.qpos.copy())
+        return np.array(qpos)
+
+    assert cached.names == fresh.names and np.array_equal(rollout(cached), rollout(fresh))
+    path.write_bytes(b"not a model")
+    assert se.build_model(False).nbody == fresh.nbody and path.stat().st_size > 1000  # compiled again, replaced
+    monkeypatch.setenv(se.MODEL_CACHE_VAR, "0")
+    assert se.model_cache_path(False) is None
