@@ -92,7 +92,8 @@ STATUS_EVERY_S = 1.0  # the status line: at most this often, so a terminal can b
 
 
 def _fmt_pair(values: Sequence[float], fmt: str) -> str:
-    return " ".join(f"{side} {'--' if not math.isfinite(v) else format(v, fmt)}" for side, v in zip("RL", values))
+    """Right and left as ``R/L`` wants them: ``+0.8/-1.6`` (``--`` for a value not known yet)."""
+    return "/".join("--" if not math.isfinite(v) else format(v, fmt) for v in values)
 
 
 class OperatorDisplay:
@@ -177,10 +178,12 @@ class OperatorDisplay:
                     for s, smp in enumerate(loop.last_samples)]
         speed = [float(cal.sign[s] * smp.speed_dps) if smp else math.nan for s, smp in enumerate(loop.last_samples)]
         angle = np.degrees(loop.hip[:2])  # nan until the standing zero is taken
-        return (f"status {loop.state.value}: torque cmd {_fmt_pair(loop.tau_nm, '+.1f')} N·m, measured "
-                f"{_fmt_pair(measured, '+.1f')} N·m | angle {_fmt_pair(angle, '+.1f')} deg | speed "
-                f"{_fmt_pair(speed, '+.0f')} deg/s | period error max "
-                f"{'--' if not math.isfinite(self._period_error_max_ms) else f'{self._period_error_max_ms:.2f}'} ms")
+        # ~120 columns: each pair is right/left in the hip frame; meas = the motor's current x --kt; the
+        # period error is the largest since the last status line
+        period = '--' if not math.isfinite(self._period_error_max_ms) else f'{self._period_error_max_ms:.2f}'
+        return (f"status {loop.state.value}: R/L torque {_fmt_pair(loop.tau_nm, '+.1f')} N·m meas "
+                f"{_fmt_pair(measured, '+.1f')} | hip {_fmt_pair(angle, '+.1f')} deg {_fmt_pair(speed, '+.0f')} "
+                f"deg/s | period error {period} ms")
 
 
 # --------------------------------------------------------------------------------------------------

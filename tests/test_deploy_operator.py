@@ -132,13 +132,13 @@ def test_status_at_most_once_a_second_with_torque_angle_speed_and_period_error()
     assert what == "status assist"
     # the last tick's numbers: torque 0.5 x 10 N·m (right), -0.5 x 10 (left) commanded; the fake motors report
     # 0 A (measured 0 N·m) and 10 deg/s, which the left side's sign -1 turns into -10 deg/s of hip speed
-    assert "torque cmd R +5.0 L -5.0 N·m, measured R +0.0 L -0.0 N·m" in detail
-    assert "speed R +10 L -10 deg/s" in detail
+    assert detail.startswith("R/L torque +5.0/-5.0 N·m meas +0.0/-0.0 | ")
     angle = np.degrees(loop.hip[:2])
-    assert f"angle R {angle[0]:+.1f} L {angle[1]:+.1f} deg" in detail
+    assert f"| hip {angle[0]:+.1f}/{angle[1]:+.1f} deg +10/-10 deg/s |" in detail
+    assert len(f"{t:8.2f} s  {what}: {detail}") <= 125  # one terminal line (the old layout took 166 columns)
     # the late tick (period 50 ms instead of 20 ms after the 30 ms stall; the scheduler skips the missed
     # slot) is in the third second's maximum only
-    errors = [float(re.search(r"period error max (\S+) ms", dt)[1]) for _, _, dt in status]
+    errors = [float(re.search(r"\| period error (\S+) ms$", dt)[1]) for _, _, dt in status]
     assert errors[0] == pytest.approx(0.0, abs=1e-6) and errors[1] == pytest.approx(0.0, abs=1e-6)
     assert errors[2] == pytest.approx(20.0, abs=0.01)
 
@@ -148,7 +148,7 @@ def test_status_while_zeroing_shows_no_angle_yet():
     loop = offline_loop(out, clock=clock, zero_ticks=60)  # 1.2 s of zero: the first status falls inside it
     drive(loop, clock, 55)
     status = [dt for _, w, dt in parse(out.getvalue()) if w == "status zeroing"]
-    assert len(status) == 1 and "angle R -- L -- deg" in status[0] and "torque cmd R +0.0 L +0.0" in status[0]
+    assert len(status) == 1 and "hip --/-- deg" in status[0] and "R/L torque +0.0/+0.0 N·m" in status[0]
 
 
 def test_a_failing_display_never_stops_the_loop(capsys):
