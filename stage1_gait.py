@@ -158,6 +158,9 @@ class Args:
     change; None: a fresh init, Algorithm 1 line 2)"""
     run_dir: str = "runs"
     """directory for TensorBoard event files and progress.csv"""
+    learning_curve: bool = True
+    """draw learning_curve.png beside progress.csv (every ~2 min and at the end); off: progress.csv and TensorBoard
+    only"""
     run_name: Optional[str] = None
     """this run's folder under --run-dir (None: exp_name__seed__unix-time; with --resume, the checkpoint's, so
     its progress.csv continues)"""
@@ -326,11 +329,6 @@ if __name__ == "__main__":
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     update_threads = args.torch_threads or max(1, cores // local_world)
     env_workers = args.env_workers if args.env_workers is not None else max(1, cores // local_world)
-    if rank == 0:
-        print(f"Stage {STAGE} (human baseline gait): pi_h + V_psi learn | {num_iterations * batch_size:,} steps = "
-              f"{num_iterations} iterations of {args.num_envs} envs x {args.num_steps} steps | backend "
-              f"{args.backend}" + (f" ({env_workers} env workers)" if args.backend == "cpu" else "")
-              + f", learner on {device} | {world} process(es) | {smat_env.preset_summary(args, Args)}", flush=True)
 
     # seeding: identical networks on every process, different environments
     random.seed(args.seed)
@@ -357,9 +355,6 @@ if __name__ == "__main__":
 
     resuming = args.resume and os.path.exists(args.save)
     source = args.save if resuming else args.load  # None: a fresh init
-    if args.resume and not resuming and rank == 0:
-        print(f"--resume: no checkpoint at --save {args.save}; starting "
-              + (f"from --load {args.load}" if args.load else "a fresh run"), flush=True)
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
         if source is not None:  # --resume, or a fork (--load): pi_h, V_psi and their scales go on as trained
             ckpt = smat_env.load_checkpoint(source, expected_stage=STAGE)
@@ -382,9 +377,18 @@ if __name__ == "__main__":
             args.run_name = args.run_name or ckpt["args"].get("run_name")
             args.load = ckpt["args"].get("load")  # the resumed run's own --load, not this invocation's
             start_iteration = global_step // batch_size + 1
-            if rank == 0:
-                print(f"resuming {args.save} at global step {global_step} (iteration {start_iteration})")
-        elif source is not None and rank == 0:
+    # the banner once the checkpoint has loaded: a wrong checkpoint or flag is the only line printed
+    if rank == 0:
+        print(f"Stage {STAGE} (human baseline gait): pi_h + V_psi learn | {num_iterations * batch_size:,} steps = "
+              f"{num_iterations} iterations of {args.num_envs} envs x {args.num_steps} steps | backend "
+              f"{args.backend}" + (f" ({env_workers} env workers)" if args.backend == "cpu" else "")
+              + f", learner on {device} | {world} process(es) | {smat_env.preset_summary(args, Args)}", flush=True)
+        if args.resume and not resuming:
+            print(f"--resume: no checkpoint at --save {args.save}; starting "
+                  + (f"from --load {args.load}" if args.load else "a fresh run"), flush=True)
+        if resuming:
+            print(f"resuming {args.save} at global step {global_step} (iteration {start_iteration})")
+        elif source is not None:
             print(f"loaded {args.load}: a Stage 1 checkpoint at {int(ckpt['global_step']):,} steps; a new Stage 1 "
                   f"run from its pi_h, V_psi and reward scaling (a fresh optimizer; steps counted from 0)", flush=True)
     env_overrides = dict(weights=args.weights, max_episode_steps=args.max_episode_steps,
@@ -398,8 +402,8 @@ if __name__ == "__main__":
 
     args.run_name = args.run_name or f"{args.exp_name}__{args.seed}__{int(time.time())}"
     logger = smat_env.RunLogger(os.path.join(args.run_dir, args.run_name), vars(args), num_iterations,
-                                start_iteration, continue_at_step=global_step if global_step else None
-                                ) if rank == 0 else None
+                                start_iteration, continue_at_step=global_step if global_step else None,
+                                draw_curve=args.learning_curve) if rank == 0 else None
 
     def save_checkpoint(path: str) -> None:
         smat_env.save_checkpoint(path, {

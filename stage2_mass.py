@@ -135,6 +135,9 @@ class Args:
     """continue an interrupted run from the checkpoint at --save"""
     run_dir: str = "runs"
     """directory for TensorBoard event files and progress.csv"""
+    learning_curve: bool = True
+    """draw learning_curve.png beside progress.csv (every ~2 min and at the end); off: progress.csv and TensorBoard
+    only"""
     run_name: Optional[str] = None
     """this run's folder under --run-dir (None: exp_name__seed__unix-time; with --resume, the checkpoint's, so
     its progress.csv continues)"""
@@ -318,12 +321,6 @@ if __name__ == "__main__":
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     update_threads = args.torch_threads or max(1, cores // local_world)
     env_workers = args.env_workers if args.env_workers is not None else max(1, cores // local_world)
-    if rank == 0:
-        print(f"Stage {STAGE} (human adapts to the exo mass, tau_max 0 N m): pi_h + V_psi learn | "
-              f"{num_iterations * batch_size:,} steps = "
-              f"{num_iterations} iterations of {args.num_envs} envs x {args.num_steps} steps | backend "
-              f"{args.backend}" + (f" ({env_workers} env workers)" if args.backend == "cpu" else "")
-              + f", learner on {device} | {world} process(es) | {smat_env.preset_summary(args, Args)}", flush=True)
 
     # seeding: identical networks on every process, different environments
     random.seed(args.seed)
@@ -336,8 +333,6 @@ if __name__ == "__main__":
 
     # Algorithm 1 line 9: load pi_h^(1) (and V_psi); the exo is attached by the Stage 2 env below
     resuming = args.resume and os.path.exists(args.save)
-    if args.resume and not resuming and rank == 0:
-        print(f"--resume: no checkpoint at --save {args.save}; starting from --load {args.load}", flush=True)
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
         ckpt = smat_env.load_checkpoint(args.save if resuming else args.load,
                                         expected_stage=(2,) if resuming else (1, 2))
@@ -357,6 +352,16 @@ if __name__ == "__main__":
         smat_env.load_weights(critic, ckpt["critic"], "critic", source)
         critic_rms = RunningMeanStd((smat_env.CRITIC_OBS_DIM,), clip=args.obs_clip, device=device)
         critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
+    # the banner once the checkpoint has loaded: a wrong checkpoint or flag is the only line printed, and the
+    # banner shows the settings inherited from it
+    if rank == 0:
+        print(f"Stage {STAGE} (human adapts to the exo mass, tau_max 0 N m): pi_h + V_psi learn | "
+              f"{num_iterations * batch_size:,} steps = "
+              f"{num_iterations} iterations of {args.num_envs} envs x {args.num_steps} steps | backend "
+              f"{args.backend}" + (f" ({env_workers} env workers)" if args.backend == "cpu" else "")
+              + f", learner on {device} | {world} process(es) | {smat_env.preset_summary(args, Args)}", flush=True)
+    if args.resume and not resuming and rank == 0:
+        print(f"--resume: no checkpoint at --save {args.save}; starting from --load {args.load}", flush=True)
     human.to(device)
     critic.to(device)
     return_rms = RunningMeanStd((), device=device)  # reward scaling restarts: a new stage (a fork keeps it, below)
@@ -396,7 +401,8 @@ if __name__ == "__main__":
 
     args.run_name = args.run_name or f"{args.exp_name}__{args.seed}__{int(time.time())}"
     logger = smat_env.RunLogger(os.path.join(args.run_dir, args.run_name), vars(args), num_iterations,
-                                start_iteration, continue_at_step=global_step if resuming else None
+                                start_iteration, continue_at_step=global_step if resuming else None,
+                                draw_curve=args.learning_curve
                                 ) if rank == 0 else None
 
     def save_checkpoint(path: str) -> None:

@@ -161,6 +161,9 @@ class Args:
     """continue an interrupted run from the checkpoint at --save"""
     run_dir: str = "runs"
     """directory for TensorBoard event files and progress.csv"""
+    learning_curve: bool = True
+    """draw learning_curve.png beside progress.csv (every ~2 min and at the end); off: progress.csv and TensorBoard
+    only"""
     run_name: Optional[str] = None
     """this run's folder under --run-dir (None: exp_name__seed__unix-time; with --resume, the checkpoint's, so
     its progress.csv continues)"""
@@ -367,13 +370,6 @@ if __name__ == "__main__":
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     update_threads = args.torch_threads or max(1, cores // local_world)
     env_workers = args.env_workers if args.env_workers is not None else max(1, cores // local_world)
-    if rank == 0:
-        learners = " + ".join([n for n, on in (("pi_h", args.learn_human), ("pi_e", args.learn_exo)) if on] + ["V_psi"])
-        print(f"Stage {STAGE} (assistance timing, tau_max {args.tau_max_nm:g} N m): {learners} learn"
-              f"{', pi_h frozen' if args.freeze_human else ''} | {num_iterations * batch_size:,} steps = "
-              f"{num_iterations} iterations of {args.num_envs} envs x {args.num_steps} steps | backend "
-              f"{args.backend}" + (f" ({env_workers} env workers)" if args.backend == "cpu" else "")
-              + f", learner on {device} | {world} process(es) | {smat_env.preset_summary(args, Args)}", flush=True)
 
     # seeding: identical networks on every process, different environments
     random.seed(args.seed)
@@ -386,8 +382,6 @@ if __name__ == "__main__":
 
     # Algorithm 1 line 15: load pi_h^(2) and V_psi, freeze pi_h, re-initialise pi_e (tau_max: the env below)
     resuming = args.resume and os.path.exists(args.save)
-    if args.resume and not resuming and rank == 0:
-        print(f"--resume: no checkpoint at --save {args.save}; starting from --load {args.load}", flush=True)
     with smat_env.exit_on_checkpoint_error():  # a wrong or damaged checkpoint: one clear line
         ckpt = smat_env.load_checkpoint(args.save if resuming else args.load, expected_stage=(3,) if resuming else (2,))
         source = args.save if resuming else args.load
@@ -407,6 +401,17 @@ if __name__ == "__main__":
         critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
         exo = ExoActor(args.exo_log_std_init)  # re-initialised (Algorithm 1 line 15)
         exo_rms = RunningMeanStd((smat_env.EXO_OBS_DIM,), clip=args.obs_clip, device=device)
+    # the banner once the checkpoint has loaded: a wrong checkpoint or flag is the only line printed, and the
+    # banner shows the settings inherited from it
+    if rank == 0:
+        learners = " + ".join([n for n, on in (("pi_h", args.learn_human), ("pi_e", args.learn_exo)) if on] + ["V_psi"])
+        print(f"Stage {STAGE} (assistance timing, tau_max {args.tau_max_nm:g} N m): {learners} learn"
+              f"{', pi_h frozen' if args.freeze_human else ''} | {num_iterations * batch_size:,} steps = "
+              f"{num_iterations} iterations of {args.num_envs} envs x {args.num_steps} steps | backend "
+              f"{args.backend}" + (f" ({env_workers} env workers)" if args.backend == "cpu" else "")
+              + f", learner on {device} | {world} process(es) | {smat_env.preset_summary(args, Args)}", flush=True)
+    if args.resume and not resuming and rank == 0:
+        print(f"--resume: no checkpoint at --save {args.save}; starting from --load {args.load}", flush=True)
     human.to(device)
     exo.to(device)
     critic.to(device)
@@ -450,7 +455,8 @@ if __name__ == "__main__":
 
     args.run_name = args.run_name or f"{args.exp_name}__{args.seed}__{int(time.time())}"
     logger = smat_env.RunLogger(os.path.join(args.run_dir, args.run_name), vars(args), num_iterations,
-                                start_iteration, continue_at_step=global_step if resuming else None
+                                start_iteration, continue_at_step=global_step if resuming else None,
+                                draw_curve=args.learning_curve
                                 ) if rank == 0 else None
 
     def save_checkpoint(path: str) -> None:

@@ -468,11 +468,13 @@ def keep_checkpoint(save: str | os.PathLike, global_step: int, saturated_frac: f
 class RunLogger:
     """TensorBoard event files, ``progress.csv`` (one row per PPO iteration, flushed and fsynced) and a
     learning-curve PNG (``learning_curve.png``, redrawn every ``plot_every_s`` -- or 50x the last drawing's time
-    if that is longer, so drawing never takes more than ~2 % of a run -- and at close) in ``run_dir``,
+    if that is longer, so drawing never takes more than ~2 % of a run -- and at close; not with ``draw_curve=False``)
+    in ``run_dir``,
     and a one-line progress report per iteration on stdout (``iter i/N``, elapsed, ETA, episode seconds)."""
 
     def __init__(self, run_dir: str | os.PathLike, hyperparameters: dict, num_iterations: int = 0,
-                 start_iteration: int = 1, plot_every_s: float = 120.0, continue_at_step: Optional[int] = None) -> None:
+                 start_iteration: int = 1, plot_every_s: float = 120.0, continue_at_step: Optional[int] = None,
+                 draw_curve: bool = True) -> None:
         from torch.utils.tensorboard import SummaryWriter  # tensorboard and torch: only a training run needs them
 
         self.dir = Path(run_dir)
@@ -491,6 +493,7 @@ class RunLogger:
         self._t0 = time.time()
         self._last_plot = self._t0
         self.plot_every_s = plot_every_s
+        self.draw_curve = draw_curve  # False (--no-learning-curve): progress.csv and TensorBoard only
         self._plot_cost_s = 0.0
         self._title = str(hyperparameters.get("exp_name", ""))
 
@@ -526,7 +529,7 @@ class RunLogger:
               f"{g('episode/forward_speed_m_s'):.2f} m/s | approx_kl {g('losses/approx_kl'):.4f} | "
               f"clipfrac {g('losses/clipfrac'):.3f} | explained_var {g('losses/explained_variance'):.3f}",
               flush=True)
-        if time.time() - self._last_plot >= max(self.plot_every_s, 50.0 * self._plot_cost_s):
+        if self.draw_curve and time.time() - self._last_plot >= max(self.plot_every_s, 50.0 * self._plot_cost_s):
             self.plot()
 
     def plot(self) -> None:
@@ -544,7 +547,7 @@ class RunLogger:
     def close(self) -> None:
         self.writer.close()
         self._csv.close()
-        if self._columns is not None:
+        if self._columns is not None and self.draw_curve:
             self.plot()
 
 
