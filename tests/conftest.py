@@ -29,7 +29,11 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-TINY = ["--num-envs", "2", "--num-steps", "32", "--total-timesteps", "64", "--env-workers", "0"]
+# One PPO iteration of 2 envs x 32 steps. Drawing learning_curve.png is most of such a run's time (~1 s of
+# matplotlib against ~0.5 s of PPO), so the tiny runs skip it; the chain fixture's runs draw theirs, and
+# test_chain_writes_versioned_checkpoints checks them.
+TINY_WITH_CURVE = ["--num-envs", "2", "--num-steps", "32", "--total-timesteps", "64", "--env-workers", "0"]
+TINY = TINY_WITH_CURVE + ["--no-learning-curve"]
 
 
 WARNING_FILTERS = list(warnings.filters)  # Python's own, as a fresh interpreter has them (before pytest's)
@@ -46,20 +50,25 @@ def _exit_status(code, err):
 
 
 def _run_in_process(script, args, cwd):
-    """``python script *args`` in this process: a fresh ``__main__`` namespace, the project's modules already
-    imported (and their compiled models cached), everything the script changes in the process put back."""
-    cmd = [sys.executable, str(script), *args]
+    """``python script *args`` in this process (``script`` a path, or ``["-m", module]``): a fresh ``__main__``
+    namespace, the project's modules already imported (and their compiled models cached), everything the script
+    changes in the process put back."""
+    module = script[1] if isinstance(script, (list, tuple)) else None
+    cmd = [sys.executable, *(script if module else [str(script)]), *args]
     out, err = io.StringIO(), io.StringIO()
     saved_argv, saved_cwd, saved_threads = sys.argv, os.getcwd(), torch.get_num_threads()
     saved_main = sys.modules.get("__main__")
     try:
         os.chdir(cwd)
-        sys.argv = [str(script), *args]
+        sys.argv = [module or str(script), *args]
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings():
             warnings.filters[:] = WARNING_FILTERS
             warnings.showwarning = lambda m, c, f, n, line=None: err.write(warnings.formatwarning(m, c, f, n, line))
             try:
-                runpy.run_path(str(script), run_name="__main__")
+                if module:
+                    runpy.run_module(module, run_name="__main__", alter_sys=True)
+                else:
+                    runpy.run_path(str(script), run_name="__main__")
                 code = 0
             except SystemExit as stop:
                 code = _exit_status(stop.code, err)
@@ -78,14 +87,16 @@ def _run_in_process(script, args, cwd):
 
 
 def run_python(script, *args, cwd, env_extra=None, module_runner=None, in_subprocess=False, timeout=600):
-    """``python script *args`` from ``cwd``, as a CompletedProcess (returncode, stdout, stderr). In this process
-    unless ``env_extra``, ``module_runner`` (a launcher such as torchrun) or ``in_subprocess`` asks for one."""
+    """``python script *args`` from ``cwd``, as a CompletedProcess (returncode, stdout, stderr); ``script`` a path
+    or ``["-m", "package.module"]``. In this process unless ``env_extra``, ``module_runner`` (a launcher such as
+    torchrun) or ``in_subprocess`` asks for one."""
     args = [str(a) for a in args]
+    script = list(script) if isinstance(script, (list, tuple)) else Path(script)
     if env_extra is None and module_runner is None and not in_subprocess:
-        return _run_in_process(Path(script), args, cwd)
+        return _run_in_process(script, args, cwd)
     env = dict(os.environ, PYTHONPATH=str(ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     env.update(env_extra or {})
-    cmd = (module_runner or [sys.executable]) + [str(script), *args]
+    cmd = (module_runner or [sys.executable]) + (script if isinstance(script, list) else [str(script)]) + args
     return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout,
                           stdin=subprocess.DEVNULL)
 
@@ -107,7 +118,7 @@ def load(path):
 def chain(tmp_path_factory):
     """Stage 1 -> 2 -> 3 -> 4 at a tiny budget (one PPO iteration each), plus the ablation checkpoints."""
     d = tmp_path_factory.mktemp("chain")
-    common = TINY + ["--run-dir", d / "runs"]
+    common = TINY_WITH_CURVE + ["--run-dir", d / "runs"]
     run_script("stage1_gait", *common, "--save", d / "stage1.pt", cwd=d)
     run_script("stage2_mass", *common, "--load", d / "stage1.pt", "--save", d / "stage2.pt", cwd=d)
     run_script("stage3_exo", *common, "--load", d / "stage2.pt", "--save", d / "stage3.pt", cwd=d)

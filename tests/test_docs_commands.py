@@ -36,6 +36,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from conftest import run_python
+
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 MAIN_JOB = "smat_run"  # run_smat.sh's default OUT
@@ -423,9 +425,9 @@ def shortened(script, args):
 
 
 def run(script, args, cwd):
-    env = dict(os.environ, PYTHONPATH=str(ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    return subprocess.run([sys.executable, *python_argv(script), *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=300, stdin=subprocess.DEVNULL)
+    """``python script args`` as a process would run it (conftest.run_python: in this process, a fresh __main__)."""
+    argv = python_argv(script)
+    return run_python(argv if argv[0] == "-m" else argv[0], *args, cwd=cwd)
 
 
 def test_readme_uses_run_on_a_tiny_main_job(chain, tmp_path):

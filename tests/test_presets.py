@@ -292,7 +292,7 @@ def test_signal_to_the_process_group_stops_once_with_the_resume_hint(tmp_path):
     """``timeout -s INT`` signals the process and then its group: one stop, the checkpoint kept, the hint."""
     save = tmp_path / "stage1.pt"
     cmd = [sys.executable, str(ROOT / "stage1_gait.py"), "--num-envs", "2", "--num-steps", "32",
-           "--total-timesteps", "6400000", "--env-workers", "1", "--update-epochs", "1",
+           "--total-timesteps", "6400000", "--env-workers", "1", "--update-epochs", "1", "--no-learning-curve",
            "--run-dir", str(tmp_path / "runs"), "--save", str(save)]
     proc = subprocess.Popen(cmd, cwd=tmp_path, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -416,7 +416,7 @@ def test_pose_error_curriculum_moves_the_threshold_in_the_training_env(tmp_path)
     """stage1_gait.py --pose-error-start moves the threshold linearly to --env max_joint_error_rad; the
     rollouts (in a worker process) feel it: at 0.05 rad episodes last a few steps."""
     common = ["--num-envs", "2", "--num-steps", "32", "--total-timesteps", "192", "--env-workers", "1",
-              "--run-dir", tmp_path / "runs"]
+              "--no-learning-curve", "--run-dir", tmp_path / "runs"]
     run_script("stage1_gait", *common, "--run-name", "curr", "--save", tmp_path / "curr.pt",
                "--pose-error-start", "0.05", "--pose-error-steps", "128", cwd=tmp_path)
     run_script("stage1_gait", *common, "--run-name", "off", "--save", tmp_path / "off.pt", cwd=tmp_path)
@@ -588,7 +588,8 @@ def test_tau_max_ramp_rises_in_the_training_env(fast_chain, tmp_path):
     """stage4_coadapt.py --tau-max-start raises the effective limit linearly to --tau-max-nm; the worker
     process's envs get it (the critic's tau_max input, recorded by the rollout, follows)."""
     run_script("stage4_coadapt", "--preset", "fast", "--num-envs", "2", "--num-steps", "32", "--total-timesteps",
-               "192", "--env-workers", "1", "--run-dir", tmp_path / "runs", "--run-name", "ramp", "--load",
+               "192", "--env-workers", "1", "--no-learning-curve", "--run-dir", tmp_path / "runs", "--run-name", "ramp",
+               "--load",
                fast_chain / "stage3.pt", "--save", tmp_path / "ramp.pt", "--tau-max-start", "6",
                "--tau-max-ramp-steps", "128", cwd=tmp_path)
     rows = list(csv.DictReader(open(tmp_path / "runs" / "ramp" / "progress.csv")))

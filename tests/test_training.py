@@ -285,7 +285,8 @@ def test_interrupt_keeps_the_last_finished_iteration(tmp_path, sig, code):
     and --resume continues from it."""
     save = tmp_path / "stage1.pt"
     args = [str(ROOT / "stage1_gait.py"), "--num-envs", "2", "--num-steps", "32", "--total-timesteps", "6400000",
-            "--env-workers", "1", "--update-epochs", "1", "--run-dir", str(tmp_path / "runs"), "--save", str(save)]
+            "--env-workers", "1", "--update-epochs", "1", "--no-learning-curve", "--run-dir", str(tmp_path / "runs"),
+            "--save", str(save)]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, *args], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)

@@ -210,19 +210,24 @@ def test_autoreset_and_final_obs_bookkeeping():
     env.close()
 
 
-def test_no_overflow_over_200_random_action_steps(warp_envs):
-    env = warp_envs[4]
+def test_no_overflow_over_800_random_action_world_steps():
+    """32 worlds x 25 random control steps (800 world-steps; Warp's CPU device pays per kernel launch, not per
+    world, so this is a sixth of the time of 3 worlds x 200 steps): falls, contacts on the floor and autoresets
+    without an overflow flag or a non-finite state."""
+    worlds = 32
+    env = se.make_vec_env(4, worlds, seed=0, backend="warp", device=DEVICE)
     env.reset(seed=3)
     gen = torch.Generator(device=env.device).manual_seed(0)
     low = torch.as_tensor(env.single_action_space.low, device=env.device)
     high = torch.as_tensor(env.single_action_space.high, device=env.device)
     episodes = 0
-    for _ in range(200):
-        a = low + (high - low) * torch.rand(N, env.adim, generator=gen, device=env.device)
+    for _ in range(25):
+        a = low + (high - low) * torch.rand(worlds, env.adim, generator=gen, device=env.device)
         obs, reward, terminated, truncated, infos = env.step(a)
         episodes += int(infos["_episode"].sum())
     env.check_faults()  # raises on any overflow flag or non-finite state
-    assert episodes > 0, "200 random steps should end some episodes (autoreset exercised)"
+    env.close()
+    assert episodes > 0, "random steps should end some episodes (autoreset exercised)"
     assert all(bool(torch.isfinite(v).all()) for v in obs.values())
 
 
