@@ -174,7 +174,7 @@ def test_a_paper_stage_inherits_the_loaded_checkpoints_env_settings(fast_chain, 
                      "--env", "qvel_kernel", "8", "--run-dir", tmp_path / "runs", cwd=tmp_path, check=False)
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
-    assert "was trained with qvel_kernel 1" in lines[0]
+    assert "was trained with qvel_kernel 1" in lines[0] and out.stdout == "", out.stdout  # no banner before it
 
 
 def test_repeated_env_and_weights_flags_merge():

@@ -164,6 +164,10 @@ def test_checkpoint_errors_say_what_was_expected(chain, tmp_path):
     assert shapes.returncode == 2
     assert "human actor weights do not fit" in shapes.stderr
     assert "expected (256, 145), found (256, 100)" in shapes.stderr
+    # a load-time error is all a run prints: the banner comes once the checkpoint has loaded
+    wrong4 = run_script("stage4_coadapt", *TINY, "--load", chain / "stage1.pt", cwd=tmp_path, check=False)
+    assert wrong4.returncode == 2 and "Stage 1 checkpoint; expected a Stage 2" in wrong4.stderr, wrong4.stderr
+    assert all(p.stdout == "" for p in (wrong, missing, bad, shapes, wrong4)), [p.stdout for p in (wrong, wrong4)]
 
 
 def fork_of(chain, tmp_path, stage, weights):
