@@ -17,7 +17,7 @@
 #   1. the shipped humans walk: bench/bench_train.py walks on checkpoints/stage2.pt and stage4.pt
 #   2. training works: a short Stage 3 from checkpoints/stage2.pt, 3. then a short Stage 4 from it (into $OUT;
 #      a demonstration of the scripts and the hand-off, not a trained exo), their learning curves
-#   4. the evaluation of the shipped checkpoints: evaluate.py effect (Stage 2, SMAT, control (f), the fault
+#   4. the evaluation of the shipped checkpoints: evaluate.py effect (Stage 2, SMAT, controls (f) and (b), the fault
 #      case, the exo on the Stage 2 human at 10 and 15 N m; 30 episodes each), sim and ablation
 #   5. the shipped Stage 4's exo exported for the device, 6. a 20 s dry run of deploy_exo.py with it on
 #      simulated motors, 7. the trial analysis of its log, then the verdict table
@@ -46,7 +46,7 @@ if [ "$fresh" = 1 ]; then again=(--overwrite); else again=(--resume); fi
 mkdir -p "$out/eval"
 t0=$(date +%s)
 # step N/7 with the time so far and an estimate of what is left (the quiet 2-core machine's step times, s)
-est=(30 40 50 240 5 25 10)
+est=(30 40 50 280 5 25 10)
 step() {
   local k=$1; shift
   local left=0 i
@@ -59,6 +59,7 @@ done_already() {  # an evaluation's output exists and FRESH is not set: skip it
 
 if [ "$mode" = shipped ]; then
   stage2=checkpoints/stage2.pt; stage4=checkpoints/stage4.pt; control_f=checkpoints/chain_seed1/control_f/stage4.pt
+  control_b=checkpoints/chain_seed1/control_b/stage4.pt
   step 1 "the shipped humans walk (deterministic, 10 x 10 s each)"
   python bench/bench_train.py walks --checkpoint "$stage2" "$stage4" --episodes 10
   # a short Stage 3 -> 4 into $OUT: the scripts, their logs and the checkpoint hand-off at work (4 iterations
@@ -78,13 +79,13 @@ else
   python stage4_coadapt.py  --total-timesteps "$s4" --load "$out/stage3.pt" --save "$out/stage4.pt" --run-name stage4_coadapt "${common[@]}"
   python evaluate.py curves "$out/runs/stage1_gait" "$out/runs/stage2_mass" "$out/runs/stage3_exo" \
     "$out/runs/stage4_coadapt" --out "$out/eval/learning_curves.png"
-  stage2="$out/stage2.pt"; stage4="$out/stage4.pt"; control_f=""
+  stage2="$out/stage2.pt"; stage4="$out/stage4.pt"; control_f=""; control_b=""
 fi
 
 step 4 "the evaluation: the device effect (30 episodes per condition), sim, ablation"
 if ! done_already "$out/eval/effect/effect_metrics.json"; then
   python evaluate.py effect --smat "$stage4" --stage2 "$stage2" ${control_f:+--control-f "$control_f"} \
-    --out-dir "$out/eval/effect"
+    ${control_b:+--control-b "$control_b"} --out-dir "$out/eval/effect"
 fi
 if ! done_already "$out/eval/sim/sim_metrics.json"; then
   python evaluate.py sim --stage2 "$stage2" --stage4 "$stage4" --out-dir "$out/eval/sim"

@@ -16,6 +16,7 @@ from smat.effect import PAPER_EFFECT, fmt_ci
 from smat.gait_analysis import EvaluationError
 
 WALK_GOAL = 0.9  # walks in at least 9 of 10 deterministic episodes (issue #30's goal)
+EFFECT_GOAL_PCT = -10.0  # the device effect: right hip four at least 10 % below the control (issue #30's goal)
 
 
 def dry_run_faults(log_csv: Path) -> dict[str, Any]:
@@ -55,9 +56,9 @@ def verdict(effect: dict[str, Any], dry_run: Optional[dict[str, Any]] = None) ->
         rows.append(["right hip four vs Stage 2 (%)", fmt_ci(ch, 1), f"{PAPER_EFFECT['right_four_change_pct']:.1f}",
                      "interval < 0", "lower" if met else "not lower"])
     for ctrl, eff in effect.get("device_effect", {}).items():
-        met = eff["mean"] is not None and eff["ci"][1] < 0
+        met = eff["mean"] is not None and eff["mean"] <= EFFECT_GOAL_PCT and eff["ci"][1] < 0
         rows.append([f"device effect: right hip four vs {ctrl} (%)", fmt_ci(eff, 1), "— (no control in the paper)",
-                     "interval < 0", "lower" if met else "not lower"])
+                     f"<= {EFFECT_GOAL_PCT:.0f}, interval < 0", "yes" if met else "no"])
     prof = smat["u_profile_heel_strike"] or {}
     peak, at = prof.get("flexion_peak"), prof.get("flexion_peak_pct")
     peak_ok = bool(peak and at) and 0.7 <= peak["mean"] <= 0.9 and 60 <= at["mean"] <= 80
@@ -73,6 +74,13 @@ def verdict(effect: dict[str, Any], dry_run: Optional[dict[str, Any]] = None) ->
     if cut is not None:
         rows.append([f"device switched off at {cut['cut_s']:g} s (the fault case): walks", f"{cut['walks']}/{n}",
                      "— (not in the paper)", ">= 80 %", "yes" if cut["walks"] >= 0.8 * n else "no"])
+    for label, c in conds.items():  # the exo on the un-adapted Stage 2 human: a new wearer's first steps
+        if c.get("exo") is not None and c.get("cut_s") is None and label != "SMAT":
+            ch = c["right_four_change_pct_vs_baseline"]
+            ok = c["walks"] >= WALK_GOAL * n and bool(ch) and ch["mean"] is not None and ch["ci"][1] < 0
+            rows.append([f"{label}: walks; right hip four vs {effect['baseline']} (%)",
+                         f"{c['walks']}/{n}; {fmt_ci(ch, 1)}", "— (not in the paper)",
+                         f">= {WALK_GOAL:.0%}; interval < 0 (not raised)", "yes" if ok else "no"])
     if dry_run is not None:
         ok = dry_run["fault_ticks"] == 0
         rows.append([f"dry run ({dry_run['seconds']:.0f} s on simulated motors): fault ticks",

@@ -6,7 +6,7 @@ import re
 from pathlib import Path
 
 import evaluate
-from smat.verdict import verdict_markdown
+from smat.verdict import verdict, verdict_markdown
 from test_evaluate_sim import _figure_runs, falling_run, synthetic_run
 
 ROOT = Path(evaluate.__file__).resolve().parent
@@ -68,3 +68,20 @@ def test_run_smat_ends_on_the_verdict_after_the_trial_analysis(tmp_path):
     verdicts = [ln for ln in md.splitlines() if ln.startswith("Verdict:")]
     assert len(verdicts) == 1 and md.rstrip().endswith(verdicts[0])
     assert "| dry run (20 s on simulated motors): fault ticks | 0 of 1000 |" in md
+
+
+def test_the_device_effect_and_the_new_wearer_lines_use_issue_30s_marks():
+    """The device effect meets its mark at <= -10 % with the interval below 0 (an interval below 0 alone is not
+    enough); the exo on the un-adapted Stage 2 human needs >= 90 % walks and its right hip four not raised."""
+    effect = json.loads((ROOT / "docs/effect_seed1/effect_metrics.json").read_text())
+    rows = {r[0]: r for r in verdict(effect)[1]}
+    ctrl = next(k for k in rows if k.startswith("device effect: right hip four vs (f)"))
+    assert rows[ctrl][3] == "<= -10, interval < 0" and rows[ctrl][4] == "yes"  # -12.0 [-12.9, -11.0]
+    effect["device_effect"]["(f) reward-neutral"] = {"mean": -9.0, "ci": [-9.8, -8.1], "n": [27, 30]}
+    new_wearer = next(k for k, c in effect["conditions"].items() if c["exo"] and "10 N" in k)
+    effect["conditions"][new_wearer]["walks"] = 26  # 26/30 < 90 %
+    rows = {r[0]: r for r in verdict(effect)[1]}
+    assert rows[ctrl][4] == "no"
+    line = next(r for k, r in rows.items() if k.startswith(new_wearer))
+    assert line[1].startswith("26/30; -7.7 [") and line[4] == "no"
+    assert all(r[4] == "yes" for k, r in rows.items() if k.startswith(new_wearer.replace("10 N", "15 N")))
