@@ -17,7 +17,7 @@ import torch
 import tyro
 
 import smat_env
-from conftest import ROOT, TINY, load, run_script
+from conftest import ROOT, TINY, load, run_python, run_script
 
 
 # ---- the switches in the env --------------------------------------------------------------------------
@@ -235,9 +235,8 @@ def test_resume_with_another_preset_is_refused(fast_chain, tmp_path):
 
 
 def test_walks_benchmark_reports_the_goal(fast_chain):
-    out = subprocess.run([sys.executable, str(ROOT / "bench/bench_train.py"), "walks", "--checkpoint",
-                          str(fast_chain / "stage1.pt"), "--episodes", "2", "--seconds", "0.4"],
-                         capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=300)
+    out = run_python(ROOT / "bench/bench_train.py", "walks", "--checkpoint", fast_chain / "stage1.pt", "--episodes",
+                     "2", "--seconds", "0.4", cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert "walk 0.4 s without falling:" in out.stdout and "heel strikes r" in out.stdout
     assert "goal: episodes walking the whole time >= 90 %" in out.stdout
@@ -264,8 +263,8 @@ def test_an_existing_checkpoint_is_not_replaced_silently(tmp_path):
 
 
 def test_resumed_run_continues_its_progress_csv(tmp_path):
-    common = ["--num-envs", "2", "--num-steps", "32", "--env-workers", "0", "--run-dir", tmp_path / "runs",
-              "--save", tmp_path / "stage1.pt", "--run-name", "long"]
+    common = ["--num-envs", "2", "--num-steps", "32", "--env-workers", "0", "--no-learning-curve", "--run-dir",
+              tmp_path / "runs", "--save", tmp_path / "stage1.pt", "--run-name", "long"]
     run_script("stage1_gait", *common, "--total-timesteps", "128", cwd=tmp_path)
     run_script("stage1_gait", *common[:-2], "--total-timesteps", "192", "--resume", cwd=tmp_path)  # name from ckpt
     steps = [int(r["global_step"]) for r in csv.DictReader(open(tmp_path / "runs" / "long" / "progress.csv"))]

@@ -131,8 +131,8 @@ def test_gae_matches_reference_with_terminations_and_truncations(script):
 
 
 def test_resume_continues_from_the_saved_step(tmp_path):
-    args = ["--num-envs", "2", "--num-steps", "32", "--env-workers", "0", "--run-dir", tmp_path / "runs",
-            "--save", tmp_path / "stage1.pt"]
+    args = ["--num-envs", "2", "--num-steps", "32", "--env-workers", "0", "--no-learning-curve", "--run-dir",
+            tmp_path / "runs", "--save", tmp_path / "stage1.pt"]
     run_script("stage1_gait", *args, "--total-timesteps", "128", cwd=tmp_path)
     assert load(tmp_path / "stage1.pt")["global_step"] == 128
     out = run_script("stage1_gait", *args, "--total-timesteps", "192", "--resume", cwd=tmp_path)
@@ -235,7 +235,7 @@ def test_contradictory_options_are_refused(tmp_path, chain):
 def test_torchrun_two_processes_end_with_identical_parameters(tmp_path):
     runner = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
     out = run_script("stage1_gait", "--num-envs", "4", "--num-steps", "32", "--total-timesteps", "256",
-                     "--minibatch-size", "64", "--env-workers", "0", "--torch-threads", "1",
+                     "--minibatch-size", "64", "--env-workers", "0", "--torch-threads", "1", "--no-learning-curve",
                      "--run-dir", tmp_path / "runs", "--save", tmp_path / "stage1.pt", cwd=tmp_path,
                      env_extra={"GLOO_SOCKET_IFNAME": "lo", "OMP_NUM_THREADS": "1"}, module_runner=runner)
     digests = dict(re.findall(r"rank (\d): parameter digest ([0-9a-f]+)", out.stdout + out.stderr))

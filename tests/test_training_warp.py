@@ -14,8 +14,8 @@ from conftest import load, run_script
 
 pytest.importorskip("mujoco_warp", reason="mujoco_warp is not installed (pip install -r requirements-gpu.txt)")
 
-WARP = ["--backend", "warp", "--device", "cpu", "--num-envs", "2", "--num-steps", "8", "--total-timesteps", "16",
-        "--minibatch-size", "16"]
+WARP = ["--backend", "warp", "--device", "cpu", "--no-learning-curve", "--num-envs", "2", "--num-steps", "8",
+        "--total-timesteps", "16", "--minibatch-size", "16"]
 
 
 @pytest.fixture(scope="module")
