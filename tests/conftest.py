@@ -123,8 +123,10 @@ def chain(tmp_path_factory):
     run_script("stage2_mass", *common, "--load", d / "stage1.pt", "--save", d / "stage2.pt", cwd=d)
     run_script("stage3_exo", *common, "--load", d / "stage2.pt", "--save", d / "stage3.pt", cwd=d)
     run_script("stage4_coadapt", *common, "--load", d / "stage3.pt", "--save", d / "stage4.pt", cwd=d)
-    out = run_script("stage4_coadapt", *common, "--load", d / "stage2.pt", "--save", d / "stage4_no_stage3.pt", cwd=d)
+    # the ablations draw no curve (--no-learning-curve): test_chain_writes_versioned_checkpoints checks both ways
+    out = run_script("stage4_coadapt", *TINY, "--run-dir", d / "runs", "--run-name", "no_stage3", "--load",
+                     d / "stage2.pt", "--save", d / "stage4_no_stage3.pt", cwd=d)
     assert "starts from scratch" in out.stdout
-    run_script("stage4_coadapt", *common, "--load", d / "stage2.pt", "--weights", "r_exo", "0",
-               "--save", d / "stage4_no_rexo.pt", cwd=d)
+    run_script("stage4_coadapt", *TINY, "--run-dir", d / "runs", "--run-name", "no_rexo", "--load", d / "stage2.pt",
+               "--weights", "r_exo", "0", "--save", d / "stage4_no_rexo.pt", cwd=d)
     return d

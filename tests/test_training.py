@@ -41,8 +41,13 @@ def test_chain_writes_versioned_checkpoints(chain):
                    "charts/episodic_return", "charts/episodic_length", "episode/r_qpos"):
         assert column in header
     assert list((chain / "runs").glob("*/events.out.tfevents.*"))
-    pngs = list((chain / "runs").glob("*/learning_curve.png"))  # every stage run draws its learning curve
-    assert len(pngs) == 6 and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+    pngs = list((chain / "runs").glob("*/learning_curve.png"))  # every stage script draws its learning curve
+    assert sorted(p.parent.name.split("__")[0] for p in pngs) == ["stage1_gait", "stage2_mass", "stage3_exo",
+                                                                  "stage4_coadapt"], pngs
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+    for run in ("no_stage3", "no_rexo"):  # --no-learning-curve: progress.csv and TensorBoard, no PNG
+        assert (chain / "runs" / run / "progress.csv").exists()
+        assert not (chain / "runs" / run / "learning_curve.png").exists()
     for column in ("charts/episodic_length_s", "episode/forward_speed_m_s", "episode/imitation_rmse_rad"):
         assert column in header
 
