@@ -46,7 +46,7 @@ if [ "$fresh" = 1 ]; then again=(--overwrite); else again=(--resume); fi
 mkdir -p "$out/eval"
 t0=$(date +%s)
 # step N/7 with the time so far and an estimate of what is left (the quiet 2-core machine's step times, s)
-est=(30 40 50 280 5 25 10)
+est=(20 20 25 160 5 25 10)
 step() {
   local k=$1; shift
   local left=0 i
