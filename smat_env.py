@@ -1752,7 +1752,7 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
         if getattr(args, name, 0) is None:
             setattr(args, name, default)
     positive = ["num_envs", "num_steps", "total_timesteps", "minibatch_size", "update_epochs", "learning_rate",
-                "max_episode_steps", "save_every"]
+                "exo_learning_rate", "max_episode_steps", "save_every"]
     for name in positive:
         value = getattr(args, name, None)
         if value is not None and not value > 0:

@@ -172,6 +172,10 @@ class Args:
     """lower bound of pi_h's log std, applied after every optimizer step (None: unbounded)"""
     human_log_std_max: Optional[float] = None
     """upper bound of pi_h's log std (None: unbounded)"""
+    exo_learning_rate: Optional[float] = None
+    """pi_e's own Adam learning rate, in an optimizer parameter group of its own (not in the paper, which trains
+    both actors and the critic with one rate: None). With --lr-schedule adaptive each group then follows its own
+    actor's KL (pi_h with the critic, pi_e alone); --anneal-lr anneals both"""
     human_effort_coef: float = 0.0
     """coefficient of an effort penalty on pi_h's mean excitations, added to the PPO loss: coef x the mean of
     muscle_excitation(mean action) over muscles and samples (0: off, the paper). Not in the paper: r_muscle
@@ -440,6 +444,10 @@ if __name__ == "__main__":
         smat_env.inherit_env_settings(args, ckpt, source, sizes["env_flags"])
         if resuming:
             smat_env.check_resume_args(args, ckpt, source)
+            if (ckpt.get("args") or {}).get("exo_learning_rate") != args.exo_learning_rate:  # its optimizer groups
+                raise smat_env.CheckpointError(
+                    f"{source} was trained with --exo-learning-rate {ckpt['args'].get('exo_learning_rate')}; this "
+                    f"run has {args.exo_learning_rate}: give the same to --resume it")
         human = HumanActor(human_dim if resuming else body_dim)
         smat_env.load_weights(human, ckpt["human"], "human actor", source)
         human_rms = RunningMeanStd((body_dim,), clip=args.obs_clip, device=device)
@@ -495,8 +503,15 @@ if __name__ == "__main__":
     learning = [m for m, frozen in ((human, args.freeze_human), (exo, args.freeze_exo)) if not frozen]
     for m, frozen in ((human, args.freeze_human), (exo, args.freeze_exo)):
         m.requires_grad_(not frozen)
-    params = [p for m in learning for p in m.parameters()] + list(critic.parameters())
-    optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5)
+    # one Adam for all (the paper), or pi_e in a group of its own (--exo-learning-rate): the joint KL is mostly
+    # pi_h's, so one rate leaves pi_e nearly where Stage 3 left it
+    exo_group = args.exo_learning_rate is not None and not args.freeze_exo
+    shared = [p for m in learning if not (exo_group and m is exo) for p in m.parameters()] + list(critic.parameters())
+    groups = [{"params": shared, "lr": args.learning_rate}]
+    if exo_group:
+        groups.append({"params": list(exo.parameters()), "lr": args.exo_learning_rate})
+    params = [p for g in groups for p in g["params"]]
+    optimizer = torch.optim.Adam(groups, eps=1e-5)
     global_step, start_iteration = 0, 1
     if resuming:
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -581,7 +596,8 @@ if __name__ == "__main__":
     # Algorithm 1 lines 26-28: for t = 1 .. T_4, roll out with (pi_h, pi_e); update (pi_h, pi_e, V_psi) with PPO
     for iteration in range(start_iteration, num_iterations + 1):
         if args.anneal_lr:
-            optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
+            for group, lr0 in zip(optimizer.param_groups, (args.learning_rate, args.exo_learning_rate)):
+                group["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * lr0
         torch.set_num_threads(1)  # small inference batches; idle OpenMP threads would steal the env workers' CPU
         episode_log = smat_env.EpisodeLog()
         reward_scale = 1.0 / torch.sqrt(return_rms.var + return_rms.epsilon).float()
@@ -709,11 +725,12 @@ if __name__ == "__main__":
                 if not args.freeze_human and (args.human_log_std_min is not None or args.human_log_std_max is not None):
                     human.log_std.data.clamp_(args.human_log_std_min, args.human_log_std_max)
                 if args.lr_schedule == "adaptive":  # the same KL (global mean) on every process: same rate
-                    lr, kl = optimizer.param_groups[0]["lr"], approx_kl.item()
-                    if kl > 2.0 * args.desired_kl:
-                        optimizer.param_groups[0]["lr"] = max(lr / 1.5, 1e-5)
-                    elif kl < args.desired_kl / 2.0:
-                        optimizer.param_groups[0]["lr"] = min(lr * 1.5, 1e-2)
+                    kls = [approx_kl] if not exo_group else [kl_human if args.learn_human else approx_kl, kl_exo]
+                    for group, kl in zip(optimizer.param_groups, kls):  # each group by its own actor's KL
+                        if kl.item() > 2.0 * args.desired_kl:
+                            group["lr"] = max(group["lr"] / 1.5, 1e-5)
+                        elif kl.item() < args.desired_kl / 2.0:
+                            group["lr"] = min(group["lr"] * 1.5, 1e-2)
             epochs_done = epoch + 1
             if args.target_kl is not None and approx_kl.item() > args.target_kl:
                 break
@@ -725,7 +742,8 @@ if __name__ == "__main__":
         sps = int(steps_this_run / (time.time() - start_time))
         if logger is not None:
             stats = {
-                "charts/learning_rate": optimizer.param_groups[0]["lr"], "charts/SPS": sps,
+                "charts/learning_rate": optimizer.param_groups[0]["lr"],
+                "charts/learning_rate_exo": optimizer.param_groups[-1]["lr"], "charts/SPS": sps,
                 "charts/rollout_seconds": rollout_time, "charts/update_seconds": update_time,
                 "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
                 "losses/entropy": entropy_loss.item(), "losses/old_approx_kl": old_approx_kl.item(),

@@ -606,3 +606,31 @@ def test_a_negative_or_nan_loss_coef_is_one_error_line(tmp_path, script, flag, m
     proc = run_script(script, *TINY, flag, value, "--save", tmp_path / "s.pt", "--run-dir", tmp_path / "runs",
                       cwd=tmp_path, check=False)
     assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [f"error: {flag} {message}, got {float(value)}"]
+
+
+# ---- one optimizer group per actor (stage4_coadapt.py --exo-learning-rate; not in the paper) -------------------
+def test_exo_learning_rate_gives_pi_e_an_optimizer_group_of_its_own(chain, tmp_path):
+    """The default is the paper's one Adam group for pi_h, pi_e and V_psi; --exo-learning-rate puts pi_e in a group
+    of its own at that rate (recorded, logged), which moves pi_e further from Stage 3 in the same update; --resume
+    with another value is one error line, and a bad value is refused before any work."""
+    common = [*TINY, "--run-dir", tmp_path / "runs", "--load", chain / "stage3.pt"]
+    for name, extra in (("default", []), ("own", ["--exo-learning-rate", "3e-3"])):
+        run_script("stage4_coadapt", *common, *extra, "--save", tmp_path / f"{name}.pt", "--run-name", name,
+                   cwd=tmp_path)
+    stage3, default, own = (load(p) for p in (chain / "stage3.pt", tmp_path / "default.pt", tmp_path / "own.pt"))
+    assert [g["lr"] for g in default["optimizer"]["param_groups"]] == [3e-5]
+    assert [g["lr"] for g in own["optimizer"]["param_groups"]] == [3e-5, 3e-3]
+    assert default["args"]["exo_learning_rate"] is None and own["args"]["exo_learning_rate"] == 3e-3
+
+    def moved(ckpt):  # how far pi_e's mean network went from Stage 3's in the one update (its log std is reset)
+        return sum((ckpt["exo"][k] - stage3["exo"][k]).abs().sum().item() for k in stage3["exo"] if k != "log_std")
+
+    assert moved(own) > 10 * moved(default) > 0
+    row = next(csv.DictReader(open(tmp_path / "runs" / "own" / "progress.csv")))
+    assert float(row["charts/learning_rate_exo"]) == pytest.approx(3e-3)
+    again = run_script("stage4_coadapt", *common, "--save", tmp_path / "own.pt", "--resume", "--total-timesteps", "128",
+                       cwd=tmp_path, check=False)
+    lines = again.stderr.strip().splitlines()
+    assert again.returncode == 2 and len(lines) == 1 and "--exo-learning-rate 0.003" in lines[0], again.stderr
+    bad = run_script("stage4_coadapt", *common, "--exo-learning-rate", "0", cwd=tmp_path, check=False)
+    assert bad.returncode == 2 and "--exo-learning-rate must be positive, got 0.0" in bad.stderr, bad.stderr
