@@ -43,6 +43,7 @@ import atexit
 import contextlib
 import copy
 import dataclasses
+import functools
 import hashlib
 import io
 import math
@@ -632,16 +633,22 @@ def model_cache_path(exo_attached: bool, leg_self_collision: bool = True) -> Opt
     if where == "0":
         return None
     folder = Path(where) if where else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "smat"
-    key = hashlib.sha256(f"mujoco {mujoco.__version__} exo {bool(exo_attached)} legs {bool(leg_self_collision)}"
-                         .encode())
-    key.update(Path(__file__).read_bytes())
-    myo_root = Path(myo_sim.__file__).resolve().parent
-    for root in (ASSETS_DIR, myo_root):
+    key = hashlib.sha256(f"mujoco {mujoco.__version__} exo {bool(exo_attached)} legs {bool(leg_self_collision)} "
+                         f"{_model_sources_digest()}".encode())
+    return folder / f"model_{key.hexdigest()[:24]}.mjb"
+
+
+@functools.lru_cache(maxsize=1)
+def _model_sources_digest() -> str:
+    """The hash of the files a compiled model depends on (this file, assets/, myo_sim's package), once per process:
+    every model variant's cache key shares it."""
+    key = hashlib.sha256(Path(__file__).read_bytes())
+    for root in (ASSETS_DIR, Path(myo_sim.__file__).resolve().parent):
         for f in sorted(p for p in root.rglob("*") if p.is_file() and "__pycache__" not in p.parts):
             key.update(f"{f.relative_to(root)} {f.stat().st_size}".encode())
             if f.suffix in (".py", ".xml"):  # the meshes are large: their names and sizes stand for them
                 key.update(f.read_bytes())
-    return folder / f"model_{key.hexdigest()[:24]}.mjb"
+    return key.hexdigest()
 
 
 def build_model(exo_attached: bool, leg_self_collision: bool = True) -> mujoco.MjModel:
@@ -656,13 +663,12 @@ def build_model(exo_attached: bool, leg_self_collision: bool = True) -> mujoco.M
             pass
     model = compile_model(exo_attached, leg_self_collision)
     if path is not None:
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            mujoco.mj_saveModel(model, str(tmp), None)
-            os.replace(tmp, path)  # atomic: env workers starting together never read a half-written file
+        mjb = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
+        mujoco.mj_saveModel(model, None, mjb)
+        try:  # atomic: env workers starting together never read a half-written file
+            atomic_write(path, lambda f: f.write(mjb.tobytes()))
         except OSError:
-            tmp.unlink(missing_ok=True)
+            pass
     return model
 
 
