@@ -444,10 +444,6 @@ if __name__ == "__main__":
         smat_env.inherit_env_settings(args, ckpt, source, sizes["env_flags"])
         if resuming:
             smat_env.check_resume_args(args, ckpt, source)
-            if (ckpt.get("args") or {}).get("exo_learning_rate") != args.exo_learning_rate:  # its optimizer groups
-                raise smat_env.CheckpointError(
-                    f"{source} was trained with --exo-learning-rate {ckpt['args'].get('exo_learning_rate')}; this "
-                    f"run has {args.exo_learning_rate}: give the same to --resume it")
         human = HumanActor(human_dim if resuming else body_dim)
         smat_env.load_weights(human, ckpt["human"], "human actor", source)
         human_rms = RunningMeanStd((body_dim,), clip=args.obs_clip, device=device)

@@ -136,10 +136,13 @@ def human_excitation_of(ckpt: dict, requested: Optional[str], path: str | os.Pat
 
 
 # The settings that define a run, with the value a checkpoint from before the setting existed was trained with
-# (None: every checkpoint records it).
+# (None: every checkpoint records it), except in RESUME_NONE_IS_A_SETTING.
 RESUME_MUST_MATCH = {"preset": "paper", "human_excitation": "clip", "lr_schedule": "constant", "num_envs": None,
                      "num_steps": None, "env": None, "weights": None, "human_effort_coef": 0.0,
-                     "exo_bound_coef": 0.0, "exo_torque_scale": 1.0}
+                     "exo_bound_coef": 0.0, "exo_torque_scale": 1.0, "exo_learning_rate": None}
+# Settings whose None is itself a setting (the paper's), not "not given here": compared None included, and an older
+# checkpoint without them was trained with None (Stage 4's --exo-learning-rate: None is one optimizer group).
+RESUME_NONE_IS_A_SETTING = {"exo_learning_rate"}
 
 
 def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
@@ -147,12 +150,13 @@ def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
     differently now is a CheckpointError naming both values."""
     recorded = ckpt.get("args") or {}
     for name, old_default in RESUME_MUST_MATCH.items():
-        if name not in recorded and old_default is None:
+        none_is_a_setting = name in RESUME_NONE_IS_A_SETTING
+        if not hasattr(args, name) or (name not in recorded and old_default is None and not none_is_a_setting):
             continue
-        value = recorded.get(name, old_default)
-        if hasattr(args, name) and getattr(args, name) is not None and value != getattr(args, name):
+        value, now = recorded.get(name, old_default), getattr(args, name)
+        if (now is not None or none_is_a_setting) and value != now:
             raise CheckpointError(f"{path} was trained with --{name.replace('_', '-')} {value}; this run "
-                                  f"has {getattr(args, name)}: give the same to --resume it")
+                                  f"has {now}: give the same to --resume it")
 
 
 def load_weights(module, state_dict: dict, what: str, path: str | os.PathLike) -> None:

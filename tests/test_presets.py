@@ -456,6 +456,15 @@ def test_resume_checks_treat_old_checkpoints_as_the_paper_setting():
                    dict(num_steps=32), dict(human_effort_coef=0.2)):
         with pytest.raises(smat_env.CheckpointError, match="was trained with"):
             smat_env.check_resume_args(SimpleNamespace(**{**vars(paper), **change}), old, "old.pt")
+    # --exo-learning-rate's None is the paper's one optimizer group: an old checkpoint was trained with it, and a
+    # run without the flag does not resume one trained with it
+    stage4 = SimpleNamespace(**vars(paper), exo_learning_rate=None)
+    smat_env.check_resume_args(stage4, old, "old.pt")
+    with pytest.raises(smat_env.CheckpointError, match="--exo-learning-rate None; this run has 0.003"):
+        smat_env.check_resume_args(SimpleNamespace(**{**vars(stage4), "exo_learning_rate": 3e-3}), old, "old.pt")
+    own = {"args": {**old["args"], "exo_learning_rate": 3e-3}}
+    with pytest.raises(smat_env.CheckpointError, match="--exo-learning-rate 0.003; this run has None"):
+        smat_env.check_resume_args(stage4, own, "own.pt")
 
 
 def test_sigterm_right_after_sigint_counts_once():
