@@ -57,7 +57,6 @@ def _run_in_process(script, args, cwd):
     cmd = [sys.executable, *(script if module else [str(script)]), *args]
     out, err = io.StringIO(), io.StringIO()
     saved_argv, saved_cwd, saved_threads = sys.argv, os.getcwd(), torch.get_num_threads()
-    saved_main = sys.modules.get("__main__")
     try:
         os.chdir(cwd)
         sys.argv = [module or str(script), *args]
@@ -80,9 +79,7 @@ def _run_in_process(script, args, cwd):
     finally:
         sys.argv = saved_argv
         os.chdir(saved_cwd)
-        torch.set_num_threads(saved_threads)
-        if saved_main is not None:
-            sys.modules["__main__"] = saved_main
+        torch.set_num_threads(saved_threads)  # (runpy puts sys.modules["__main__"] back itself)
     return subprocess.CompletedProcess(cmd, code, out.getvalue(), err.getvalue())
 
 
