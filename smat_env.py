@@ -61,8 +61,8 @@ from typing import Any, Optional
 import numpy as np
 
 from exo_device.contract import (  # noqa: F401  (re-exported: the stage scripts and tests import them from here)
-    CONTROL_DT_S, EXO_OBS_DIM, EXO_OBS_LAYOUT, EXO_POLICY_FORMAT, TAU_MAX_PEAK_NM, ExoObsHistory, ExoPolicy,
-    atomic_write,
+    CONTROL_DT_S, EXO_OBS_DIM, EXO_OBS_LAYOUT, EXO_OBS_MIRROR, EXO_POLICY_FORMAT, TAU_MAX_PEAK_NM, ExoObsHistory,
+    ExoPolicy, atomic_write,
 )
 from smat.spec import (  # noqa: F401  (re-exported, as above)
     CRITIC_EXTRA_LAYOUT, CRITIC_OBS_DIM, CRITIC_OBS_LAYOUT, HUMAN_OBS_DIM, HUMAN_OBS_EXO_TORQUE_LAYOUT,
@@ -71,9 +71,9 @@ from smat.spec import (  # noqa: F401  (re-exported, as above)
 from smat.train import (  # noqa: F401  (re-exported: the stage scripts call them as smat_env.<name>)
     BATCH_DEFAULTS, CHECKPOINT_KEYS, CHECKPOINT_OPTIONAL_KEYS, CHECKPOINT_VERSION, PRESETS, RESUME_MUST_MATCH,
     SATURATED_U, STAGE_SCRIPTS, CheckpointError, EpisodeLog, RunLogger, StopRequest, check_preset, check_resume_args,
-    episode_statistics, exit_on_checkpoint_error, exo_saturation, human_excitation_of, keep_checkpoint,
-    load_checkpoint, load_weights, loaded_from, merge_dict_flags, preset_args, preset_summary, resolve_device,
-    save_checkpoint, signal_name, usage_error,
+    episode_statistics, exit_on_checkpoint_error, exo_saturation, exo_symmetric_of, human_excitation_of,
+    keep_checkpoint, load_checkpoint, load_weights, loaded_from, merge_dict_flags, preset_args, preset_summary,
+    resolve_device, save_checkpoint, signal_name, usage_error,
 )
 
 # Offscreen rendering needs a GL backend chosen before mujoco is imported; EGL works headless.
@@ -126,7 +126,8 @@ REQUIRED_REFERENCE_COORDS = IMITATION_COORDS[2:]
 
 # --------------------------------------------------------------------------------------------------
 # The exo actor's observation (paper Sec. II-A) and the exported policy: in exo_device.contract (NumPy only, shared
-# with deploy_exo.py on the device), re-exported here: EXO_OBS_LAYOUT, EXO_OBS_DIM, ExoObsHistory, ExoPolicy
+# with deploy_exo.py on the device), re-exported here: EXO_OBS_LAYOUT, EXO_OBS_DIM, EXO_OBS_MIRROR, ExoObsHistory,
+# ExoPolicy
 # --------------------------------------------------------------------------------------------------
 
 

@@ -119,6 +119,10 @@ class Args:
     """parameter freezing: pi_e's weights and normaliser stay bitwise fixed (left out of the optimizer)"""
     exo_log_std_init: float = -0.5
     """initial log std of the fresh pi_e (std 0.61 on [-1, 1]; the paper does not say)"""
+    exo_symmetric_forward: bool = False
+    """one exo network for both legs: it computes the right leg's command, and the left leg's from the left/right
+    mirrored observation (the authors' public configs use it; the paper does not say, so off by default).
+    Stage 4 inherits it from the loaded Stage 3"""
     obs_clip: float = 10.0
     """normalised observations are clipped to +-obs_clip"""
     weights: dict[str, float] = field(default_factory=dict)
@@ -200,19 +204,29 @@ class HumanActor(nn.Module):
 
 
 class ExoActor(nn.Module):
-    """pi_e: MLP [128, 64] (tanh) on the 18-number exo observation -> mean of a Gaussian over [u_r, u_l]."""
+    """pi_e: MLP [128, 64] (tanh) on the 18-number exo observation -> mean of a Gaussian over [u_r, u_l].
 
-    def __init__(self, log_std_init: float = -0.5):
+    ``symmetric`` (the authors' ``exo_symmetric_forward``; not in the paper): one MLP with one output, the right
+    leg's command, run again on the left/right mirror of the (normalised) observation for the left leg's. Each
+    leg keeps its own log-std."""
+
+    def __init__(self, log_std_init: float = -0.5, symmetric: bool = False):
         super().__init__()
+        self.symmetric = symmetric
         self.mean_net = nn.Sequential(
             layer_init(nn.Linear(smat_env.EXO_OBS_DIM, 128)), nn.Tanh(),
             layer_init(nn.Linear(128, 64)), nn.Tanh(),
-            layer_init(nn.Linear(64, 2), std=0.01),
+            layer_init(nn.Linear(64, 1 if symmetric else 2), std=0.01),
         )
         self.log_std = nn.Parameter(torch.full((2,), float(log_std_init)))
 
+    def mean(self, obs: torch.Tensor) -> torch.Tensor:
+        if not self.symmetric:
+            return self.mean_net(obs)
+        return torch.cat([self.mean_net(obs), self.mean_net(obs[..., list(smat_env.EXO_OBS_MIRROR)])], dim=-1)
+
     def dist(self, obs: torch.Tensor) -> Normal:
-        mean = self.mean_net(obs)
+        mean = self.mean(obs)
         return Normal(mean, self.log_std.exp().expand_as(mean))
 
 
@@ -399,7 +413,7 @@ if __name__ == "__main__":
         smat_env.load_weights(critic, ckpt["critic"], "critic", source)
         critic_rms = RunningMeanStd((smat_env.CRITIC_OBS_DIM,), clip=args.obs_clip, device=device)
         critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
-        exo = ExoActor(args.exo_log_std_init)  # re-initialised (Algorithm 1 line 15)
+        exo = ExoActor(args.exo_log_std_init, args.exo_symmetric_forward)  # re-initialised (Algorithm 1 line 15)
         exo_rms = RunningMeanStd((smat_env.EXO_OBS_DIM,), clip=args.obs_clip, device=device)
     # the banner once the checkpoint has loaded: a wrong checkpoint or flag is the only line printed, and the
     # banner shows the settings inherited from it

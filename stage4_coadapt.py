@@ -128,6 +128,9 @@ class Args:
     """initial weights of the two new human inputs: random (the paper) or zero (old outputs unchanged)"""
     exo_log_std_init: float = -0.5
     """initial log std of pi_e when it starts from scratch (ablation from Stage 2)"""
+    exo_symmetric_forward: Optional[bool] = None
+    """one exo network for both legs, the left leg's command from the mirrored observation (Stage 3's flag);
+    None: as the loaded pi_e is built (from Stage 2: off); a value that differs from the loaded pi_e is an error"""
     exo_log_std: Optional[float] = -1.6
     """set pi_e's log std to this at the start of Stage 4 (std 0.2; None: keep Stage 3's, 0.61 at first).
     r_delta_tau punishes the sampled command noise, ~4 sigma^2 dt per step: at std 0.61 it costs more than
@@ -239,19 +242,29 @@ class HumanActor(nn.Module):
 
 
 class ExoActor(nn.Module):
-    """pi_e: MLP [128, 64] (tanh) on the 18-number exo observation -> mean of a Gaussian over [u_r, u_l]."""
+    """pi_e: MLP [128, 64] (tanh) on the 18-number exo observation -> mean of a Gaussian over [u_r, u_l].
 
-    def __init__(self, log_std_init: float = -0.5):
+    ``symmetric`` (the authors' ``exo_symmetric_forward``; not in the paper): one MLP with one output, the right
+    leg's command, run again on the left/right mirror of the (normalised) observation for the left leg's. Each
+    leg keeps its own log-std."""
+
+    def __init__(self, log_std_init: float = -0.5, symmetric: bool = False):
         super().__init__()
+        self.symmetric = symmetric
         self.mean_net = nn.Sequential(
             layer_init(nn.Linear(smat_env.EXO_OBS_DIM, 128)), nn.Tanh(),
             layer_init(nn.Linear(128, 64)), nn.Tanh(),
-            layer_init(nn.Linear(64, 2), std=0.01),
+            layer_init(nn.Linear(64, 1 if symmetric else 2), std=0.01),
         )
         self.log_std = nn.Parameter(torch.full((2,), float(log_std_init)))
 
+    def mean(self, obs: torch.Tensor) -> torch.Tensor:
+        if not self.symmetric:
+            return self.mean_net(obs)
+        return torch.cat([self.mean_net(obs), self.mean_net(obs[..., list(smat_env.EXO_OBS_MIRROR)])], dim=-1)
+
     def dist(self, obs: torch.Tensor) -> Normal:
-        mean = self.mean_net(obs)
+        mean = self.mean(obs)
         return Normal(mean, self.log_std.exp().expand_as(mean))
 
 
@@ -442,6 +455,7 @@ if __name__ == "__main__":
         # the loaded policy's environment: its excitation map and the --env settings a preset changes
         args.human_excitation = smat_env.human_excitation_of(ckpt, args.human_excitation, source)
         smat_env.inherit_env_settings(args, ckpt, source, sizes["env_flags"])
+        args.exo_symmetric_forward = smat_env.exo_symmetric_of(ckpt, args.exo_symmetric_forward, source)
         if resuming:
             smat_env.check_resume_args(args, ckpt, source)
         human = HumanActor(human_dim if resuming else body_dim)
@@ -453,7 +467,7 @@ if __name__ == "__main__":
         critic_rms = RunningMeanStd((smat_env.CRITIC_OBS_DIM,), clip=args.obs_clip, device=device)
         critic_rms.load_state_dict(ckpt["normalizer"]["critic"])
         torque_rms = RunningMeanStd((human_dim - body_dim,), clip=args.obs_clip, device=device)  # own statistics
-        exo = ExoActor(args.exo_log_std_init)
+        exo = ExoActor(args.exo_log_std_init, args.exo_symmetric_forward)
         exo_rms = RunningMeanStd((smat_env.EXO_OBS_DIM,), clip=args.obs_clip, device=device)
         if ckpt["exo"] is not None:
             smat_env.load_weights(exo, ckpt["exo"], "exo actor", source)

@@ -32,6 +32,10 @@ EXO_OBS_LAYOUT = tuple(
     + [f"u_{s}_t-{lag}" for lag in (1, 2, 3) for s in ("r", "l")]
 )
 EXO_OBS_DIM = len(EXO_OBS_LAYOUT)  # 18
+# The same observation seen from the other leg: right and left swapped at every lag (q is flexion-positive on both
+# legs, so a mirror is a pure swap). obs[EXO_OBS_MIRROR] is what a symmetric exo actor reads for the left leg.
+EXO_OBS_MIRROR = tuple(EXO_OBS_LAYOUT.index(name.replace("_r", "_#").replace("_l", "_r").replace("_#", "_l"))
+                       for name in EXO_OBS_LAYOUT)
 
 
 class ExoObsHistory:

@@ -9,7 +9,7 @@ identical to these. Reading a checkpoint needs torch only: this module imports `
 and ``exo_device.contract``, not ``smat_env`` (no MuJoCo, no gymnasium).
 
     nets = load_networks("stage4.pt")            # CheckpointNetworks: stage, args, the actors, critic, normalisers
-    u = nets.exo.mean_net(nets.exo_rms.normalize(obs_exo))
+    u = nets.exo.mean(nets.exo_rms.normalize(obs_exo))
 """
 
 from __future__ import annotations
@@ -26,14 +26,15 @@ import torch.distributed as dist
 import torch.nn as nn
 from torch.distributions.normal import Normal
 
-from exo_device.contract import EXO_OBS_DIM
+from exo_device.contract import EXO_OBS_DIM, EXO_OBS_MIRROR
 from smat.spec import CRITIC_OBS_DIM, N_MUSCLES
-from smat.train import CheckpointError, load_checkpoint, load_weights
+from smat.train import CheckpointError, exo_is_symmetric, load_checkpoint, load_weights
 
 # The classes below are the stage scripts' own, word for word (tests/test_nets.py compares their source), and
 # there they read these four names from smat_env. Here they come from the modules without a simulator, so
 # that reading a checkpoint's networks needs torch but neither MuJoCo nor gymnasium.
-smat_env = types.SimpleNamespace(N_MUSCLES=N_MUSCLES, EXO_OBS_DIM=EXO_OBS_DIM, CRITIC_OBS_DIM=CRITIC_OBS_DIM,
+smat_env = types.SimpleNamespace(N_MUSCLES=N_MUSCLES, EXO_OBS_DIM=EXO_OBS_DIM, EXO_OBS_MIRROR=EXO_OBS_MIRROR,
+                                 CRITIC_OBS_DIM=CRITIC_OBS_DIM,
                                  CheckpointError=CheckpointError)
 
 NETWORK_CLASSES = ("layer_init", "HumanActor", "ExoActor", "Critic", "RunningMeanStd")  # the stage scripts' copies
@@ -66,19 +67,29 @@ class HumanActor(nn.Module):
 
 
 class ExoActor(nn.Module):
-    """pi_e: MLP [128, 64] (tanh) on the 18-number exo observation -> mean of a Gaussian over [u_r, u_l]."""
+    """pi_e: MLP [128, 64] (tanh) on the 18-number exo observation -> mean of a Gaussian over [u_r, u_l].
 
-    def __init__(self, log_std_init: float = -0.5):
+    ``symmetric`` (the authors' ``exo_symmetric_forward``; not in the paper): one MLP with one output, the right
+    leg's command, run again on the left/right mirror of the (normalised) observation for the left leg's. Each
+    leg keeps its own log-std."""
+
+    def __init__(self, log_std_init: float = -0.5, symmetric: bool = False):
         super().__init__()
+        self.symmetric = symmetric
         self.mean_net = nn.Sequential(
             layer_init(nn.Linear(smat_env.EXO_OBS_DIM, 128)), nn.Tanh(),
             layer_init(nn.Linear(128, 64)), nn.Tanh(),
-            layer_init(nn.Linear(64, 2), std=0.01),
+            layer_init(nn.Linear(64, 1 if symmetric else 2), std=0.01),
         )
         self.log_std = nn.Parameter(torch.full((2,), float(log_std_init)))
 
+    def mean(self, obs: torch.Tensor) -> torch.Tensor:
+        if not self.symmetric:
+            return self.mean_net(obs)
+        return torch.cat([self.mean_net(obs), self.mean_net(obs[..., list(smat_env.EXO_OBS_MIRROR)])], dim=-1)
+
     def dist(self, obs: torch.Tensor) -> Normal:
-        mean = self.mean_net(obs)
+        mean = self.mean(obs)
         return Normal(mean, self.log_std.exp().expand_as(mean))
 
 
@@ -208,7 +219,7 @@ def networks_from_checkpoint(ckpt: dict, path: str | os.PathLike, parts: Sequenc
             raise CheckpointError(f"{p}: the human actor takes {human_dim} inputs but its normalisers cover "
                                   f"{body_dim + widened}")
     if "exo" in parts and ckpt["exo"] is not None:
-        nets.exo = ExoActor()
+        nets.exo = ExoActor(symmetric=exo_is_symmetric(ckpt["exo"]))
         load_weights(nets.exo, ckpt["exo"], "exo actor", p)
         nets.exo_rms = _normaliser(ckpt, "exo", (EXO_OBS_DIM,), p)
     if "critic" in parts and ckpt["critic"] is not None:

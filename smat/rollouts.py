@@ -102,7 +102,7 @@ class CheckpointPolicy:
         torch = self._torch
         with torch.no_grad():
             e = self.exo_rms.normalize(torch.as_tensor(obs["exo"][None], dtype=torch.float32))
-            return self.exo.mean_net(e)[0].clamp(-1.0, 1.0).numpy()
+            return self.exo.mean(e)[0].clamp(-1.0, 1.0).numpy()
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         action = [self.human_action(obs)]

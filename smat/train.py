@@ -135,11 +135,31 @@ def human_excitation_of(ckpt: dict, requested: Optional[str], path: str | os.Pat
     return recorded
 
 
+def exo_is_symmetric(exo_state: Optional[dict]) -> bool:
+    """Whether a saved pi_e is the symmetric one (``exo_symmetric_forward``: one output per forward, run for
+    each leg), read from its weights: its output layer has one row instead of two."""
+    out = (exo_state or {}).get("mean_net.4.weight")
+    return out is not None and tuple(out.shape)[:1] == (1,)
+
+
+def exo_symmetric_of(ckpt: dict, requested: Optional[bool], path: str | os.PathLike) -> bool:
+    """Stage 4's ``--exo-symmetric-forward``: as the loaded pi_e is built (a checkpoint without one, Stage 2:
+    the flag, default off). An explicit value that differs from the loaded pi_e is a usage error."""
+    if ckpt.get("exo") is None:
+        return bool(requested)
+    loaded = exo_is_symmetric(ckpt["exo"])
+    if requested is not None and requested != loaded:
+        usage_error(f"--exo-symmetric-forward {requested}: {path} holds a pi_e built "
+                    f"{'with' if loaded else 'without'} it; leave the flag out to use that")
+    return loaded
+
+
 # The settings that define a run, with the value a checkpoint from before the setting existed was trained with
 # (None: every checkpoint records it), except in RESUME_NONE_IS_A_SETTING.
 RESUME_MUST_MATCH = {"preset": "paper", "human_excitation": "clip", "lr_schedule": "constant", "num_envs": None,
                      "num_steps": None, "env": None, "weights": None, "human_effort_coef": 0.0,
-                     "exo_bound_coef": 0.0, "exo_torque_scale": 1.0, "exo_learning_rate": None}
+                     "exo_bound_coef": 0.0, "exo_torque_scale": 1.0, "exo_learning_rate": None,
+                     "exo_symmetric_forward": False}
 # Settings whose None is itself a setting (the paper's), not "not given here": compared None included, and an older
 # checkpoint without them was trained with None (Stage 4's --exo-learning-rate: None is one optimizer group).
 RESUME_NONE_IS_A_SETTING = {"exo_learning_rate"}
