@@ -89,17 +89,22 @@ class ExoPolicy:
 
     Deterministic action: ``u = clip(MLP(clip((o - mean) / sqrt(var + eps), -clip, clip)), -1, 1)`` with the
     MLP 18 -> 128 -> 64 -> 2, tanh hidden layers, linear output (the mean of the Gaussian policy trained by
-    the stage scripts). ``o`` is the 18-number observation of ``ExoObsHistory``.
+    the stage scripts). ``o`` is the 18-number observation of ``ExoObsHistory``. A ``symmetric`` policy (trained
+    with ``--exo-symmetric-forward``) has one output, u_r; u_l is the same MLP on the normalised observation's
+    left/right mirror (``EXO_OBS_MIRROR``).
 
     Files: ``smat.export.exo_policy_from_checkpoint("stage4.pt")`` reads a stage checkpoint (training side, torch);
     ``save(path)`` / ``load(path)`` use an ``.npz`` with keys ``format`` (= EXO_POLICY_FORMAT), ``W0 b0 W1
-    b1 W2 b2``, ``obs_mean obs_var obs_clip obs_eps``, ``stage`` and ``source``.
+    b1 W2 b2``, ``obs_mean obs_var obs_clip obs_eps``, ``stage``, ``source`` and ``symmetric`` (a file without
+    it: not symmetric).
     """
 
     def __init__(self, weights: list[tuple[np.ndarray, np.ndarray]], obs_mean: np.ndarray, obs_var: np.ndarray,
-                 obs_clip: float = 10.0, obs_eps: float = 1e-8, stage: int = 0, source: str = "") -> None:
+                 obs_clip: float = 10.0, obs_eps: float = 1e-8, stage: int = 0, source: str = "",
+                 symmetric: bool = False) -> None:
         shapes = [(w.shape, b.shape) for w, b in weights]
-        expected = [((128, EXO_OBS_DIM), (128,)), ((64, 128), (64,)), ((2, 64), (2,))]
+        outputs = 1 if symmetric else 2
+        expected = [((128, EXO_OBS_DIM), (128,)), ((64, 128), (64,)), ((outputs, 64), (outputs,))]
         if shapes != expected:
             raise ValueError(f"exo policy layers have shapes {shapes}; expected {expected}")
         if np.shape(obs_mean) != (EXO_OBS_DIM,) or np.shape(obs_var) != (EXO_OBS_DIM,):
@@ -114,14 +119,20 @@ class ExoPolicy:
         self.obs_var = np.asarray(obs_var, np.float64)
         self.obs_clip, self.obs_eps = float(obs_clip), float(obs_eps)
         self.stage, self.source = int(stage), str(source)
+        self.symmetric = bool(symmetric)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """[u_r, u_l] in [-1, 1] for one 18-number observation (or a batch of shape (N, 18))."""
         x = np.clip((np.asarray(obs, np.float64) - self.obs_mean) * self.obs_scale, -self.obs_clip, self.obs_clip)
+        if self.symmetric:  # the right leg's command, then the same network on the mirrored observation
+            return np.clip(np.concatenate([self._mlp(x), self._mlp(x[..., list(EXO_OBS_MIRROR)])], axis=-1), -1, 1)
+        return np.clip(self._mlp(x), -1.0, 1.0)
+
+    def _mlp(self, x: np.ndarray) -> np.ndarray:
         (w0, b0), (w1, b1), (w2, b2) = self.weights
         h = np.tanh(x @ w0.T + b0)
         h = np.tanh(h @ w1.T + b1)
-        return np.clip(h @ w2.T + b2, -1.0, 1.0)
+        return h @ w2.T + b2
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the ``.npz`` form atomically (tmp file + rename)."""
@@ -129,7 +140,7 @@ class ExoPolicy:
         atomic_write(path, lambda f: np.savez(
             f, format=np.array(EXO_POLICY_FORMAT), obs_mean=self.obs_mean, obs_var=self.obs_var,
             obs_clip=np.array(self.obs_clip), obs_eps=np.array(self.obs_eps), stage=np.array(self.stage),
-            source=np.array(self.source), **arrays))
+            source=np.array(self.source), symmetric=np.array(self.symmetric), **arrays))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ExoPolicy":
@@ -154,7 +165,8 @@ class ExoPolicy:
             if missing:
                 raise ValueError(f"{p}: missing arrays {missing}")
             return cls([(z[f"W{i}"], z[f"b{i}"]) for i in range(3)], z["obs_mean"], z["obs_var"],
-                       float(z["obs_clip"]), float(z["obs_eps"]), int(z["stage"]), str(z["source"]))
+                       float(z["obs_clip"]), float(z["obs_eps"]), int(z["stage"]), str(z["source"]),
+                       symmetric=bool(z["symmetric"]) if "symmetric" in z.files else False)
 
 
 def atomic_write(path: str | os.PathLike, write, mode: str = "wb") -> None:

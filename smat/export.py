@@ -40,7 +40,7 @@ def exo_policy_from_checkpoint(path: str | os.PathLike) -> ExoPolicy:
     weights = [(m.weight.detach().double().numpy(), m.bias.detach().double().numpy()) for m in layers]
     rms = nets.exo_rms
     return ExoPolicy(weights, rms.mean.numpy(), rms.var.numpy(), float(rms.clip), float(rms.epsilon),
-                     stage=nets.stage, source=p.name)
+                     stage=nets.stage, source=p.name, symmetric=nets.exo.symmetric)
 
 
 def compare_with_torch(checkpoint: Path, policy: ExoPolicy) -> float:
@@ -51,7 +51,7 @@ def compare_with_torch(checkpoint: Path, policy: ExoPolicy) -> float:
     rng = np.random.default_rng(0)
     obs = rms.mean.numpy() + np.sqrt(rms.var.numpy()) * rng.normal(size=(COMPARE_OBSERVATIONS, EXO_OBS_DIM)) * 2.0
     with torch.no_grad():
-        u_torch = nets.exo.mean_net(rms.normalize(torch.from_numpy(obs))).clamp(-1.0, 1.0).double().numpy()
+        u_torch = nets.exo.mean(rms.normalize(torch.from_numpy(obs))).clamp(-1.0, 1.0).double().numpy()
     return float(np.max(np.abs(policy(obs) - u_torch)))
 
 

@@ -123,3 +123,47 @@ def test_exported_numpy_policy_matches_the_training_forward_pass(tmp_path):
     assert np.max(np.abs(policy(obs) - u)) < 1e-5 and np.ptp(u) > 0.1
     assert policy.stage == 4 and policy.source == "stage4.pt"
     assert math.isclose(policy.obs_clip, nets.exo_rms.clip) and math.isclose(policy.obs_eps, nets.exo_rms.epsilon)
+
+
+def test_the_mirror_swaps_right_and_left_at_every_lag():
+    layout, mirror = smat_env.EXO_OBS_LAYOUT, smat_env.EXO_OBS_MIRROR
+    def swap(name):
+        return name.replace("_r", "_#").replace("_l", "_r").replace("_#", "_l")
+    assert [layout[j] for j in mirror] == [swap(name) for name in layout]
+    assert layout[mirror[0]] == "q_l_t" and layout[mirror[-1]] == "u_r_t-3"
+    assert all(mirror[mirror[i]] == i != mirror[i] for i in range(len(mirror)))  # an involution that moves all
+
+
+def test_a_symmetric_exo_actor_commands_the_left_leg_as_the_right_one_mirrored():
+    exo = _randomised(smat.nets.ExoActor(symmetric=True), 2)
+    assert exo.mean_net[-1].out_features == 1 and exo.log_std.shape == (2,)
+    obs = torch.randn(7, smat_env.EXO_OBS_DIM)
+    mirrored = obs[:, list(smat_env.EXO_OBS_MIRROR)]
+    with torch.no_grad():
+        u, u_m = exo.mean(obs), exo.mean(mirrored)
+        assert u.shape == (7, 2) and torch.equal(u[:, 0], exo.mean_net(obs)[:, 0])
+        assert torch.equal(u[:, [1, 0]], u_m)  # a mirrored gait gets the mirrored command
+        assert torch.equal(exo.dist(obs).mean, u)
+    plain = _randomised(smat.nets.ExoActor(), 2)  # the default: two outputs, no mirror
+    with torch.no_grad():
+        assert torch.equal(plain.mean(obs), plain.mean_net(obs))
+
+
+def test_a_symmetric_checkpoint_loads_exports_and_runs_in_numpy(tmp_path):
+    ckpt, *_ = _checkpoint()
+    ckpt["exo"] = _randomised(smat.nets.ExoActor(symmetric=True), 2).state_dict()
+    path = tmp_path / "stage4.pt"
+    smat_env.save_checkpoint(path, ckpt)
+    nets = smat.nets.load_networks(path, expected_stage=4, parts=("exo",))
+    assert nets.exo.symmetric
+    policy = exo_policy_from_checkpoint(path)
+    assert policy.symmetric
+    policy.save(tmp_path / "p.npz")
+    reloaded = smat_env.ExoPolicy.load(tmp_path / "p.npz")
+    assert reloaded.symmetric
+    obs = np.random.default_rng(9).normal(0, 2, (64, smat_env.EXO_OBS_DIM))
+    with torch.no_grad():
+        u = nets.exo.mean(nets.exo_rms.normalize(torch.from_numpy(obs))).clamp(-1, 1).double().numpy()
+    assert np.max(np.abs(reloaded(obs) - u)) < 1e-5 and np.ptp(u[:, 1]) > 0.1
+    with pytest.raises(ValueError, match=r"\(\(2, 64\), \(2,\)\)"):  # a one-output network read as a plain one
+        smat_env.ExoPolicy(reloaded.weights, reloaded.obs_mean, reloaded.obs_var)

@@ -78,6 +78,23 @@ def test_stage4_widens_the_human_input_by_two(chain):
     assert policy(np.zeros(18)).shape == (2,)
 
 
+def test_stage4_inherits_the_symmetric_exo_of_its_stage3(chain, tmp_path):
+    common = TINY + ["--run-dir", tmp_path / "runs"]
+    run_script("stage3_exo", *common, "--load", chain / "stage2.pt", "--exo-symmetric-forward",
+               "--save", tmp_path / "stage3.pt", cwd=tmp_path)
+    s3 = load(tmp_path / "stage3.pt")
+    assert s3["args"]["exo_symmetric_forward"] is True and s3["exo"]["mean_net.4.weight"].shape == (1, 64)
+    run_script("stage4_coadapt", *common, "--load", tmp_path / "stage3.pt", "--save", tmp_path / "stage4.pt",
+               cwd=tmp_path)
+    s4 = load(tmp_path / "stage4.pt")
+    assert s4["args"]["exo_symmetric_forward"] is True and s4["exo"]["mean_net.4.weight"].shape == (1, 64)
+    assert load(chain / "stage4.pt")["args"]["exo_symmetric_forward"] is False  # the default: two outputs
+    proc = run_script("stage4_coadapt", *common, "--load", tmp_path / "stage3.pt", "--exo-symmetric-forward",
+                      "False", "--save", tmp_path / "other.pt", cwd=tmp_path, check=False)
+    assert proc.returncode == 2 and not (tmp_path / "other.pt").exists()
+    assert "--exo-symmetric-forward False" in proc.stderr and "built with it" in proc.stderr
+
+
 def test_widening_keeps_the_old_outputs():
     s4 = importlib.import_module("stage4_coadapt")
     torch.manual_seed(0)
