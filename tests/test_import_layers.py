@@ -266,7 +266,7 @@ def test_smat_nets_names_are_the_simulations():
     import smat.nets
 
     names = vars(smat.nets.smat_env)
-    assert set(names) == {"N_MUSCLES", "EXO_OBS_DIM", "CRITIC_OBS_DIM", "CheckpointError"}
+    assert set(names) == {"N_MUSCLES", "EXO_OBS_DIM", "EXO_OBS_MIRROR", "CRITIC_OBS_DIM", "CheckpointError"}
     for name, value in names.items():
         assert value is getattr(smat_env, name), name
 
