@@ -31,7 +31,7 @@ from smat.spec import CRITIC_OBS_DIM, N_MUSCLES
 from smat.train import CheckpointError, exo_is_symmetric, load_checkpoint, load_weights
 
 # The classes below are the stage scripts' own, word for word (tests/test_nets.py compares their source), and
-# there they read these four names from smat_env. Here they come from the modules without a simulator, so
+# there they read these names from smat_env. Here they come from the modules without a simulator, so
 # that reading a checkpoint's networks needs torch but neither MuJoCo nor gymnasium.
 smat_env = types.SimpleNamespace(N_MUSCLES=N_MUSCLES, EXO_OBS_DIM=EXO_OBS_DIM, EXO_OBS_MIRROR=EXO_OBS_MIRROR,
                                  CRITIC_OBS_DIM=CRITIC_OBS_DIM,
