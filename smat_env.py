@@ -333,6 +333,12 @@ class StageConfig:
     commanded; 0 = the device worn and commanded (its policy runs, the rewards and observations see u) but no
     torque reaches the hips: the torque-zero and reward-neutral controls of the device effect (docs/effect.md).
     Not in the paper."""
+    human_obs_applied_torque: bool = False
+    """What the two exo-torque inputs of the human observation (``human_obs_exo_torque``) hold. False (the paper,
+    Sec. II-C): the commands [u_r, u_l]. True: the torque applied at each hip over the motor's peak,
+    u x tau_eff / 25 N m, tau_eff = tau_max_nm x a tau_max ramp's fraction x exo_torque_scale x the device
+    switch; so the human sees a ramp's rising torque, and no torque under the zero-torque controls or once the
+    device is switched off. Equal to the command at tau_max_nm 25 with neither a ramp nor a scale. Not in the paper."""
     leg_self_collision: int = 1
     """1: the model's leg-against-leg contacts (25 mesh-mesh pairs femur/tibia/talus/calcaneus, right against
     left, and their dynamic twins); 0: none, the legs pass through each other (SmatEnv 1.10x the steps/s,
@@ -348,6 +354,8 @@ class StageConfig:
             raise ValueError(f"tau_max_nm={self.tau_max_nm} outside [0, {TAU_MAX_PEAK_NM}] N m (X8-25 peak)")
         if not self.exo_attached and (self.tau_max_nm != 0 or self.human_obs_exo_torque):
             raise ValueError("tau_max_nm and human_obs_exo_torque need exo_attached=True")
+        if self.human_obs_applied_torque and not self.human_obs_exo_torque:
+            raise ValueError("human_obs_applied_torque needs human_obs_exo_torque=True (the human's exo-torque inputs)")
         if not (math.isfinite(self.exo_torque_scale) and 0.0 <= self.exo_torque_scale <= 1.0):
             raise ValueError(f"exo_torque_scale must be in [0, 1], got {self.exo_torque_scale}")
         if self.exo_torque_scale != 1.0 and not self.exo_attached:
@@ -1221,8 +1229,12 @@ class SmatEnv(gym.Env):
             "muscle_force": d.actuator_force[:N_MUSCLES] / self.muscle_peak_force,
             "foot_force_bw": d.sensordata[self.touch_adr] / self.body_weight_n,
             "phase_sin_cos": (math.sin(ph), math.cos(ph)),
-            "exo_torque": self._u,
+            "exo_torque": self._u * self._human_torque_gain() if self.config.human_obs_applied_torque else self._u,
         }
+
+    def _human_torque_gain(self) -> float:
+        """u -> the applied torque over the motor's peak (``StageConfig.human_obs_applied_torque``)."""
+        return self._exo_scale * self.config.tau_max_nm / TAU_MAX_PEAK_NM
 
     def _observation(self) -> dict[str, np.ndarray]:
         """The dict observation, each vector filled from its layout by name (``layout_slices``)."""
@@ -1794,16 +1806,20 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
     saturation = getattr(args, "saturation_frac", 0.0)
     if not (math.isfinite(saturation) and 0.0 <= saturation < 1.0):
         usage_error(f"--saturation-frac must be in [0, 1), got {saturation}")
-    for name in ("tau_max_nm", "exo_reward", "exo_torque_scale"):  # Stage 3/4 flags that go straight into StageConfig
+    for name in ("tau_max_nm", "exo_reward", "exo_torque_scale", "human_obs_applied_torque"):  # Stage 3/4 flags that
+        # go straight into StageConfig
         if hasattr(args, name):
             if name in env:  # both would reach the env: one clear line instead of a TypeError at the env's start
                 usage_error(f"--env {name}: this stage sets it with its own flag --{name.replace('_', '-')}; "
                             f"give that instead")
             settings[name] = getattr(args, name)
+    if getattr(args, "widen_human_obs", True) is False:  # Stage 4 without the human's exo-torque inputs
+        settings["human_obs_exo_torque"] = False
     try:  # the environment settings themselves (e.g. tau_max above the motor's peak)
         stage_config(stage, weights=args.weights, **settings)
     except (ValueError, TypeError) as exc:
         flag = ("--exo-torque-scale" if "exo_torque_scale" in str(exc) and hasattr(args, "exo_torque_scale")
+                else "--human-obs-applied-torque" if "human_obs_applied_torque" in str(exc)
                 else "--tau-max-nm" if "tau_max" in str(exc) else "--env/--weights")
         usage_error(f"{flag}: {exc}")
     if args.num_envs % world or args.minibatch_size % world:

@@ -126,6 +126,11 @@ class Args:
     """observation widening: append the current exo torques [u_r, u_l] to pi_h's input"""
     widen_init: Literal["random", "zero"] = "random"
     """initial weights of the two new human inputs: random (the paper) or zero (old outputs unchanged)"""
+    human_obs_applied_torque: bool = False
+    """the two new human inputs hold the applied torque over the motor's peak, u x tau_eff / 25 N m (tau_eff with
+    a --tau-max-start ramp and --exo-torque-scale), instead of the command u (the paper). Not in the paper: with
+    a ramp the human otherwise sees the same u while the torque per unit u rises; under the controls it sees a
+    command that applies no torque. Identical to the paper at 25 N m with no ramp or scale"""
     exo_log_std_init: float = -0.5
     """initial log std of pi_e when it starts from scratch (ablation from Stage 2)"""
     exo_symmetric_forward: Optional[bool] = None
@@ -540,7 +545,7 @@ if __name__ == "__main__":
     env_overrides = dict(weights=args.weights, max_episode_steps=args.max_episode_steps,
                          reference_path=args.reference, tau_max_nm=args.tau_max_nm, exo_reward=args.exo_reward,
                          exo_torque_scale=args.exo_torque_scale, human_obs_exo_torque=args.widen_human_obs,
-                         **args.env)
+                         human_obs_applied_torque=args.human_obs_applied_torque, **args.env)
     envs = smat_env.make_vec_env(STAGE, local_envs, seed=args.seed + 1000 * rank, num_workers=env_workers,
                                  backend=args.backend, device=device, **env_overrides)
     if envs.single_observation_space["human"].shape[0] != human_dim:

@@ -82,6 +82,8 @@ class CheckpointPolicy:
         self._excitation = smat_env.muscle_excitation
         if self.stage == 4:
             self.env_overrides["human_obs_exo_torque"] = human_dim > self.body_dim
+            if self.args.get("human_obs_applied_torque"):  # what the human's torque inputs held in training
+                self.env_overrides["human_obs_applied_torque"] = True
             if float(self.args.get("exo_torque_scale", 1.0)) != 1.0:  # a control run: evaluated as it was trained
                 self.env_overrides["exo_torque_scale"] = float(self.args["exo_torque_scale"])
 

@@ -159,7 +159,7 @@ def exo_symmetric_of(ckpt: dict, requested: Optional[bool], path: str | os.PathL
 RESUME_MUST_MATCH = {"preset": "paper", "human_excitation": "clip", "lr_schedule": "constant", "num_envs": None,
                      "num_steps": None, "env": None, "weights": None, "human_effort_coef": 0.0,
                      "exo_bound_coef": 0.0, "exo_torque_scale": 1.0, "exo_learning_rate": None,
-                     "exo_symmetric_forward": False}
+                     "exo_symmetric_forward": False, "human_obs_applied_torque": False}
 # Settings whose None is itself a setting (the paper's), not "not given here": compared None included, and an older
 # checkpoint without them was trained with None (Stage 4's --exo-learning-rate: None is one optimizer group).
 RESUME_NONE_IS_A_SETTING = {"exo_learning_rate"}

@@ -128,14 +128,45 @@ def test_zero_torque_applies_nothing_while_obs_and_rewards_see_the_command():
         smat_env.make_env(4, exo_torque_scale=-0.1)
 
 
+def test_applied_torque_input_shows_the_human_what_reaches_its_hips():
+    """--human-obs-applied-torque: pi_h's two torque inputs are u x tau_eff / 25 N m, not the command u."""
+    a = np.r_[np.full(smat_env.N_MUSCLES, 0.2), 0.75, -0.5]  # exact in float32
+
+    def torque_inputs(env, steps=1):
+        env.reset(seed=0)
+        for _ in range(steps):
+            obs = env.step(a)[0]
+        return obs["human"][smat_env.layout_slices(env.human_obs_layout)["exo_torque"]]
+
+    np.testing.assert_allclose(torque_inputs(smat_env.make_env(4, human_obs_applied_torque=True)), [0.75, -0.5])
+    np.testing.assert_allclose(torque_inputs(smat_env.make_env(4, tau_max_nm=15.0)), [0.75, -0.5])  # the paper: u
+    env = smat_env.make_env(4, tau_max_nm=15.0, human_obs_applied_torque=True)
+    np.testing.assert_allclose(torque_inputs(env), [0.45, -0.3], rtol=1e-6)  # 15 of the motor's 25 N m
+    env = smat_env.make_env(4, exo_torque_scale=0.0, human_obs_applied_torque=True)
+    np.testing.assert_array_equal(torque_inputs(env), [0.0, 0.0])  # the torque-zero controls: nothing applied
+    u_cols = [i for i, name in enumerate(smat_env.EXO_OBS_LAYOUT) if name.startswith("u_")]
+    assert 0.75 in env.step(a)[0]["exo"][u_cols]  # while the exo still sees its command
+    env = smat_env.make_env(4, human_obs_applied_torque=True)
+    env.reset(seed=0)
+    env.set_tau_max(12.5)  # a ramp half way
+    np.testing.assert_allclose(env.step(a)[0]["human"][-2:], [0.375, -0.25], rtol=1e-6)
+    env.set_exo_torque_scale(0.0)  # the device switched off
+    np.testing.assert_array_equal(env.step(a)[0]["human"][-2:], [0.0, 0.0])
+    with pytest.raises(ValueError, match="human_obs_applied_torque needs human_obs_exo_torque"):
+        smat_env.make_env(3, human_obs_applied_torque=True)
+
+
 def test_stage4_torque_zero_control_is_recorded_and_resume_must_match(chain, tmp_path):
     save = tmp_path / "b.pt"
     run_script("stage4_coadapt", *TINY, "--load", chain / "stage3.pt", "--save", save, "--exo-torque-scale", "0",
-               "--run-dir", tmp_path / "runs", "--run-name", "b", "--keep-every", "1", cwd=tmp_path)
+               "--human-obs-applied-torque", "--run-dir", tmp_path / "runs", "--run-name", "b", "--keep-every", "1",
+               cwd=tmp_path)
     ckpt = load(save)
-    assert ckpt["args"]["exo_torque_scale"] == 0.0
+    assert ckpt["args"]["exo_torque_scale"] == 0.0 and ckpt["args"]["human_obs_applied_torque"] is True
     policy = evaluate.CheckpointPolicy(save)
     assert policy.env_overrides["exo_torque_scale"] == 0.0  # evaluated as trained: no torque
+    assert policy.env_overrides["human_obs_applied_torque"] is True  # and the human's inputs as trained
+    assert "human_obs_applied_torque" not in evaluate.CheckpointPolicy(chain / "stage4.pt").env_overrides
     # Stage 3 keeps its copies the same way (the chain's one iteration is its last: kept by default)
     assert json.loads((chain / "stage3_kept.json").read_text())["kept"][0]["path"] == "stage3_64.pt"
     kept = json.loads((tmp_path / "b_kept.json").read_text())
