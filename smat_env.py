@@ -355,7 +355,8 @@ class StageConfig:
         if not self.exo_attached and (self.tau_max_nm != 0 or self.human_obs_exo_torque):
             raise ValueError("tau_max_nm and human_obs_exo_torque need exo_attached=True")
         if self.human_obs_applied_torque and not self.human_obs_exo_torque:
-            raise ValueError("human_obs_applied_torque needs human_obs_exo_torque=True (the human's exo-torque inputs)")
+            raise ValueError("human_obs_applied_torque needs human_obs_exo_torque=True (the human's exo-torque "
+                             "inputs: Stage 4's --widen-human-obs)")
         if not (math.isfinite(self.exo_torque_scale) and 0.0 <= self.exo_torque_scale <= 1.0):
             raise ValueError(f"exo_torque_scale must be in [0, 1], got {self.exo_torque_scale}")
         if self.exo_torque_scale != 1.0 and not self.exo_attached:
@@ -1806,8 +1807,8 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
     saturation = getattr(args, "saturation_frac", 0.0)
     if not (math.isfinite(saturation) and 0.0 <= saturation < 1.0):
         usage_error(f"--saturation-frac must be in [0, 1), got {saturation}")
-    for name in ("tau_max_nm", "exo_reward", "exo_torque_scale", "human_obs_applied_torque"):  # Stage 3/4 flags that
-        # go straight into StageConfig
+    # Stage 3/4 flags that go straight into StageConfig
+    for name in ("tau_max_nm", "exo_reward", "exo_torque_scale", "human_obs_applied_torque"):
         if hasattr(args, name):
             if name in env:  # both would reach the env: one clear line instead of a TypeError at the env's start
                 usage_error(f"--env {name}: this stage sets it with its own flag --{name.replace('_', '-')}; "

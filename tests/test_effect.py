@@ -132,10 +132,9 @@ def test_applied_torque_input_shows_the_human_what_reaches_its_hips():
     """--human-obs-applied-torque: pi_h's two torque inputs are u x tau_eff / 25 N m, not the command u."""
     a = np.r_[np.full(smat_env.N_MUSCLES, 0.2), 0.75, -0.5]  # exact in float32
 
-    def torque_inputs(env, steps=1):
+    def torque_inputs(env):
         env.reset(seed=0)
-        for _ in range(steps):
-            obs = env.step(a)[0]
+        obs = env.step(a)[0]
         return obs["human"][smat_env.layout_slices(env.human_obs_layout)["exo_torque"]]
 
     np.testing.assert_allclose(torque_inputs(smat_env.make_env(4, human_obs_applied_torque=True)), [0.75, -0.5])
