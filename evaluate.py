@@ -48,6 +48,9 @@ Subcommands
 ``curves``  run folders / progress.csv files of stage runs -> one PNG of their learning curves, the stages
             one after another and runs of one stage overlaid, reward terms as weighted per-step means
             (``smat.learning_curves.plot_runs``), and the first -> last numbers of each run printed.
+``pick``    a Stage 4 run's kept copies -> the one a rule stated on its own training curve picks (the human's
+            training episodes back to 0.9 of Stage 3's; the last copy before saturation if that comes first)
+            and its controls' copies at the same step (``smat.checkpoint_pick``).
 ``effect``  conditions side by side (Stage 2, SMAT, its controls, the fault case, the hardware limits) over
             the same deterministic episodes, each figure with a 95 % interval (``smat.effect``).
 
@@ -435,6 +438,48 @@ def run_curves(args: CurvesArgs) -> dict[str, Any]:
 
 
 # ==================================================================================================
+# pick: the kept Stage 4 copy a stated rule picks (smat.checkpoint_pick)
+# ==================================================================================================
+@dataclass
+class PickArgs:
+    """The kept Stage 4 copy the 'recovered' rule picks from the run's own training curve, and its controls'
+    copies at the same step (smat/checkpoint_pick.py states the rule)."""
+
+    checkpoint: Optional[Path] = None
+    """the Stage 4 run's --save checkpoint (its <stem>_kept.json and kept copies lie beside it)"""
+    stage3_run: Optional[Path] = None
+    """the run folder (or progress.csv) of the Stage 3 the Stage 4 loaded: the frozen human's episode length"""
+    run: Optional[Path] = None
+    """the Stage 4 run folder (or progress.csv); None: the checkpoint's folder"""
+    control: Annotated[list[Path], tyro.conf.UseAppendAction] = field(default_factory=list)
+    """a control's --save checkpoint (repeat): its kept copy at the pick's step is named"""
+    recovered_frac: float = 0.9
+    """recovered: the training episodes reach this fraction of Stage 3's (smat.checkpoint_pick.RECOVERED_FRAC)"""
+    window: int = 2
+    """PPO iterations averaged, in Stage 3 and in Stage 4 (smat.checkpoint_pick.RECOVERED_WINDOW)"""
+    out: Optional[Path] = None
+    """JSON file to write the pick to (None: print only)"""
+
+
+def run_pick(args: PickArgs) -> dict[str, Any]:
+    from smat import checkpoint_pick
+
+    if args.checkpoint is None or args.stage3_run is None:
+        raise EvaluationError("pick: give --checkpoint (the Stage 4 --save path) and --stage3-run (its Stage 3 run)")
+    try:
+        result = checkpoint_pick.pick_recovered(args.checkpoint, args.stage3_run, run=args.run,
+                                                controls=args.control, frac=args.recovered_frac,
+                                                window=args.window)
+    except checkpoint_pick.PickError as exc:
+        raise EvaluationError(str(exc)) from None
+    print(checkpoint_pick.pick_text(result))
+    if args.out is not None:
+        write_json(args.out, result)
+        print_wrote([args.out])
+    return result
+
+
+# ==================================================================================================
 # effect: conditions side by side over many deterministic episodes (smat.effect)
 # ==================================================================================================
 @dataclass
@@ -568,6 +613,7 @@ SUBCOMMANDS: dict[str, tuple[type, Callable[[Any], dict]]] = {
     "video": (VideoArgs, run_video),
     "curves": (CurvesArgs, run_curves),
     "verdict": (VerdictArgs, run_verdict),
+    "pick": (PickArgs, run_pick),
 }
 
 
