@@ -78,7 +78,7 @@ def verdict(effect: dict[str, Any], dry_run: Optional[dict[str, Any]] = None) ->
         if c.get("exo") is not None and c.get("cut_s") is None and label != "SMAT":
             ch = c["right_four_change_pct_vs_baseline"]
             ok = c["walks"] >= WALK_GOAL * n and bool(ch) and ch["mean"] is not None and ch["ci"][1] < 0
-            rows.append([f"{label}: walks; right hip four vs {effect['baseline']} (%)",
+            rows.append([f"{label}: walks, and right hip four vs {effect['baseline']} (%)",
                          f"{c['walks']}/{n}; {fmt_ci(ch, 1)}", "— (not in the paper)",
                          f">= {WALK_GOAL:.0%}; interval < 0 (not raised)", "yes" if ok else "no"])
     if dry_run is not None:

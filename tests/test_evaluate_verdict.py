@@ -85,3 +85,7 @@ def test_the_device_effect_and_the_new_wearer_lines_use_issue_30s_marks():
     line = next(r for k, r in rows.items() if k.startswith(new_wearer))
     assert line[1].startswith("26/30; -7.7 [") and line[4] == "no"
     assert all(r[4] == "yes" for k, r in rows.items() if k.startswith(new_wearer.replace("10 N", "15 N")))
+    # the verdict line names each missed line whole: its list splits on "; " into the rows' names
+    line_text, table = verdict(effect)
+    missed = line_text.split("not met: ", 1)[1].rstrip(".").split("; ")
+    assert missed == [r[0] for r in table if r[4] in ("no", "not lower")] and len(missed) == 2
