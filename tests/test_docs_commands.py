@@ -301,6 +301,8 @@ def reads_and_writes(script, args):
                 reads += [human] + [x.split("=", 1)[1] for x in opts if x.startswith("exo=") and x != "exo=none"]
         elif job == "verdict":
             reads += o.get("--effect", []) + o.get("--dry-run-log", [])
+        elif job == "pick":
+            reads += [v for f in ("--checkpoint", "--stage3-run", "--run", "--control") for v in o.get(f, [])]
         writes += o.get("--out-dir", []) + o.get("--out", [])
     elif name == "bench_train.py":
         reads += o.get("--checkpoint", []) + [v.split("=", 1)[-1] for v in o.get("--run", [])]
