@@ -49,7 +49,7 @@ Subcommands
             one after another and runs of one stage overlaid, reward terms as weighted per-step means
             (``smat.learning_curves.plot_runs``), and the first -> last numbers of each run printed.
 ``pick``    a Stage 4 run's kept copies -> the one a rule stated on its own training curve picks (the human's
-            training episodes back to 0.9 of Stage 3's; the last copy before saturation if that comes first)
+            training episodes back to a fraction of Stage 3's; the last copy before saturation if that comes first)
             and its controls' copies at the same step (``smat.checkpoint_pick``).
 ``effect``  conditions side by side (Stage 2, SMAT, its controls, the fault case, the hardware limits) over
             the same deterministic episodes, each figure with a 95 % interval (``smat.effect``).
@@ -134,6 +134,7 @@ from smat.sim_report import (  # noqa: E402, F401
     ablation_figure, ablation_markdown, ablation_run, sim_figures, sim_markdown, sim_result, sim_verdict,
 )
 from smat.video import OVERLAY_COLORS, draw_torque_overlay, write_video  # noqa: E402, F401
+from smat.checkpoint_pick import RECOVERED_FRAC, RECOVERED_WINDOW  # noqa: E402
 
 
 # ==================================================================================================
@@ -453,15 +454,16 @@ class PickArgs:
     """the Stage 4 run folder (or progress.csv); None: the checkpoint's folder"""
     control: Annotated[list[Path], tyro.conf.UseAppendAction] = field(default_factory=list)
     """a control's --save checkpoint (repeat): its kept copy at the pick's step is named"""
-    recovered_frac: float = 0.9
-    """recovered: the training episodes reach this fraction of Stage 3's (smat.checkpoint_pick.RECOVERED_FRAC)"""
-    window: int = 2
-    """PPO iterations averaged, in Stage 3 and in Stage 4 (smat.checkpoint_pick.RECOVERED_WINDOW)"""
+    recovered_frac: float = RECOVERED_FRAC
+    """recovered: the training episodes reach this fraction of Stage 3's, in (0, 1.5]"""
+    window: int = RECOVERED_WINDOW
+    """PPO iterations averaged, in Stage 3 (the last ones with finished episodes) and in Stage 4"""
     out: Optional[Path] = None
     """JSON file to write the pick to (None: print only)"""
 
 
 def run_pick(args: PickArgs) -> dict[str, Any]:
+    """The `pick` job: the rule's numbers, the kept copies' curve and the pick printed (and written with --out)."""
     from smat import checkpoint_pick
 
     if args.checkpoint is None or args.stage3_run is None:

@@ -9,18 +9,22 @@ The rule ("recovered"; not in the paper): Stage 4 puts the full torque on a huma
 episodes drop (4 s at the first update, against 15-18 s for the frozen human of Stage 3) and co-adaptation is the
 human re-learning to walk with the device. Train past that and the human leans on the device (it falls with the
 exo off) and the exo learns a law that only the adapted human survives; stop before it and the human still falls.
-So the pick is the **first kept copy at which the human's training episodes are back to where they were before
-co-adaptation began**: the mean of ``charts/episodic_length_s`` over its last ``window`` PPO iterations (the
-copy's own and the ones before it) reaches ``frac`` of the same mean over the last ``window`` iterations of the
-Stage 3 run it was loaded from (the frozen human walking with Stage 3's exo). Defaults 0.9 and 2
-(``RECOVERED_FRAC``, ``RECOVERED_WINDOW``), chosen before any copy was measured; both are options.
+So the pick is the **first kept copy from the iteration at which the human's training episodes are back to
+where they were before co-adaptation began**: the first row of the run's ``progress.csv`` whose
+``charts/episodic_length_s``, averaged over the last ``window`` PPO iterations, reaches ``frac`` of the same
+mean over the last ``window`` iterations with finished episodes of the Stage 3 run it was loaded from (the frozen
+human walking with Stage 3's exo); then the first kept copy at or after that row's step. A row at step X holds
+the episodes of the rollout that the update to X learned from, so the copy at X is the first one trained after
+the human was seen to recover; with ``--keep-every`` above 1 the pick is the next copy kept after it. Defaults
+0.9 and 2 (``RECOVERED_FRAC``, ``RECOVERED_WINDOW``), chosen before any copy was measured; both are options.
 
 The authors' rule stays on top: if the exo saturated before the human recovered (``stage4_kept.json``'s
 ``last_unsaturated`` comes earlier), the pick is the last copy before saturation. The controls (b) and (f) are
 taken at the pick's step (their copies ``<stem>_<step>.pt``), so each condition has trained equally long.
 
 Reads ``progress.csv`` (``smat.learning_curves.read_progress``) and ``<stem>_kept.json`` (``smat.train
-.keep_checkpoint``); NumPy only. Bad input raises ``PickError`` naming the file and the problem.
+.keep_checkpoint``); NumPy (and matplotlib, through smat.learning_curves), no simulator or torch. Bad input raises
+``PickError`` naming the file and the problem.
 """
 
 from __future__ import annotations
@@ -47,16 +51,20 @@ def kept_index(checkpoint: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
     ckpt = Path(checkpoint)
     path = ckpt.with_name(f"{ckpt.stem}_kept.json")
     if not path.is_file():
-        raise PickError(f"{path}: no kept-copy index beside {ckpt} (train Stage 4 with --keep-every 1)")
+        raise PickError(f"{path}: no kept-copy index beside {ckpt} (is it a Stage 4 --save path? A run with "
+                        "--keep-every 0 keeps no copies)")
     try:
         index = json.loads(path.read_text())
-        kept = index["kept"]
-        steps = [int(k["global_step"]) for k in kept]
+        kept = [{"path": str(k["path"]), "global_step": int(k["global_step"]),
+                 "saturated_frac": float(k["saturated_frac"])} for k in index["kept"]]
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise PickError(f"{path}: not a kept-copy index ({exc})") from None
-    if not steps:
+        raise PickError(f"{path}: not a kept-copy index ({type(exc).__name__}: {exc})") from None
+    if not kept:
         raise PickError(f"{path}: lists no kept copies")
-    return path, index
+    last = index.get("last_unsaturated")
+    if last is not None and all(k["path"] != last for k in kept):
+        raise PickError(f"{path}: last_unsaturated {last!r} is none of its kept copies")
+    return path, {**index, "kept": sorted(kept, key=lambda k: k["global_step"])}
 
 
 def trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
@@ -91,32 +99,44 @@ def pick_recovered(checkpoint: str | os.PathLike, stage3_run: str | os.PathLike,
         raise PickError(f"--window {window}: average over at least 1 iteration")
     ckpt = Path(checkpoint)
     index_path, index = kept_index(ckpt)
-    s3_steps, s3_len = _episode_s(stage3_run, "--stage3-run")
+    _, s3_len = _episode_s(stage3_run, "--stage3-run")
     finite = s3_len[np.isfinite(s3_len)]
     if len(finite) < window:
         raise PickError(f"--stage3-run {stage3_run}: {len(finite)} iteration(s) with finished episodes, the rule "
                         f"averages the last {window}")
     reference_s = float(np.mean(finite[-window:]))
     target_s = frac * reference_s
-    steps, length = _episode_s(run if run is not None else ckpt.parent, "--run")
+    run_label = "--run" if run is not None else "--run (not given: the checkpoint's folder)"
+    steps, length = _episode_s(run if run is not None else ckpt.parent, run_label)
+    if len(np.unique(steps)) != len(steps):
+        raise PickError(f"{run_label} {run if run is not None else ckpt.parent}: progress.csv repeats a global_step "
+                        "(two runs in one file?)")
+    kept = index["kept"]
+    missing = [k["global_step"] for k in kept if k["global_step"] not in set(steps.tolist())]
+    if missing:
+        raise PickError(f"{run_label} {run if run is not None else ckpt.parent}: progress.csv has no row for "
+                        f"{len(missing)} of the {len(kept)} kept steps (first {missing[:3]}): not this "
+                        "checkpoint's run?")
     smoothed = trailing_mean(length, window)
-    kept = sorted(index["kept"], key=lambda k: int(k["global_step"]))
-    by_step = {int(s): float(m) for s, m in zip(steps, smoothed)}
-    curve = [{"global_step": int(k["global_step"]), "path": k["path"],
-              "episode_s": by_step.get(int(k["global_step"]), float("nan")),
-              "saturated_frac": float(k["saturated_frac"])} for k in kept]
-    recovered = next((c for c in curve if np.isfinite(c["episode_s"]) and c["episode_s"] >= target_s), None)
+    by_step = {int(st): float(m) for st, m in zip(steps, smoothed)}
+    curve = [{**k, "episode_s": by_step[k["global_step"]]} for k in kept]
+    hit = np.flatnonzero(np.isfinite(smoothed) & (smoothed >= target_s))
     last_unsat = index.get("last_unsaturated")
-    last_unsat_step = next((c["global_step"] for c in curve if c["path"] == last_unsat), None)
     if last_unsat is None:
         raise PickError(f"{index_path}: the exo saturated at the first kept copy (last_unsaturated is null); no "
                         "copy to pick")
+    last_unsat_step = next(c["global_step"] for c in curve if c["path"] == last_unsat)
+    recovered_step = int(steps[hit[0]]) if len(hit) else None
+    recovered = next((c for c in curve if recovered_step is not None and c["global_step"] >= recovered_step), None)
     if recovered is None:
-        best = max((c["episode_s"] for c in curve if np.isfinite(c["episode_s"])), default=float("nan"))
-        raise PickError(f"{ckpt}: the human has not recovered by step {curve[-1]['global_step']:,}: its training "
-                        f"episodes reach {best:.2f} s (mean of {window} iterations), the rule asks {target_s:.2f} s "
+        if recovered_step is not None:
+            raise PickError(f"{ckpt}: the human recovered at step {recovered_step:,}, after the last kept copy "
+                            f"({curve[-1]['global_step']:,}); continue the run with --resume to keep one")
+        best = np.nanmax(smoothed) if np.any(np.isfinite(smoothed)) else float("nan")
+        raise PickError(f"{ckpt}: the human has not recovered by step {int(steps[-1]):,}: its training episodes "
+                        f"reach {best:.2f} s at most (mean of {window} iterations), the rule asks {target_s:.2f} s "
                         f"({frac:g} x Stage 3's {reference_s:.2f} s); continue the run with --resume")
-    if last_unsat_step is not None and last_unsat_step < recovered["global_step"]:
+    if last_unsat_step < recovered["global_step"]:
         chosen, reason = next(c for c in curve if c["path"] == last_unsat), "last copy before the exo saturated"
     else:
         chosen, reason = recovered, "first copy with the human recovered"
@@ -126,16 +146,23 @@ def pick_recovered(checkpoint: str | os.PathLike, stage3_run: str | os.PathLike,
                         "missing")
     picked_controls = {}
     for control in controls:
-        c = Path(control)
-        copy = c.with_name(f"{c.stem}_{chosen['global_step']}{c.suffix}")
+        c_index_path, c_index = kept_index(control)
+        entry = next((k for k in c_index["kept"] if k["global_step"] == chosen["global_step"]), None)
+        if entry is None:
+            last_step = c_index["kept"][-1]["global_step"]
+            hint = ("it stops before it; continue it with --resume" if last_step < chosen["global_step"] else
+                    "it kept no copy there; a run keeps one every --keep-every iterations")
+            raise PickError(f"--control {control}: {c_index_path} lists no copy at the pick's step "
+                            f"{chosen['global_step']:,} ({hint})")
+        copy = Path(control).with_name(entry["path"])
         if not copy.is_file():
-            raise PickError(f"--control {c}: no copy at the pick's step {chosen['global_step']:,} ({copy} is "
-                            "missing; train it that far with --resume --keep-every 1)")
-        picked_controls[str(c)] = str(copy)
-    return {"rule": f"first kept copy whose training episodes (mean of {window} iterations) reach {frac:g} x the "
-                    f"Stage 3 run's last {window}; the last copy before saturation if that comes first",
+            raise PickError(f"--control {control}: {c_index_path} names {entry['path']}, but {copy} is missing")
+        picked_controls[str(control)] = str(copy)
+    return {"rule": f"first kept copy from the iteration whose training episodes (mean of {window} iterations) "
+                    f"reach {frac:g} x the Stage 3 run's last {window}; the last copy before saturation if that "
+                    "comes first",
             "frac": frac, "window": window, "stage3_episode_s": reference_s, "target_episode_s": target_s,
-            "recovered_step": recovered["global_step"], "last_unsaturated_step": last_unsat_step,
+            "recovered_step": recovered_step, "last_unsaturated_step": last_unsat_step,
             "global_step": chosen["global_step"], "reason": reason, "checkpoint": str(path),
             "controls": picked_controls, "curve": curve}
 
