@@ -106,17 +106,17 @@ def pick_recovered(checkpoint: str | os.PathLike, stage3_run: str | os.PathLike,
                         f"averages the last {window}")
     reference_s = float(np.mean(finite[-window:]))
     target_s = frac * reference_s
+    run_path = Path(run) if run is not None else ckpt.parent
     run_label = "--run" if run is not None else "--run (not given: the checkpoint's folder)"
-    steps, length = _episode_s(run if run is not None else ckpt.parent, run_label)
+    steps, length = _episode_s(run_path, run_label)
     if len(np.unique(steps)) != len(steps):
-        raise PickError(f"{run_label} {run if run is not None else ckpt.parent}: progress.csv repeats a global_step "
-                        "(two runs in one file?)")
+        raise PickError(f"{run_label} {run_path}: progress.csv repeats a global_step (two runs in one file?)")
     kept = index["kept"]
-    missing = [k["global_step"] for k in kept if k["global_step"] not in set(steps.tolist())]
+    rows = set(steps.tolist())
+    missing = [k["global_step"] for k in kept if k["global_step"] not in rows]
     if missing:
-        raise PickError(f"{run_label} {run if run is not None else ckpt.parent}: progress.csv has no row for "
-                        f"{len(missing)} of the {len(kept)} kept steps (first {missing[:3]}): not this "
-                        "checkpoint's run?")
+        raise PickError(f"{run_label} {run_path}: progress.csv has no row for {len(missing)} of the {len(kept)} kept "
+                        f"steps (first {missing[:3]}): not this checkpoint's run?")
     smoothed = trailing_mean(length, window)
     by_step = {int(st): float(m) for st, m in zip(steps, smoothed)}
     curve = [{**k, "episode_s": by_step[k["global_step"]]} for k in kept]
@@ -125,7 +125,7 @@ def pick_recovered(checkpoint: str | os.PathLike, stage3_run: str | os.PathLike,
     if last_unsat is None:
         raise PickError(f"{index_path}: the exo saturated at the first kept copy (last_unsaturated is null); no "
                         "copy to pick")
-    last_unsat_step = next(c["global_step"] for c in curve if c["path"] == last_unsat)
+    last_unsat_copy = next(c for c in curve if c["path"] == last_unsat)  # kept_index checked that it is listed
     recovered_step = int(steps[hit[0]]) if len(hit) else None
     recovered = next((c for c in curve if recovered_step is not None and c["global_step"] >= recovered_step), None)
     if recovered is None:
@@ -136,8 +136,8 @@ def pick_recovered(checkpoint: str | os.PathLike, stage3_run: str | os.PathLike,
         raise PickError(f"{ckpt}: the human has not recovered by step {int(steps[-1]):,}: its training episodes "
                         f"reach {best:.2f} s at most (mean of {window} iterations), the rule asks {target_s:.2f} s "
                         f"({frac:g} x Stage 3's {reference_s:.2f} s); continue the run with --resume")
-    if last_unsat_step < recovered["global_step"]:
-        chosen, reason = next(c for c in curve if c["path"] == last_unsat), "last copy before the exo saturated"
+    if last_unsat_copy["global_step"] < recovered["global_step"]:
+        chosen, reason = last_unsat_copy, "last copy before the exo saturated"
     else:
         chosen, reason = recovered, "first copy with the human recovered"
     path = ckpt.with_name(chosen["path"])
@@ -162,7 +162,7 @@ def pick_recovered(checkpoint: str | os.PathLike, stage3_run: str | os.PathLike,
                     f"reach {frac:g} x the Stage 3 run's last {window}; the last copy before saturation if that "
                     "comes first",
             "frac": frac, "window": window, "stage3_episode_s": reference_s, "target_episode_s": target_s,
-            "recovered_step": recovered_step, "last_unsaturated_step": last_unsat_step,
+            "recovered_step": recovered_step, "last_unsaturated_step": last_unsat_copy["global_step"],
             "global_step": chosen["global_step"], "reason": reason, "checkpoint": str(path),
             "controls": picked_controls, "curve": curve}
 
