@@ -367,6 +367,10 @@ _FAST_PPO = dict(num_steps=32, minibatch_size=256, update_epochs=5, clip_coef=0.
                  lr_schedule="adaptive", desired_kl=0.01, learning_rate=3e-4)
 _FAST_ENV = dict(qvel_kernel=1.0, leg_self_collision=0)
 _FAST_HUMAN_STD = dict(human_log_std_min=math.log(0.05), human_log_std_max=0.0)
+# The recipe ends an episode when an imitated angle is 0.6 rad off the reference (the env's default: 1.0): at
+# 1.0, seed 2 settled into a gait with the hips ~15 deg extended from the reference (imitation RMSE 0.30 rad at
+# 5.8 M steps, 1.7 s to a fall); at 0.6 it was at 0.21 rad after 1 M (docs/notebook/2026-12-25_recipe_seed2.md).
+_RECIPE_ENV = dict(_FAST_ENV, max_joint_error_rad=0.6)
 PRESETS: dict[str, dict[int, dict[str, Any]]] = {
     "paper": {1: {}, 2: {}, 3: {}, 4: {}},
     "fast": {
@@ -381,14 +385,15 @@ PRESETS: dict[str, dict[int, dict[str, Any]]] = {
     # seed-1 chain needed, carried from step 0. Stage 1: the fast PPO without the effort penalty until the walk
     # checks (every 256 iterations = 262,144 steps, on the starts reserved for picking) first see >= 90 % walk,
     # then Stage 2's weights and the effort penalty; the stage ends at the first check that meets every walking
-    # line. Stage 2 the same from its start, with the rate the shipped run used. Stages 3-4: Tables I-II, in
-    # the loaded human's physics, Stage 4 at the shipped seed's length.
+    # line. Stage 2 the same from its start, with the rate the shipped run used. Stages 1-2 end an episode at
+    # 0.6 rad of imitation error (_RECIPE_ENV; Stages 3-4 inherit it with the rest of the human's env). Stages 3-4:
+    # Tables I-II, in the loaded human's physics, Stage 4 at the shipped seed's length.
     "recipe": {
         1: dict(_FAST_PPO, **_FAST_HUMAN_STD, human_excitation="sigmoid", human_log_std_init=-1.4,
-                env=dict(_FAST_ENV), weights=dict(r_muscle=0.5), total_timesteps=11_272_192,
+                env=dict(_RECIPE_ENV), weights=dict(r_muscle=0.5), total_timesteps=11_272_192,
                 walk_check_every=256, stop_when_walks=True, effort_phase_weights=dict(r_muscle=2.0, r_fwd=1.5),
                 effort_phase_human_effort_coef=0.2),
-        2: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=1e-5, human_effort_coef=0.2, env=dict(_FAST_ENV),
+        2: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=1e-5, human_effort_coef=0.2, env=dict(_RECIPE_ENV),
                 weights=dict(r_muscle=2.0, r_fwd=1.5), total_timesteps=1_572_864, walk_check_every=256,
                 stop_when_walks=True),
         3: dict(total_timesteps=1_114_112, keep_every=0),

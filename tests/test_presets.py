@@ -169,7 +169,7 @@ def test_a_paper_stage_inherits_the_loaded_checkpoints_env_settings(fast_chain, 
                "--run-dir", tmp_path / "runs", cwd=tmp_path)
     env = load(tmp_path / "s3.pt")["args"]["env"]
     assert env["leg_self_collision"] == 0 and env["qvel_kernel"] == 1.0
-    assert set(smat_env.INHERITED_ENV_SETTINGS) == {"leg_self_collision", "qvel_kernel"}
+    assert set(smat_env.INHERITED_ENV_SETTINGS) == {"leg_self_collision", "max_joint_error_rad", "qvel_kernel"}
     out = run_script("stage3_exo", *TINY, "--load", fast_chain / "stage2.pt", "--save", tmp_path / "s3b.pt",
                      "--env", "qvel_kernel", "8", "--run-dir", tmp_path / "runs", cwd=tmp_path, check=False)
     lines = out.stderr.strip().splitlines()
