@@ -363,6 +363,8 @@ class StageConfig:
             raise ValueError("exo_torque_scale needs exo_attached=True")
         if not self.qvel_kernel > 0:
             raise ValueError(f"qvel_kernel must be positive, got {self.qvel_kernel}")
+        if not self.max_joint_error_rad > 0:  # 0 or less would end every episode at its first step; NaN never
+            raise ValueError(f"max_joint_error_rad must be positive (rad), got {self.max_joint_error_rad}")
         if self.leg_self_collision not in (0, 1):
             raise ValueError(f"leg_self_collision must be 0 or 1, got {self.leg_self_collision}")
         if self.min_mean_speed_m_s < 0 or self.speed_window_s < CONTROL_DT_S:

@@ -355,6 +355,17 @@ def test_max_joint_error_threshold_ends_episodes():
         steps[rad] = _steps_to_termination(env, a)
     assert steps[0.05] is not None and (steps[1.0] is None or steps[0.05] < steps[1.0]), steps
     assert steps[1e9] is None
+    for bad in (0.0, -0.6, float("nan")):  # every episode would end at its first step, or never
+        with pytest.raises(ValueError, match="max_joint_error_rad must be positive"):
+            smat_env.stage_config(1, max_joint_error_rad=bad)
+
+
+def test_a_bad_joint_error_limit_is_one_error_line(tmp_path):
+    """--env max_joint_error_rad 0 (the recipe's setting, mistyped) stops before any work with one line naming it."""
+    out = run_script("stage1_gait", *TINY, "--env", "max_joint_error_rad", "0", "--save", tmp_path / "s1.pt",
+                     cwd=tmp_path, check=False)
+    assert out.returncode == 2 and "max_joint_error_rad must be positive" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
 
 
 # ---- flags whose experiments lost (docs/notebook/removed_flags.md) ----------------------------------------------
