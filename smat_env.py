@@ -1697,6 +1697,12 @@ def check_training_args(args: Any, stage: int, world: int = 1) -> dict[str, int]
     phase_coef = getattr(args, "effort_phase_human_effort_coef", None)
     if phase_coef is not None and not (math.isfinite(phase_coef) and phase_coef >= 0):
         usage_error(f"--effort-phase-human-effort-coef must be a finite number >= 0, got {phase_coef}")
+    by_step = getattr(args, "effort_phase_by_step", 0)
+    if not by_step >= 0:
+        usage_error(f"--effort-phase-by-step must be >= 0 (0: the phase begins only once they walk), got {by_step}")
+    if by_step and not (phase or phase_coef is not None):
+        usage_error("--effort-phase-by-step starts the effort phase: give --effort-phase-weights or "
+                    "--effort-phase-human-effort-coef too")
     if (getattr(args, "stop_when_walks", False) or phase or phase_coef is not None) and not check_every:
         usage_error("--stop-when-walks and --effort-phase-* act on the walk checks: give --walk-check-every too")
     if check_every and world > 1:
@@ -1833,7 +1839,8 @@ def walk_check(human: Any, human_rms: Any, args: Any, stage: int, env_overrides:
     check = walk_episodes(policy, stage, env_overrides, episodes=args.walk_check_episodes, seed=args.walk_check_seed)
     pick["walk_checks"].append({"step": global_step, **check})
     print(f"walk check at {global_step:,} steps (starts {args.walk_check_seed}..): {describe_walk(check)}", flush=True)
-    action = walk_check_action(pick, check, has_effort_phase=has_effort_phase, stop_when_walks=args.stop_when_walks)
+    action = walk_check_action(pick, check, has_effort_phase=has_effort_phase, stop_when_walks=args.stop_when_walks,
+                               step=global_step, effort_phase_by_step=getattr(args, "effort_phase_by_step", 0))
     if action == "pick":
         pick["picked_at_step"] = global_step
     elif action == "effort_phase":

@@ -137,9 +137,13 @@ class Args:
     picked copy; a --resume of a picked run does nothing (needs --walk-check-every)"""
     effort_phase_weights: dict[str, float] = field(default_factory=dict)
     """the recipe's schedule: Table I weight overrides that replace --weights' from the first walk check in which
-    >= 90 % of the episodes walk (the effort phase; its step is kept in the checkpoint; empty: no phase)"""
+    >= 90 % of the episodes walk, or from --effort-phase-by-step (the effort phase; its step is kept in the
+    checkpoint; empty: no phase)"""
     effort_phase_human_effort_coef: Optional[float] = None
     """--human-effort-coef from the effort phase on (None: unchanged)"""
+    effort_phase_by_step: int = 0
+    """the effort phase begins at the first walk check at or after this many steps even if fewer than 90 % walk,
+    so that it has the rest of the budget to lower the activation (0: only once they walk)"""
     weights: dict[str, float] = field(default_factory=dict)
     """reward activation: Table I weight overrides, e.g. --weights r_qvel 0.5"""
     reference: Optional[str] = None

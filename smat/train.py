@@ -160,7 +160,8 @@ RESUME_MUST_MATCH = {"preset": "paper", "human_excitation": "clip", "lr_schedule
                      "num_steps": None, "env": None, "weights": None, "human_effort_coef": 0.0,
                      "exo_torque_scale": 1.0, "exo_symmetric_forward": False,
                      "walk_check_every": 0, "walk_check_seed": 500, "walk_check_episodes": 10,
-                     "stop_when_walks": False, "effort_phase_weights": {}, "effort_phase_human_effort_coef": None}
+                     "stop_when_walks": False, "effort_phase_weights": {}, "effort_phase_human_effort_coef": None,
+                     "effort_phase_by_step": 0}
 # Settings whose None is itself a setting (the paper's), not "not given here": compared None included, and an older
 # checkpoint without them was trained with None.
 RESUME_NONE_IS_A_SETTING = {"effort_phase_human_effort_coef"}
@@ -371,6 +372,10 @@ _FAST_HUMAN_STD = dict(human_log_std_min=math.log(0.05), human_log_std_max=0.0)
 # 1.0, seed 2 settled into a gait with the hips ~15 deg extended from the reference (imitation RMSE 0.30 rad at
 # 5.8 M steps, 1.7 s to a fall); at 0.6 it was at 0.21 rad after 1 M (docs/notebook/2026-12-25_recipe_seed2.md).
 _RECIPE_ENV = dict(_FAST_ENV, max_joint_error_rad=0.6)
+# Stage 1's budget; its effort phase begins at the latest at half of it, walking or not: seed 2 first walked at
+# 8.1 M steps with 0.42 activation and lowered it by ~0.04 per M in the phase, too slowly to meet 0.25 by 11.3 M
+# (docs/notebook/2026-12-25_recipe_seed2.md); the shipped seed and seed 3 needed 3-4.5 M steps in the phase.
+_RECIPE_STAGE1_STEPS = 11_272_192
 PRESETS: dict[str, dict[int, dict[str, Any]]] = {
     "paper": {1: {}, 2: {}, 3: {}, 4: {}},
     "fast": {
@@ -383,16 +388,17 @@ PRESETS: dict[str, dict[int, dict[str, Any]]] = {
     },
     # From zero to the verdict with one setting (docs/recipe.md; `SEED=n bash run_smat.sh recipe`): what the shipped
     # seed-1 chain needed, carried from step 0. Stage 1: the fast PPO without the effort penalty until the walk
-    # checks (every 256 iterations = 262,144 steps, on the starts reserved for picking) first see >= 90 % walk,
-    # then Stage 2's weights and the effort penalty; the stage ends at the first check that meets every walking
-    # line. Stage 2 the same from its start, with the rate the shipped run used. Stages 1-2 end an episode at
-    # 0.6 rad of imitation error (_RECIPE_ENV; Stages 3-4 inherit it with the rest of the human's env). Stages 3-4:
-    # Tables I-II, in the loaded human's physics, Stage 4 at the shipped seed's length.
+    # checks (every 256 iterations = 262,144 steps, on the starts reserved for picking) first see >= 90 % walk
+    # (or at half the budget, walking or not), then Stage 2's weights and the effort penalty; the stage ends at
+    # the first check that meets every walking line. Stage 2 the same from its start, with the rate the shipped
+    # run used. Stages 1-2 end an episode at 0.6 rad of imitation error (_RECIPE_ENV; Stages 3-4 inherit it with the
+    # rest of the human's env). Stages 3-4: Tables I-II, in the loaded human's physics, Stage 4 at the shipped
+    # seed's length.
     "recipe": {
         1: dict(_FAST_PPO, **_FAST_HUMAN_STD, human_excitation="sigmoid", human_log_std_init=-1.4,
-                env=dict(_RECIPE_ENV), weights=dict(r_muscle=0.5), total_timesteps=11_272_192,
+                env=dict(_RECIPE_ENV), weights=dict(r_muscle=0.5), total_timesteps=_RECIPE_STAGE1_STEPS,
                 walk_check_every=256, stop_when_walks=True, effort_phase_weights=dict(r_muscle=2.0, r_fwd=1.5),
-                effort_phase_human_effort_coef=0.2),
+                effort_phase_human_effort_coef=0.2, effort_phase_by_step=_RECIPE_STAGE1_STEPS // 2),
         2: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=1e-5, human_effort_coef=0.2, env=dict(_RECIPE_ENV),
                 weights=dict(r_muscle=2.0, r_fwd=1.5), total_timesteps=1_572_864, walk_check_every=256,
                 stop_when_walks=True),

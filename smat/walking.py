@@ -46,13 +46,15 @@ def meets_walking_lines(r: dict[str, float]) -> bool:
 
 
 def walk_check_action(pick: dict, check: dict[str, float], *, has_effort_phase: bool,
-                      stop_when_walks: bool) -> str | None:
-    """What a stage run does after a walk check (the recipe's rule, in one place): ``"pick"`` (stop: this step is
-    the stage's output) when ``stop_when_walks`` and every walking line is met; else ``"effort_phase"`` when the run
-    has an effort phase that has not begun and >= 90 % of the episodes walked; else None (train on)."""
+                      stop_when_walks: bool, step: int = 0, effort_phase_by_step: int = 0) -> str | None:
+    """What a stage run does after a walk check at ``step`` (the recipe's rule, in one place): ``"pick"`` (stop:
+    this step is the stage's output) when ``stop_when_walks`` and every walking line is met; else
+    ``"effort_phase"`` when the run has an effort phase that has not begun and >= 90 % of the episodes walked, or
+    ``effort_phase_by_step`` (> 0) is reached, walking or not; else None (train on)."""
     if stop_when_walks and meets_walking_lines(check):
         return "pick"
-    if has_effort_phase and pick["effort_phase_from_step"] is None and walking_lines(check)["walks"]:
+    if has_effort_phase and pick["effort_phase_from_step"] is None and (
+            walking_lines(check)["walks"] or 0 < effort_phase_by_step <= step):
         return "effort_phase"
     return None
 

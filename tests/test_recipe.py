@@ -43,6 +43,19 @@ def test_the_rule_picks_first_then_starts_the_effort_phase_once():
     assert walking.walk_check_action(pick, result(), **no_stop) is None             # checks only, no rule
 
 
+def test_the_effort_phase_begins_by_its_step_walking_or_not():
+    pick = walking.new_pick_record(type("A", (), {"stop_when_walks": True, "walk_check_every": 256})())
+    act = dict(has_effort_phase=True, stop_when_walks=True, effort_phase_by_step=2048)
+    assert walking.walk_check_action(pick, result(walked=5), step=1024, **act) is None   # before the step
+    assert walking.walk_check_action(pick, result(walked=5), step=2048, **act) == "effort_phase"
+    assert walking.walk_check_action(pick, result(walked=0), step=4096, **act) == "effort_phase"
+    assert walking.walk_check_action(pick, result(), step=4096, **act) == "pick"          # the pick comes first
+    off = dict(act, effort_phase_by_step=0)
+    assert walking.walk_check_action(pick, result(walked=5), step=10**9, **off) is None  # 0: only once they walk
+    no_phase = dict(act, has_effort_phase=False)
+    assert walking.walk_check_action(pick, result(walked=5), step=4096, **no_phase) is None
+
+
 def test_set_weights_changes_the_reward_from_the_next_step_and_names_a_bad_term():
     env = smat_env.SmatEnv(smat_env.stage_config(1))
     try:
@@ -121,6 +134,22 @@ def test_the_recipe_flags_are_checked_before_any_work(tmp_path):
     out = run_script("stage1_gait", *TINY, "--save", tmp_path / "x.pt", "--walk-check-every", "1",
                      "--effort-phase-weights", "r_walk", "1", cwd=tmp_path, check=False)
     assert out.returncode == 2 and "--effort-phase-weights: unknown reward term(s) r_walk" in out.stderr
+    out = run_script("stage1_gait", *TINY, "--save", tmp_path / "x.pt", "--walk-check-every", "1",
+                     "--effort-phase-weights", "r_muscle", "2", "--effort-phase-by-step", "-1", cwd=tmp_path,
+                     check=False)
+    assert out.returncode == 2 and "--effort-phase-by-step must be >= 0" in out.stderr
+    out = run_script("stage1_gait", *TINY, "--save", tmp_path / "x.pt", "--walk-check-every", "1",
+                     "--effort-phase-by-step", "64", cwd=tmp_path, check=False)
+    assert out.returncode == 2 and "give --effort-phase-weights or --effort-phase-human-effort-coef" in out.stderr
+
+
+def test_the_effort_phase_begins_at_its_step_in_a_run(tmp_path):
+    out = run_script("stage1_gait", *TINY, "--run-dir", tmp_path / "runs", "--run-name", "s1", "--save",
+                     tmp_path / "s1.pt", "--walk-check-every", "1", "--walk-check-episodes", "1",
+                     "--effort-phase-weights", "r_muscle", "2.0", "--effort-phase-by-step", "64", cwd=tmp_path)
+    assert "effort phase from 64 steps: weights {'r_muscle': 2.0}" in out.stdout  # it does not walk; the step starts it
+    ckpt = load(tmp_path / "s1.pt")
+    assert ckpt["pick"]["effort_phase_from_step"] == 64 and ckpt["args"]["effort_phase_by_step"] == 64
 
 
 def test_an_unpicked_stage_stops_the_chain_with_its_reason(chain, capsys):
