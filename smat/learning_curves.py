@@ -47,6 +47,7 @@ from __future__ import annotations
 import argparse
 import ast
 import csv
+import json
 import math
 import os
 import re
@@ -222,17 +223,24 @@ def length_steps(cols: dict[str, np.ndarray]) -> Optional[np.ndarray]:
     return None
 
 
-def per_step_terms(cols: dict[str, np.ndarray], weights: Optional[dict[str, float]]) -> dict[str, np.ndarray]:
+def per_step_terms(cols: dict[str, np.ndarray], weights: Optional[dict[str, float]],
+                   phase: Optional[tuple[int, dict[str, float]]] = None) -> dict[str, np.ndarray]:
     """Each reward term's per-step mean per iteration, ``weight x episode sum / episode length (steps)``: the
     mean over the steps of the episodes that finished (both columns are means over the same episodes). With
-    ``weights`` None, unweighted. Terms of weight 0 are left out; {} without an episode-length column."""
+    ``weights`` None, unweighted. ``phase`` (step, weights): the weights of the rows after that step (the
+    recipe's effort phase begins with the rollout after its walk check). Terms of weight 0 throughout are left
+    out; {} without an episode-length column."""
     steps = length_steps(cols)
     if steps is None:
         return {}
     out = {}
     for term in reward_terms(cols):
         w = 1.0 if weights is None else float(weights.get(term, 0.0))
-        if w != 0.0:
+        if phase is not None and weights is not None:
+            w_after = float(phase[1].get(term, 0.0))
+            if w != 0.0 or w_after != 0.0:
+                out[term] = np.where(cols[STEP_COLUMN] > phase[0], w_after, w) * cols[f"episode/{term}"] / steps
+        elif w != 0.0:
             out[term] = w * cols[f"episode/{term}"] / steps
     return out
 
@@ -259,6 +267,9 @@ class RunInfo:
     """the reward weight of every term in this run; None where not known"""
     weights_from: str = ""
     """where ``weights`` come from, in words (shown on the figure)"""
+    phase: Optional[tuple[int, dict[str, float]]] = None
+    """the recipe's effort phase: (its step, every term's weight after it), from the run folder's
+    walk_checks.json and the recorded --effort-phase-weights; None where the run had none"""
 
 
 def _parse_table(text: str) -> dict[str, Any]:
@@ -320,7 +331,21 @@ def run_info(progress_csv: str | os.PathLike) -> RunInfo:
         info.weights_from = "Table I (the run's own arguments were not found)"
     else:
         info.weights_from = "Table I" + (f" with the run's {_short(overrides)}" if overrides else "")
+    phase_weights = hp.get("effort_phase_weights")
+    phase_step = _effort_phase_step(folder)
+    if isinstance(phase_weights, dict) and phase_weights and phase_step is not None:
+        info.phase = (phase_step, {**info.weights, **phase_weights})
+        info.weights_from += f"; from {phase_step:,} steps (the effort phase) {_short(phase_weights)}"
     return info
+
+
+def _effort_phase_step(folder: Path) -> Optional[int]:
+    """The step the recipe's effort phase began at, as the run folder's walk_checks.json records it."""
+    try:
+        step = json.loads((folder / "walk_checks.json").read_text()).get("effort_phase_from_step")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return int(step) if isinstance(step, (int, float)) else None
 
 
 def _short(value: Any) -> str:
@@ -449,11 +474,14 @@ def _zero_terms(cols: dict[str, np.ndarray]) -> list[str]:
     return [t for t in reward_terms(cols) if np.all(np.nan_to_num(cols[f"episode/{t}"]) == 0.0)]
 
 
-def _inactive_terms(cols: dict[str, np.ndarray], weights: Optional[dict[str, float]]) -> list[str]:
-    """Terms not drawn: weight 0 in this run, or (weights unknown) 0 in every row."""
+def _inactive_terms(cols: dict[str, np.ndarray], weights: Optional[dict[str, float]],
+                    phase: Optional[tuple[int, dict[str, float]]] = None) -> list[str]:
+    """Terms not drawn: weight 0 in this run (before and after its effort phase), or (weights unknown) 0 in
+    every row."""
     if weights is None:
         return _zero_terms(cols)
-    return [t for t in reward_terms(cols) if float(weights.get(t, 0.0)) == 0.0]
+    after = phase[1] if phase is not None else {}
+    return [t for t in reward_terms(cols) if float(weights.get(t, 0.0)) == 0.0 and float(after.get(t, 0.0)) == 0.0]
 
 
 def _new_figure(size_in: tuple[float, float]) -> Figure:
@@ -478,11 +506,13 @@ def figure_run(cols: dict[str, np.ndarray], title: str, info: Optional[RunInfo] 
     _main_panels(axes, [("", cols)], xlabel=None)
     ax = fig.add_subplot(grid[2, :])
     weights = info.weights if info is not None else None
-    inactive = _inactive_terms(cols, weights)
-    terms = {t: y for t, y in per_step_terms(cols, weights).items() if t not in inactive}
+    phase = info.phase if info is not None else None
+    inactive = _inactive_terms(cols, weights, phase)
+    terms = {t: y for t, y in per_step_terms(cols, weights, phase).items() if t not in inactive}
     for i, (term, y) in enumerate(terms.items()):
         _line(ax, cols[STEP_COLUMN], y, COLORS[i % len(COLORS)],
-              term if weights is None else f"{term} (w {weights[term]:g})")
+              term if weights is None else f"{term} (w {weights[term]:g}" + (
+                  f", then {phase[1][term]:g})" if phase is not None and phase[1][term] != weights[term] else ")"))
     total = reward_per_step(cols)
     if weights is not None and terms and total is not None:
         _line(ax, cols[STEP_COLUMN], total, "black", "sum: return / length", linestyle="--", linewidth=1.0)
@@ -512,12 +542,13 @@ def figure_runs(runs: Sequence[tuple[str, dict[str, np.ndarray]]], title: str,
     offsets, starts = step_offsets(infos, [float(np.nanmax(c[STEP_COLUMN])) for _, c in runs], layout)
     xlabel = "environment steps" if starts else STEPS_XLABEL
     weights = [i.weights if i is not None else None for i in infos]
+    phases = [i.phase if i is not None else None for i in infos]
     terms: list[str] = []
     for _, cols in runs:
         terms += [t for t in reward_terms(cols) if t not in terms]
     # per term: the runs that draw it (weight known and not 0, or weights unknown and the term not always 0)
     drawers = {t: [k for k, (_, cols) in enumerate(runs) if t in reward_terms(cols)
-                   and t not in _inactive_terms(cols, weights[k])] for t in terms}
+                   and t not in _inactive_terms(cols, weights[k], phases[k])] for t in terms}
     nowhere = [t for t in terms if not drawers[t]]
     terms = [t for t in terms if drawers[t]]
     ncol = 4
@@ -542,7 +573,7 @@ def figure_runs(runs: Sequence[tuple[str, dict[str, np.ndarray]]], title: str,
         ax = fig.add_subplot(grid[1 + k // ncol, k % ncol])
         for i, (label, cols) in enumerate(runs):
             if i in drawers[term]:
-                y = per_step_terms(cols, weights[i]).get(term)
+                y = per_step_terms(cols, weights[i], phases[i]).get(term)
                 if y is not None:
                     _line(ax, cols[STEP_COLUMN] + offsets[i], y, COLORS[i % len(COLORS)], label)
         _stage_starts(ax, starts)

@@ -188,3 +188,26 @@ def test_read_progress_keeps_rows_before_a_cut_last_line(tmp_path):
         f.write("24576,6,512")  # a crash while writing the last row
     cols = lc.read_progress(p)
     assert len(cols["global_step"]) == 5 and math.isclose(cols["global_step"][-1], 4096 * 5)
+
+
+def test_the_effort_phase_weights_apply_after_its_step(tmp_path, monkeypatch):
+    """A recipe run's reward weights change at its effort phase (walk_checks.json records the step): the weighted
+    per-step terms use the run's weights up to that step and the phase's after it."""
+    import json
+
+    path = write_progress(tmp_path / "stage1_run" / "progress.csv", nan_rows=())
+    cols = lc.read_progress(path)
+    (tmp_path / "stage1_run" / "walk_checks.json").write_text(json.dumps({"effort_phase_from_step": 4096 * 6}))
+    monkeypatch.setattr(lc, "read_hyperparameters", lambda folder: {
+        "exp_name": "stage1_gait", "weights": {"r_muscle": 0.5}, "effort_phase_weights": {"r_muscle": 2.0, "r_fwd": 1.5}})
+    info = lc.run_info(path)
+    assert info.phase[0] == 4096 * 6 and info.phase[1]["r_muscle"] == 2.0 and info.phase[1]["r_qpos"] == 1.0
+    assert "from 24,576 steps (the effort phase) r_muscle=2 r_fwd=1.5" in info.weights_from
+    y = lc.per_step_terms(cols, info.weights, info.phase)["r_muscle"]
+    raw = cols["episode/r_muscle"] / cols["charts/episodic_length"]
+    before = cols["global_step"] <= 4096 * 6
+    np.testing.assert_allclose(y[before], 0.5 * raw[before])
+    np.testing.assert_allclose(y[~before], 2.0 * raw[~before])
+    np.testing.assert_allclose(lc.per_step_terms(cols, info.weights)["r_muscle"], 0.5 * raw)  # no phase: one weight
+    lc.plot_run(path, tmp_path / "one.png")  # the one-run figure's legend names both weights
+    assert is_png(tmp_path / "one.png")
