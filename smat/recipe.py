@@ -3,6 +3,8 @@
     python -m smat.recipe plan                  # the budget in steps per stage and the hours it expects
     python -m smat.recipe status OUT            # where a recipe run in OUT stands: steps per stage, ETA
     python -m smat.recipe picked OUT/stage1.pt  # exit 0 if the stage's rule picked its output, else 1 (says why)
+    python -m smat.recipe compare OUT_A OUT_B   # two seeds' runs: the same recorded settings but the seed and
+                                                # paths, each stage loaded from its own folder's previous one
 
 The budgets are ``smat.train.PRESETS["recipe"]``'s ``total_timesteps`` (Stages 1-2 stop earlier, at their pick).
 The hours come from the steps per second measured on the 2-vCPU development machine, one core per run
@@ -84,6 +86,73 @@ def picked(path: Path) -> int:
     return 1
 
 
+# Each run's source in its folder (the checkpoint its ``loaded_from`` must name; None: a fresh init)
+SOURCES = {"stage1.pt": None, "stage2.pt": "stage1.pt", "stage3.pt": "stage2.pt", "stage4.pt": "stage3.pt",
+           "control_f/stage4.pt": "stage3.pt"}
+# Recorded arguments that say where a run wrote and how it was started, not how it trained
+NOT_SETTINGS = ("seed", "save", "load", "run_dir", "run_name", "resume", "overwrite")
+
+
+def _load(path: Path) -> dict:
+    import torch
+
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def chain_problems(out: Path) -> list[str]:
+    """What is wrong with the hand-offs of the recipe runs in ``out``: each run's ``loaded_from`` must name its
+    folder's previous stage (``SOURCES``) at that checkpoint's step, Stage 1 a fresh init; [] when all hold."""
+    problems = []
+    for rel, source in SOURCES.items():
+        path = out / rel
+        if not path.exists():
+            continue
+        got = _load(path).get("loaded_from")
+        if source is None:
+            if got is not None:
+                problems.append(f"{path}: loaded from {got.get('path')}, not a fresh init")
+            continue
+        want = out / source
+        if got is None:
+            problems.append(f"{path}: records no checkpoint it was loaded from (expected {want})")
+            continue
+        named = Path(str(got.get("path")))
+        if (named.name, named.parent.name) != (want.name, want.parent.name):
+            problems.append(f"{path}: loaded from {named}, not {want}")
+        elif want.exists() and int(got.get("global_step", -1)) != int(_load(want)["global_step"]):
+            problems.append(f"{path}: loaded {named} at {got.get('global_step')} steps, but {want} is at "
+                            f"{int(_load(want)['global_step'])}")
+    return problems
+
+
+def settings_differences(out_a: Path, out_b: Path) -> list[str]:
+    """The recorded settings in which the runs of two recipe folders differ, but for ``NOT_SETTINGS`` (the seed
+    and paths); a setting one run records and the other does not counts. [] when they are the same."""
+    diffs = []
+    for rel in SOURCES:
+        a, b = out_a / rel, out_b / rel
+        if not (a.exists() and b.exists()):
+            continue
+        args_a, args_b = _load(a).get("args") or {}, _load(b).get("args") or {}
+        for key in sorted((set(args_a) | set(args_b)) - set(NOT_SETTINGS)):
+            va, vb = args_a.get(key, "<not recorded>"), args_b.get(key, "<not recorded>")
+            if va != vb:
+                diffs.append(f"{rel}: {key} is {va!r} in {out_a}, {vb!r} in {out_b}")
+    return diffs
+
+
+def compare(out_a: Path, out_b: Path) -> int:
+    both = [rel for rel in SOURCES if (out_a / rel).exists() and (out_b / rel).exists()]
+    problems = chain_problems(out_a) + chain_problems(out_b) + settings_differences(out_a, out_b)
+    for line in problems:
+        print(line, file=sys.stderr)
+    if problems:
+        return 1
+    print(f"{out_a} and {out_b}: {', '.join(both) or 'no run in both'}: the same recorded settings but the seed "
+          f"and paths; each run loaded from its own folder's previous stage (Stage 1 from a fresh init)")
+    return 0
+
+
 def main(argv: list[str]) -> int:
     if argv[:1] == ["plan"] and len(argv) == 1:
         print(plan())
@@ -93,8 +162,10 @@ def main(argv: list[str]) -> int:
         return 0
     if argv[:1] == ["picked"] and len(argv) == 2:
         return picked(Path(argv[1]))
-    print(__doc__.strip().splitlines()[0] + "\nusage: python -m smat.recipe plan | status OUT | picked CHECKPOINT",
-          file=sys.stderr)
+    if argv[:1] == ["compare"] and len(argv) == 3:
+        return compare(Path(argv[1]), Path(argv[2]))
+    print(__doc__.strip().splitlines()[0] + "\nusage: python -m smat.recipe plan | status OUT | picked CHECKPOINT | "
+          "compare OUT_A OUT_B", file=sys.stderr)
     return 2
 
 

@@ -168,3 +168,36 @@ def test_the_recipe_budget_is_under_the_goal_and_the_status_reads_a_run(chain):
     assert set(PRESETS["recipe"][3]) == {"total_timesteps", "keep_every"}
     text = recipe.status(chain)
     assert "Stage 1" in text and "running or not started" in text
+
+
+def _fake_recipe_folder(out, seed, *, extra=None):
+    """A recipe folder's five checkpoints as ``smat.recipe.compare`` reads them: args, step, loaded_from."""
+    steps = {"stage1.pt": 100, "stage2.pt": 30, "stage3.pt": 20, "stage4.pt": 10, "control_f/stage4.pt": 10}
+    for rel, source in recipe.SOURCES.items():
+        (out / rel).parent.mkdir(parents=True, exist_ok=True)
+        args = {"seed": seed, "save": str(out / rel), "run_dir": str(out), "preset": "recipe", "lr": 1e-5,
+                "exo_torque_scale": 0.0 if rel.startswith("control_f") else 1.0, **(extra or {})}
+        src = None if source is None else {"path": str(out / source), "stage": 1, "global_step": steps[source]}
+        torch.save({"args": args, "global_step": steps[rel], "loaded_from": src}, out / rel)
+
+
+def test_compare_says_two_seeds_ran_the_same_recipe_and_names_what_differs(tmp_path, capsys):
+    a, b = tmp_path / "seed2", tmp_path / "seed3"
+    _fake_recipe_folder(a, 2)
+    _fake_recipe_folder(b, 3)
+    assert recipe.main(["compare", str(a), str(b)]) == 0                  # seeds and paths differ, nothing else
+    assert "the same recorded settings but the seed and paths" in capsys.readouterr().out
+    _fake_recipe_folder(b, 3, extra={"lr": 2e-5, "effort_phase_by_step": 64})
+    assert recipe.main(["compare", str(a), str(b)]) == 1
+    err = capsys.readouterr().err
+    assert "lr is 1e-05 in" in err and "effort_phase_by_step is '<not recorded>'" in err
+    # a stage loaded from another folder, or from another copy of its source, is named
+    _fake_recipe_folder(b, 3)
+    ckpt = torch.load(b / "stage3.pt", weights_only=True)
+    torch.save({**ckpt, "loaded_from": {"path": str(a / "stage2.pt"), "stage": 2, "global_step": 30}}, b / "stage3.pt")
+    ckpt = torch.load(b / "stage4.pt", weights_only=True)
+    torch.save({**ckpt, "loaded_from": {**ckpt["loaded_from"], "global_step": 7}}, b / "stage4.pt")
+    assert recipe.main(["compare", str(a), str(b)]) == 1
+    err = capsys.readouterr().err
+    assert f"stage3.pt: loaded from {a / 'stage2.pt'}, not {b / 'stage2.pt'}" in err
+    assert "stage4.pt: loaded" in err and "at 7 steps, but" in err and "is at 20" in err
