@@ -112,8 +112,11 @@ if [ "$mode" = recipe ]; then
     "${smat[@]}"
     "${control_f[@]}"
   fi
-  progress "recipe 5/6: the walking lines on the benchmark's starts, and the device effect (N = 30)"
+  progress "recipe 5/6: the walking lines on the benchmark's starts, the gait's energetics, the device effect (N = 30)"
   python bench/bench_train.py walks --checkpoint "$out/stage2.pt" --episodes 10
+  if ! done_already "$out/eval/energetics/energetics_metrics.json"; then
+    python evaluate.py energetics --checkpoint "$out/stage2.pt" --out-dir "$out/eval/energetics"
+  fi
   effect=(python evaluate.py effect --smat "$out/stage4.pt" --stage2 "$out/stage2.pt" --control-f "$out/control_f/stage4.pt")
   if ! done_already "$out/eval/effect/effect_metrics.json"; then
     "${effect[@]}" --out-dir "$out/eval/effect"
