@@ -599,7 +599,8 @@ if __name__ == "__main__":
             }
             stats.update(episode_log.pop_statistics())
             logger.log(global_step, iteration, stats)
-        # the recipe (not in the paper): a walk check, the effort phase from the first that walks, the pick
+        # the recipe (not in the paper): a walk check, the effort phase from the first that walks (or from
+        # --effort-phase-by-step), the pick
         picked = False
         # (also when a stop was asked during this iteration: the saved step must carry its check, or a resumed run
         # would move the phase or the pick by a check period)
