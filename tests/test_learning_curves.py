@@ -199,7 +199,8 @@ def test_the_effort_phase_weights_apply_after_its_step(tmp_path, monkeypatch):
     cols = lc.read_progress(path)
     (tmp_path / "stage1_run" / "walk_checks.json").write_text(json.dumps({"effort_phase_from_step": 4096 * 6}))
     monkeypatch.setattr(lc, "read_hyperparameters", lambda folder: {
-        "exp_name": "stage1_gait", "weights": {"r_muscle": 0.5}, "effort_phase_weights": {"r_muscle": 2.0, "r_fwd": 1.5}})
+        "exp_name": "stage1_gait", "weights": {"r_muscle": 0.5},
+        "effort_phase_weights": {"r_muscle": 2.0, "r_fwd": 1.5}})
     info = lc.run_info(path)
     assert info.phase[0] == 4096 * 6 and info.phase[1]["r_muscle"] == 2.0 and info.phase[1]["r_qpos"] == 1.0
     assert "from 24,576 steps (the effort phase) r_muscle=2 r_fwd=1.5" in info.weights_from
