@@ -22,8 +22,9 @@ from smat.train import PRESETS
 RUNS = (("Stage 1", "stage1.pt", 1), ("Stage 2", "stage2.pt", 2), ("Stage 3", "stage3.pt", 3),
         ("Stage 4 SMAT", "stage4.pt", 4), ("Stage 4 control (f)", "control_f/stage4.pt", 4))
 # steps/s of one run on one core of the 2-vCPU development machine, two runs side by side (docs/recipe.md)
-RATES_STEPS_PER_S = {1: 1000.0, 2: 900.0, 3: 350.0, 4: 300.0}
-EVALUATION_S = 2700.0  # evaluate.py effect three times (N = 30, four conditions; then +-1e-9 rad), ~15 min each
+RATES_STEPS_PER_S = {1: 1000.0, 2: 1000.0, 3: 900.0, 4: 800.0}
+EVALUATION_S = 360.0  # the walk check, energetics, evaluate.py effect three times (N = 30; then +-1e-9 rad): 291 s
+                      # for seed 3 on 2026-12-25 (without the energetics, ~16 s)
 
 
 def budget(stage: int) -> int:
