@@ -16,11 +16,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from smat.train import PRESETS
+from smat.train import PRESETS, CheckpointError, load_checkpoint
 
-# The recipe's runs in a run folder OUT: (label, checkpoint under OUT, stage preset it uses)
-RUNS = (("Stage 1", "stage1.pt", 1), ("Stage 2", "stage2.pt", 2), ("Stage 3", "stage3.pt", 3),
-        ("Stage 4 SMAT", "stage4.pt", 4), ("Stage 4 control (f)", "control_f/stage4.pt", 4))
+# The recipe's runs in a run folder OUT: (label, checkpoint under OUT, stage preset it uses, the checkpoint under
+# OUT it is loaded from: what its ``loaded_from`` must name; None: a fresh init)
+RUNS = (("Stage 1", "stage1.pt", 1, None), ("Stage 2", "stage2.pt", 2, "stage1.pt"),
+        ("Stage 3", "stage3.pt", 3, "stage2.pt"), ("Stage 4 SMAT", "stage4.pt", 4, "stage3.pt"),
+        ("Stage 4 control (f)", "control_f/stage4.pt", 4, "stage3.pt"))
 # steps/s of one run on one core of the 2-vCPU development machine, two runs side by side (docs/recipe.md)
 RATES_STEPS_PER_S = {1: 1000.0, 2: 1000.0, 3: 900.0, 4: 800.0}
 EVALUATION_S = 360.0  # the walk check, energetics, evaluate.py effect three times (N = 30; then +-1e-9 rad): 291 s
@@ -47,7 +49,7 @@ def plan() -> str:
     lines = ["the recipe's budget (--preset recipe; Stages 1-2 stop at the first walk check that meets every "
              "walking line, so they may use less):"]
     total_steps, total_s = 0, EVALUATION_S
-    for label, _, stage in RUNS:
+    for label, _, stage, _ in RUNS:
         steps = budget(stage)
         total_s += steps / RATES_STEPS_PER_S[stage]
         if "control" not in label:
@@ -60,7 +62,7 @@ def plan() -> str:
 
 def status(out: Path) -> str:
     done_s, left_s, lines = 0.0, EVALUATION_S, []
-    for label, rel, stage in RUNS:
+    for label, rel, stage, _ in RUNS:
         steps, picked = _steps(out / rel)
         cap = budget(stage)
         finished = picked or steps >= cap
@@ -87,28 +89,25 @@ def picked(path: Path) -> int:
     return 1
 
 
-# Each run's source in its folder (the checkpoint its ``loaded_from`` must name; None: a fresh init)
-SOURCES = {"stage1.pt": None, "stage2.pt": "stage1.pt", "stage3.pt": "stage2.pt", "stage4.pt": "stage3.pt",
-           "control_f/stage4.pt": "stage3.pt"}
 # Recorded arguments that say where a run wrote and how it was started, not how it trained
 NOT_SETTINGS = ("seed", "save", "load", "run_dir", "run_name", "resume", "overwrite")
 
 
-def _load(path: Path) -> dict:
-    import torch
+def read_folder(out: Path) -> dict[str, dict]:
+    """The recipe checkpoints that exist in ``out``, by their path under it, each read by
+    ``smat.train.load_checkpoint`` (a corrupted file, or one of another stage, is a CheckpointError naming it)."""
+    return {rel: load_checkpoint(out / rel, stage) for _, rel, stage, _ in RUNS if (out / rel).exists()}
 
-    return torch.load(path, map_location="cpu", weights_only=True)
 
-
-def chain_problems(out: Path) -> list[str]:
-    """What is wrong with the hand-offs of the recipe runs in ``out``: each run's ``loaded_from`` must name its
-    folder's previous stage (``SOURCES``) at that checkpoint's step, Stage 1 a fresh init; [] when all hold."""
+def chain_problems(out: Path, ckpts: dict[str, dict]) -> list[str]:
+    """What is wrong with the hand-offs of the recipe runs ``ckpts`` (``read_folder(out)``): each run's
+    ``loaded_from`` must name its folder's previous stage (``RUNS``) at that checkpoint's step, Stage 1 a fresh
+    init; [] when all hold."""
     problems = []
-    for rel, source in SOURCES.items():
-        path = out / rel
-        if not path.exists():
+    for _, rel, _, source in RUNS:
+        if rel not in ckpts:
             continue
-        got = _load(path).get("loaded_from")
+        path, got = out / rel, ckpts[rel].get("loaded_from")
         if source is None:
             if got is not None:
                 problems.append(f"{path}: loaded from {got.get('path')}, not a fresh init")
@@ -120,21 +119,21 @@ def chain_problems(out: Path) -> list[str]:
         named = Path(str(got.get("path")))
         if (named.name, named.parent.name) != (want.name, want.parent.name):
             problems.append(f"{path}: loaded from {named}, not {want}")
-        elif want.exists() and int(got.get("global_step", -1)) != int(_load(want)["global_step"]):
+        elif source in ckpts and int(got.get("global_step", -1)) != int(ckpts[source]["global_step"]):
             problems.append(f"{path}: loaded {named} at {got.get('global_step')} steps, but {want} is at "
-                            f"{int(_load(want)['global_step'])}")
+                            f"{int(ckpts[source]['global_step'])}")
     return problems
 
 
-def settings_differences(out_a: Path, out_b: Path) -> list[str]:
-    """The recorded settings in which the runs of two recipe folders differ, but for ``NOT_SETTINGS`` (the seed
-    and paths); a setting one run records and the other does not counts. [] when they are the same."""
+def settings_differences(out_a: Path, ckpts_a: dict[str, dict], out_b: Path, ckpts_b: dict[str, dict]) -> list[str]:
+    """The recorded settings in which the runs of two recipe folders (``read_folder``) differ, but for
+    ``NOT_SETTINGS`` (the seed and paths); a setting one run records and the other does not counts. [] when
+    they are the same."""
     diffs = []
-    for rel in SOURCES:
-        a, b = out_a / rel, out_b / rel
-        if not (a.exists() and b.exists()):
+    for _, rel, _, _ in RUNS:
+        if rel not in ckpts_a or rel not in ckpts_b:
             continue
-        args_a, args_b = _load(a).get("args") or {}, _load(b).get("args") or {}
+        args_a, args_b = ckpts_a[rel].get("args") or {}, ckpts_b[rel].get("args") or {}
         for key in sorted((set(args_a) | set(args_b)) - set(NOT_SETTINGS)):
             va, vb = args_a.get(key, "<not recorded>"), args_b.get(key, "<not recorded>")
             if va != vb:
@@ -143,8 +142,14 @@ def settings_differences(out_a: Path, out_b: Path) -> list[str]:
 
 
 def compare(out_a: Path, out_b: Path) -> int:
-    both = [rel for rel in SOURCES if (out_a / rel).exists() and (out_b / rel).exists()]
-    problems = chain_problems(out_a) + chain_problems(out_b) + settings_differences(out_a, out_b)
+    try:
+        ckpts_a, ckpts_b = read_folder(out_a), read_folder(out_b)
+    except CheckpointError as exc:
+        print(exc, file=sys.stderr)
+        return 1
+    both = [rel for _, rel, _, _ in RUNS if rel in ckpts_a and rel in ckpts_b]
+    problems = (chain_problems(out_a, ckpts_a) + chain_problems(out_b, ckpts_b)
+                + settings_differences(out_a, ckpts_a, out_b, ckpts_b))
     for line in problems:
         print(line, file=sys.stderr)
     if problems:

@@ -11,7 +11,7 @@ from conftest import TINY, load, run_script
 
 import smat_env
 from smat import recipe, walking
-from smat.train import PRESETS
+from smat.train import CHECKPOINT_VERSION, PRESETS
 
 
 def result(walked=10, episodes=10, speed=1.25, activation=0.2, rmse=0.1):
@@ -173,12 +173,14 @@ def test_the_recipe_budget_is_under_the_goal_and_the_status_reads_a_run(chain):
 def _fake_recipe_folder(out, seed, *, extra=None):
     """A recipe folder's five checkpoints as ``smat.recipe.compare`` reads them: args, step, loaded_from."""
     steps = {"stage1.pt": 100, "stage2.pt": 30, "stage3.pt": 20, "stage4.pt": 10, "control_f/stage4.pt": 10}
-    for rel, source in recipe.SOURCES.items():
+    for _, rel, stage, source in recipe.RUNS:
         (out / rel).parent.mkdir(parents=True, exist_ok=True)
         args = {"seed": seed, "save": str(out / rel), "run_dir": str(out), "preset": "recipe", "lr": 1e-5,
                 "exo_torque_scale": 0.0 if rel.startswith("control_f") else 1.0, **(extra or {})}
         src = None if source is None else {"path": str(out / source), "stage": 1, "global_step": steps[source]}
-        torch.save({"args": args, "global_step": steps[rel], "loaded_from": src}, out / rel)
+        parts = {k: {} for k in ("human", "exo", "critic", "normalizer", "optimizer")}
+        torch.save({"version": CHECKPOINT_VERSION, "stage": stage, **parts, "args": args, "global_step": steps[rel],
+                    "loaded_from": src}, out / rel)
 
 
 def test_compare_says_two_seeds_ran_the_same_recipe_and_names_what_differs(tmp_path, capsys):
@@ -201,3 +203,10 @@ def test_compare_says_two_seeds_ran_the_same_recipe_and_names_what_differs(tmp_p
     err = capsys.readouterr().err
     assert f"stage3.pt: loaded from {a / 'stage2.pt'}, not {b / 'stage2.pt'}" in err
     assert "stage4.pt: loaded" in err and "at 7 steps, but" in err and "is at 20" in err
+    # a file that is not a checkpoint, or one of another stage, is one line naming it
+    (b / "stage2.pt").write_bytes(b"not a checkpoint")
+    assert recipe.main(["compare", str(a), str(b)]) == 1
+    assert f"{b / 'stage2.pt'}: cannot read the checkpoint" in capsys.readouterr().err
+    (a / "stage3.pt").write_bytes((a / "stage4.pt").read_bytes())
+    assert recipe.main(["compare", str(a), str(b)]) == 1
+    assert "this is a Stage 4 checkpoint; expected a Stage 3" in capsys.readouterr().err
