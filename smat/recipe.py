@@ -26,7 +26,7 @@ RUNS = (("Stage 1", "stage1.pt", 1, None), ("Stage 2", "stage2.pt", 2, "stage1.p
 # steps/s of one run on one core of the 2-vCPU development machine, two runs side by side (docs/recipe.md)
 RATES_STEPS_PER_S = {1: 1000.0, 2: 1000.0, 3: 900.0, 4: 800.0}
 EVALUATION_S = 360.0  # the walk check, energetics, evaluate.py effect three times (N = 30; then +-1e-9 rad): 291 s
-                      # for seed 3 on 2026-12-25 (without the energetics, ~16 s)
+                      # for seed 3 on 2026-12-25, whose run had no energetics step yet (it takes ~16 s more)
 
 
 def budget(stage: int) -> int:
