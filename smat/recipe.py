@@ -34,13 +34,12 @@ def budget(stage: int) -> int:
     return int(PRESETS["recipe"][stage]["total_timesteps"])
 
 
-def _steps(path: Path) -> tuple[int, bool]:
-    """(global_step, picked) of a checkpoint; (0, False) when there is none."""
+def _steps(path: Path, stage: int | tuple[int, ...]) -> tuple[int, bool]:
+    """(global_step, picked) of a checkpoint of ``stage``; (0, False) when there is none. A corrupted file, or
+    one of another stage, is a CheckpointError naming it (``smat.train.load_checkpoint``)."""
     if not path.exists():
         return 0, False
-    import torch
-
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt = load_checkpoint(path, stage)
     pick = ckpt.get("pick") or {}
     return int(ckpt["global_step"]), pick.get("picked_at_step") is not None
 
@@ -63,7 +62,7 @@ def plan() -> str:
 def status(out: Path) -> str:
     done_s, left_s, lines = 0.0, EVALUATION_S, []
     for label, rel, stage, _ in RUNS:
-        steps, picked = _steps(out / rel)
+        steps, picked = _steps(out / rel, stage)
         cap = budget(stage)
         finished = picked or steps >= cap
         rate = RATES_STEPS_PER_S[stage]
@@ -80,7 +79,7 @@ def picked(path: Path) -> int:
     if not path.exists():
         print(f"{path}: no checkpoint", file=sys.stderr)
         return 1
-    steps, was_picked = _steps(path)
+    steps, was_picked = _steps(path, (1, 2))  # the stages a rule picks
     if was_picked:
         print(f"{path}: picked at {steps:,} steps")
         return 0
@@ -142,11 +141,7 @@ def settings_differences(out_a: Path, ckpts_a: dict[str, dict], out_b: Path, ckp
 
 
 def compare(out_a: Path, out_b: Path) -> int:
-    try:
-        ckpts_a, ckpts_b = read_folder(out_a), read_folder(out_b)
-    except CheckpointError as exc:
-        print(exc, file=sys.stderr)
-        return 1
+    ckpts_a, ckpts_b = read_folder(out_a), read_folder(out_b)
     both = [rel for _, rel, _, _ in RUNS if rel in ckpts_a and rel in ckpts_b]
     problems = (chain_problems(out_a, ckpts_a) + chain_problems(out_b, ckpts_b)
                 + settings_differences(out_a, ckpts_a, out_b, ckpts_b))
@@ -160,6 +155,14 @@ def compare(out_a: Path, out_b: Path) -> int:
 
 
 def main(argv: list[str]) -> int:
+    try:
+        return _main(argv)
+    except CheckpointError as exc:  # a corrupted checkpoint, or one of another stage: one line naming it
+        print(exc, file=sys.stderr)
+        return 1
+
+
+def _main(argv: list[str]) -> int:
     if argv[:1] == ["plan"] and len(argv) == 1:
         print(plan())
         return 0

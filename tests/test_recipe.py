@@ -210,3 +210,7 @@ def test_compare_says_two_seeds_ran_the_same_recipe_and_names_what_differs(tmp_p
     (a / "stage3.pt").write_bytes((a / "stage4.pt").read_bytes())
     assert recipe.main(["compare", str(a), str(b)]) == 1
     assert "this is a Stage 4 checkpoint; expected a Stage 3" in capsys.readouterr().err
+    assert recipe.main(["picked", str(b / "stage2.pt")]) == 1                # picked and status read it the same way
+    assert f"{b / 'stage2.pt'}: cannot read the checkpoint" in capsys.readouterr().err
+    assert recipe.main(["status", str(a)]) == 1
+    assert "this is a Stage 4 checkpoint; expected a Stage 3" in capsys.readouterr().err
