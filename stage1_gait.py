@@ -382,7 +382,8 @@ if __name__ == "__main__":
             return_rms.load_state_dict(ckpt["normalizer"]["reward"])
             loaded_from = smat_env.loaded_from(ckpt, args.load, resuming)
         if resuming:
-            optimizer.load_state_dict(ckpt["optimizer"])
+            if ckpt["optimizer"] is not None:  # None: a picked copy kept small; it exits at its pick below
+                optimizer.load_state_dict(ckpt["optimizer"])
             if ckpt.get("rng") is not None:  # sampling and minibatch order continue where they were
                 torch.set_rng_state(ckpt["rng"]["torch"])
                 if ckpt["rng"].get("cuda") is not None and device.type == "cuda":

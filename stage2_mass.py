@@ -385,7 +385,8 @@ if __name__ == "__main__":
     pick = smat_env.new_pick_record(args)  # the recipe's walk checks and the picked step
     if resuming:
         return_rms.load_state_dict(ckpt["normalizer"]["reward"])
-        optimizer.load_state_dict(ckpt["optimizer"])
+        if ckpt["optimizer"] is not None:  # None: a picked copy kept small; it exits at its pick below
+            optimizer.load_state_dict(ckpt["optimizer"])
         if ckpt.get("rng") is not None:  # sampling and minibatch order continue where they were
             torch.set_rng_state(ckpt["rng"]["torch"])
             if ckpt["rng"].get("cuda") is not None and device.type == "cuda":

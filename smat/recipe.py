@@ -5,6 +5,8 @@
     python -m smat.recipe picked OUT/stage1.pt  # exit 0 if the stage's rule picked its output, else 1 (says why)
     python -m smat.recipe compare OUT_A OUT_B   # two seeds' runs: the same recorded settings but the seed and
                                                 # paths, each stage loaded from its own folder's previous one
+    python -m smat.recipe slim OUT              # keep OUT's finished checkpoints without their optimizer state
+                                                # (~2/3 of each file): --load still works, --resume is refused
 
 The budgets are ``smat.train.PRESETS["recipe"]``'s ``total_timesteps`` (Stages 1-2 stop earlier, at their pick).
 The hours come from the steps per second measured on the 2-vCPU development machine, one core per run
@@ -16,7 +18,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from smat.train import PRESETS, CheckpointError, load_checkpoint
+from smat.train import PRESETS, CheckpointError, load_checkpoint, save_checkpoint
 
 # The recipe's runs in a run folder OUT: (label, checkpoint under OUT, stage preset it uses, the checkpoint under
 # OUT it is loaded from: what its ``loaded_from`` must name; None: a fresh init)
@@ -154,6 +156,34 @@ def compare(out_a: Path, out_b: Path) -> int:
     return 0
 
 
+def slim(out: Path) -> int:
+    """Drop the optimizer state (Adam's moments, two thirds of a file) from the finished runs' checkpoints in
+    ``out`` (picked, or at their stage's budget), each rewritten atomically: what a committed recipe folder keeps.
+    --load starts the next stage from one as before (a new run has a fresh optimizer); --resume of one is refused
+    (``smat.train.check_resume_args``) but for a picked Stage 1-2, which has nothing left to do. A run that is not
+    finished is left whole, named, and the exit status is 1."""
+    unfinished = []
+    for label, rel, stage, _ in RUNS:
+        path = out / rel
+        if not path.exists():
+            continue
+        ckpt = load_checkpoint(path, stage)
+        steps, was_picked = int(ckpt["global_step"]), (ckpt.get("pick") or {}).get("picked_at_step") is not None
+        if not (was_picked or steps >= budget(stage)):
+            unfinished.append(f"{path}: {label} at {steps:,} of <= {budget(stage):,} steps, not picked: not finished, "
+                              f"left whole so that --resume can continue it")
+            continue
+        if ckpt["optimizer"] is None:
+            print(f"{path}: kept without optimizer state already")
+            continue
+        before = path.stat().st_size
+        save_checkpoint(path, dict(ckpt, optimizer=None))
+        print(f"{path}: {label}, optimizer state dropped: {before / 1e6:.2f} -> {path.stat().st_size / 1e6:.2f} MB")
+    for line in unfinished:
+        print(line, file=sys.stderr)
+    return 1 if unfinished else 0
+
+
 def main(argv: list[str]) -> int:
     try:
         return _main(argv)
@@ -173,8 +203,10 @@ def _main(argv: list[str]) -> int:
         return picked(Path(argv[1]))
     if argv[:1] == ["compare"] and len(argv) == 3:
         return compare(Path(argv[1]), Path(argv[2]))
+    if argv[:1] == ["slim"] and len(argv) == 2:
+        return slim(Path(argv[1]))
     print(__doc__.strip().splitlines()[0] + "\nusage: python -m smat.recipe plan | status OUT | picked CHECKPOINT | "
-          "compare OUT_A OUT_B", file=sys.stderr)
+          "compare OUT_A OUT_B | slim OUT", file=sys.stderr)
     return 2
 
 

@@ -193,11 +193,16 @@ def describe_removed_flags(used: dict[str, Any]) -> str:
 def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
     """--resume continues the run in the checkpoint: a setting that defines it (``RESUME_MUST_MATCH``) given
     differently now is a CheckpointError naming both values, and so is a run trained with a removed flag
-    (``REMOVED_FLAGS``), which this code cannot continue."""
+    (``REMOVED_FLAGS``), which this code cannot continue, and so is a copy without optimizer state
+    (``smat.recipe slim``) that its recipe rule has not picked."""
     recorded = ckpt.get("args") or {}
     used = removed_flags_of(ckpt)
     if used:
         raise CheckpointError(f"{path} was trained with {describe_removed_flags(used)}: resume it with that code")
+    if ckpt.get("optimizer") is None and (ckpt.get("pick") or {}).get("picked_at_step") is None:
+        # a picked one is let through: the script exits at its pick before it would need the optimizer
+        raise CheckpointError(f"{path} holds no optimizer state (a finished run's copy kept small by "
+                              f"`python -m smat.recipe slim`): it cannot be resumed; --load it to start a new run")
     for name, old_default in RESUME_MUST_MATCH.items():
         none_is_a_setting = name in RESUME_NONE_IS_A_SETTING
         if not hasattr(args, name) or (name not in recorded and old_default is None and not none_is_a_setting):

@@ -126,6 +126,23 @@ def test_stage1_walk_checks_are_recorded_and_a_picked_run_is_left_alone(tmp_path
     assert load(tmp_path / "s1.pt")["global_step"] == ckpt["global_step"]
     assert recipe.main(["picked", str(tmp_path / "s1.pt")]) == 0
 
+    # smat.recipe slim drops a finished run's optimizer state and leaves an unfinished one whole; --resume of the
+    # picked copy still has nothing to do, of an unpicked one without the state is refused
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    (out_dir / "stage1.pt").write_bytes((tmp_path / "s1.pt").read_bytes())
+    torch.save({**ckpt, "stage": 2, "pick": {**ckpt["pick"], "picked_at_step": None}}, out_dir / "stage2.pt")
+    assert recipe.main(["slim", str(out_dir)]) == 1
+    assert load(out_dir / "stage1.pt")["optimizer"] is None and load(out_dir / "stage2.pt")["optimizer"]
+    assert (out_dir / "stage1.pt").stat().st_size < (tmp_path / "s1.pt").stat().st_size
+    assert recipe.main(["slim", str(out_dir)]) == 1  # again: nothing more to drop, the unfinished one still named
+    slim_copy = [out_dir / "stage1.pt" if a == tmp_path / "s1.pt" else a for a in common]
+    out = run_script("stage1_gait", *slim_copy, "--resume", cwd=tmp_path)
+    assert "nothing to do" in out.stdout
+    torch.save({**load(out_dir / "stage1.pt"), "pick": {**ckpt["pick"], "picked_at_step": None}}, tmp_path / "s1.pt")
+    out = run_script("stage1_gait", *common, "--total-timesteps", "256", "--resume", cwd=tmp_path, check=False)
+    assert out.returncode == 2 and "holds no optimizer state" in out.stderr and "--load it" in out.stderr
+
 
 def test_the_recipe_flags_are_checked_before_any_work(tmp_path):
     out = run_script("stage1_gait", *TINY, "--save", tmp_path / "x.pt", "--stop-when-walks", cwd=tmp_path,
