@@ -49,6 +49,10 @@ CONFIDENCE = 0.95
 CUT_GUARD_S = 1.0  # the fault case: steady state starts this long after the device is switched off
 RIGHT_HIP_FOUR = tuple(f"{m}_r" for m in SIM_HIP_MUSCLES)
 HIP_EIGHT = tuple(f"{m}_{s}" for s in "rl" for m in SIM_HIP_MUSCLES)
+LEFT_HIP_FOUR = tuple(f"{m}_l" for m in SIM_HIP_MUSCLES)
+# The device effect on other muscle groups than the paper's right hip four, the same statistic (mean of per-muscle
+# % changes): the human is not symmetric, and a saving on one side can be paid on the other
+OTHER_GROUPS = {"left hip four": LEFT_HIP_FOUR, "hip eight": HIP_EIGHT}
 CONDITION_KEYS = ("exo", "tau", "scale", "cut")
 
 
@@ -355,7 +359,7 @@ def measure_effect(conditions: Sequence[Condition], *, episodes: int, seconds: f
         result["conditions"][cond.label] = c
 
     def four(label: str) -> np.ndarray:
-        return np.asarray([[r["activation"][m] for m in RIGHT_HIP_FOUR] for r in per[label] if "activation" in r])
+        return group_activations(per[label], RIGHT_HIP_FOUR)
 
     for cond in conditions:
         c = result["conditions"][cond.label]
@@ -365,7 +369,21 @@ def measure_effect(conditions: Sequence[Condition], *, episodes: int, seconds: f
     result["device_effect"] = {ctrl: pct_change_ci(four(first), four(ctrl), rng) for ctrl in controls}
     result["device_effect_of"] = first
     add_metabolics(result, per, baseline, controls)
+    # after every figure above, so that adding it left their bootstrap draws (and numbers) as they were
+    result["device_effect_other_groups"] = other_group_effects(per, first, controls, rng)
     return result
+
+
+def group_activations(rows: Sequence[dict[str, Any]], muscles: Sequence[str]) -> np.ndarray:
+    """(episodes, muscles) mean activations of the steady episodes in ``rows`` (those with an "activation")."""
+    return np.asarray([[r["activation"][m] for m in muscles] for r in rows if "activation" in r])
+
+
+def other_group_effects(per: dict[str, list[dict[str, Any]]], first: str, controls: Sequence[str],
+                        rng: np.random.Generator) -> dict[str, dict[str, Any]]:
+    """The device effect of condition ``first`` against each control on ``OTHER_GROUPS`` (``pct_change_ci``)."""
+    return {ctrl: {g: pct_change_ci(group_activations(per[first], ms), group_activations(per[ctrl], ms), rng)
+                   for g, ms in OTHER_GROUPS.items()} for ctrl in controls}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -521,8 +539,16 @@ def effect_markdown(result: dict[str, Any], command: str = "") -> str:
     lines = [head, table]
     if result["device_effect"]:
         lines.append(f"\n## The device effect: {result['device_effect_of']} against its controls\n\n")
-        lines.append(markdown_table(["against", "right hip four (%)", "episodes (condition / control)"], [
-            [ctrl, fmt_ci(eff, 1), f"{eff['n'][0]} / {eff['n'][1]}"] for ctrl, eff in result["device_effect"].items()]))
+        other = result.get("device_effect_other_groups") or {}  # older metrics files lack it
+        groups = list(OTHER_GROUPS) if other else []
+        lines.append(markdown_table(["against", "right hip four (%)"] + [f"{g} (%)" for g in groups]
+                                    + ["episodes (condition / control)"], [
+            [ctrl, fmt_ci(eff, 1)] + [fmt_ci(other[ctrl][g], 1) for g in groups] + [f"{eff['n'][0]} / {eff['n'][1]}"]
+            for ctrl, eff in result["device_effect"].items()]))
+        if groups:
+            lines.append("\nThe left hip four and the hip eight: the same statistic as the paper's right hip four, "
+                         "over those muscles; the human is not symmetric, and a saving on one side can be paid on "
+                         "the other.\n")
     muscles = [m for m in HIP_EIGHT]
     lines.append("\n## Mean activation of each hip muscle (steady state)\n\n")
     lines.append(markdown_table(["muscle"] + list(conds), [

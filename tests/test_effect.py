@@ -72,6 +72,17 @@ def _walk_run(seconds=10.0, fell_at_s=None, stride_s=1.1, u_amp=0.7):
     return run
 
 
+def test_the_device_effect_on_the_left_hip_four_and_the_hip_eight_known_answer():
+    # SMAT's left iliopsoas 20 % above the control's, every other hip muscle equal: the left four +5 %, the eight
+    # +2.5 %; an episode without a steady window (no "activation") counts in neither
+    ctrl = {m: 0.2 for m in effect.HIP_EIGHT}
+    smat = dict(ctrl, iliopsoas_l=0.24)
+    per = {"SMAT": [{"activation": smat}] * 4 + [{}], "(f)": [{"activation": ctrl}] * 3}
+    got = effect.other_group_effects(per, "SMAT", ["(f)"], np.random.default_rng(0))["(f)"]
+    assert got["left hip four"]["mean"] == pytest.approx(5.0) and got["hip eight"]["mean"] == pytest.approx(2.5)
+    assert got["left hip four"]["n"] == [4, 3] and got["left hip four"]["ci"] == pytest.approx([5.0, 5.0])
+
+
 def test_episode_measures_keep_only_steady_cycles():
     full = effect.episode_measures(_walk_run())
     # cycles of 1.1 s from the first heel strike at or after 2 s: (10 - 2) / 1.1 -> 7 whole ones at most
@@ -271,6 +282,16 @@ def test_effect_job_end_to_end_is_deterministic(chain, tmp_path):
     assert r["conditions"]["Stage 2"]["exo_commands"] is False and r["conditions"]["Stage 2"]["mean_abs_u"] is None
     md = (tmp_path / "e0" / "effect_table.md").read_text()
     assert "right hip four vs Stage 2 (%)" in md and "walks / falls" in md
+    # the device effect on the left hip four and all eight hip muscles too, the same statistic as the right four's
+    other = r["device_effect_other_groups"]["(b) torque-zero"]
+    assert set(other) == {"left hip four", "hip eight"} and "| left hip four (%) | hip eight (%) |" in md
+    for group, muscles in effect.OTHER_GROUPS.items():
+        smat_a = [r["conditions"]["SMAT"]["activation_hip"][m]["mean"] for m in muscles]
+        ctrl_a = [r["conditions"]["(b) torque-zero"]["activation_hip"][m]["mean"] for m in muscles]
+        if None in smat_a + ctrl_a:  # no steady episode in this tiny chain's condition: no figure either
+            assert other[group]["mean"] is None
+        else:
+            assert other[group]["mean"] == pytest.approx(100 * np.mean(np.divide(smat_a, ctrl_a) - 1), rel=1e-6)
     # the metabolic figures beside them, against the baseline and the control
     assert r["metabolic_models"] == {"umberger2010": "Umberger 2010", "bhargava2004": "Bhargava 2004"}
     assert set(r["metabolic_effect"]) == {"Stage 2", "(b) torque-zero"}
