@@ -443,7 +443,8 @@ if __name__ == "__main__":
     optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5)
     global_step, start_iteration = 0, 1
     if resuming:
-        optimizer.load_state_dict(ckpt["optimizer"])
+        if ckpt["optimizer"] is not None:  # None: a finished copy kept small; no iteration is left
+            optimizer.load_state_dict(ckpt["optimizer"])
         if ckpt.get("rng") is not None:  # sampling and minibatch order continue where they were
             torch.set_rng_state(ckpt["rng"]["torch"])
             if ckpt["rng"].get("cuda") is not None and device.type == "cuda":

@@ -6,7 +6,7 @@
     python -m smat.recipe compare OUT_A OUT_B   # two seeds' runs: the same recorded settings but the seed and
                                                 # paths, each stage loaded from its own folder's previous one
     python -m smat.recipe slim OUT              # keep OUT's finished checkpoints without their optimizer state
-                                                # (~2/3 of each file): --load still works, --resume is refused
+                                                # (~2/3 of each file): --load works, --resume has nothing to do
 
 The budgets are ``smat.train.PRESETS["recipe"]``'s ``total_timesteps`` (Stages 1-2 stop earlier, at their pick).
 The hours come from the steps per second measured on the 2-vCPU development machine, one core per run
@@ -160,8 +160,9 @@ def slim(out: Path) -> int:
     """Drop the optimizer state (Adam's moments, two thirds of a file) from the finished runs' checkpoints in
     ``out`` (picked, or at their stage's budget), each rewritten atomically: what a committed recipe folder keeps.
     --load starts the next stage from one as before (a new run has a fresh optimizer); --resume of one is refused
-    (``smat.train.check_resume_args``) but for a picked Stage 1-2, which has nothing left to do. A run that is not
-    finished is left whole, named, and the exit status is 1."""
+    (``smat.train.check_resume_args``) unless it has nothing left to do (picked, or at its budget: run again, the
+    one command goes on to the evaluation). A run that is not finished is left whole, named, and the exit status
+    is 1. Stage 4's kept copies (``stage4_<step>.pt``, from ``--keep-every``) are left as they are."""
     unfinished = []
     for label, rel, stage, _ in RUNS:
         path = out / rel

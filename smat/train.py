@@ -194,15 +194,11 @@ def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
     """--resume continues the run in the checkpoint: a setting that defines it (``RESUME_MUST_MATCH``) given
     differently now is a CheckpointError naming both values, and so is a run trained with a removed flag
     (``REMOVED_FLAGS``), which this code cannot continue, and so is a copy without optimizer state
-    (``smat.recipe slim``) that its recipe rule has not picked."""
+    (``smat.recipe slim``) with steps left to train: neither picked by its recipe rule nor at --total-timesteps."""
     recorded = ckpt.get("args") or {}
     used = removed_flags_of(ckpt)
     if used:
         raise CheckpointError(f"{path} was trained with {describe_removed_flags(used)}: resume it with that code")
-    if ckpt.get("optimizer") is None and (ckpt.get("pick") or {}).get("picked_at_step") is None:
-        # a picked one is let through: the script exits at its pick before it would need the optimizer
-        raise CheckpointError(f"{path} holds no optimizer state (a finished run's copy kept small by "
-                              f"`python -m smat.recipe slim`): it cannot be resumed; --load it to start a new run")
     for name, old_default in RESUME_MUST_MATCH.items():
         none_is_a_setting = name in RESUME_NONE_IS_A_SETTING
         if not hasattr(args, name) or (name not in recorded and old_default is None and not none_is_a_setting):
@@ -211,6 +207,15 @@ def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
         if (now is not None or none_is_a_setting) and value != now:
             raise CheckpointError(f"{path} was trained with --{name.replace('_', '-')} {value}; this run "
                                   f"has {now}: give the same to --resume it")
+    if "optimizer" in ckpt and ckpt["optimizer"] is None:
+        # let through where there is nothing left to train, so the script never needs the state: a picked
+        # Stage 1-2 exits at its pick, a run at its --total-timesteps runs no iteration
+        picked = (ckpt.get("pick") or {}).get("picked_at_step") is not None
+        total, step = int(getattr(args, "total_timesteps", 0) or 0), int(ckpt.get("global_step", 0))
+        if not (picked or 0 < total <= step):
+            raise CheckpointError(f"{path} holds no optimizer state (a finished run's copy kept small by `python -m "
+                                  f"smat.recipe slim`) and this run has steps left ({step:,} of {total:,}): it "
+                                  f"cannot be resumed; --load it to start a new run")
 
 
 def load_weights(module, state_dict: dict, what: str, path: str | os.PathLike) -> None:

@@ -99,7 +99,7 @@ def test_walk_episodes_pads_a_human_only_action_and_counts_a_fall():
         smat_env.walk_episodes(collapse, 1, {}, episodes=0)
 
 
-def test_stage1_walk_checks_are_recorded_and_a_picked_run_is_left_alone(tmp_path):
+def test_stage1_walk_checks_are_recorded_and_a_picked_run_is_left_alone(tmp_path, capsys):
     common = [*TINY, "--run-dir", tmp_path / "runs", "--run-name", "s1", "--save", tmp_path / "s1.pt",
               "--walk-check-every", "1", "--walk-check-episodes", "1", "--stop-when-walks",
               "--effort-phase-weights", "r_muscle", "2.0", "--effort-phase-human-effort-coef", "0.2"]
@@ -136,12 +136,27 @@ def test_stage1_walk_checks_are_recorded_and_a_picked_run_is_left_alone(tmp_path
     assert load(out_dir / "stage1.pt")["optimizer"] is None and load(out_dir / "stage2.pt")["optimizer"]
     assert (out_dir / "stage1.pt").stat().st_size < (tmp_path / "s1.pt").stat().st_size
     assert recipe.main(["slim", str(out_dir)]) == 1  # again: nothing more to drop, the unfinished one still named
+    assert "kept without optimizer state already" in capsys.readouterr().out
     slim_copy = [out_dir / "stage1.pt" if a == tmp_path / "s1.pt" else a for a in common]
     out = run_script("stage1_gait", *slim_copy, "--resume", cwd=tmp_path)
     assert "nothing to do" in out.stdout
     torch.save({**load(out_dir / "stage1.pt"), "pick": {**ckpt["pick"], "picked_at_step": None}}, tmp_path / "s1.pt")
     out = run_script("stage1_gait", *common, "--total-timesteps", "256", "--resume", cwd=tmp_path, check=False)
-    assert out.returncode == 2 and "holds no optimizer state" in out.stderr and "--load it" in out.stderr
+    assert out.returncode == 2 and "holds no optimizer state" in out.stderr and "(128 of 256)" in out.stderr
+    before = (tmp_path / "s1.pt").read_bytes()  # at its budget it has nothing to train: let through, left alone
+    out = run_script("stage1_gait", *common, "--total-timesteps", "128", "--resume", cwd=tmp_path)
+    assert (tmp_path / "s1.pt").read_bytes() == before
+
+
+def test_a_finished_stage3_kept_without_optimizer_state_is_left_alone_by_resume(chain, tmp_path):
+    ckpt = load(chain / "stage3.pt")
+    smat_env.save_checkpoint(tmp_path / "stage3.pt", {**ckpt, "optimizer": None})
+    before = (tmp_path / "stage3.pt").read_bytes()
+    args = [*TINY, "--run-dir", tmp_path / "runs", "--load", chain / "stage2.pt", "--save", tmp_path / "stage3.pt"]
+    run_script("stage3_exo", *args, "--resume", cwd=tmp_path)
+    assert (tmp_path / "stage3.pt").read_bytes() == before
+    out = run_script("stage3_exo", *args, "--total-timesteps", "128", "--resume", cwd=tmp_path, check=False)
+    assert out.returncode == 2 and "holds no optimizer state" in out.stderr
 
 
 def test_the_recipe_flags_are_checked_before_any_work(tmp_path):
