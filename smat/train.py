@@ -386,6 +386,12 @@ _RECIPE_ENV = dict(_FAST_ENV, max_joint_error_rad=0.6)
 # 8.1 M steps with 0.42 activation and lowered it by ~0.04 per M in the phase, too slowly to meet 0.25 by 11.3 M
 # (docs/notebook/2026-12-25_recipe_seed2.md); the shipped seed and seed 3 needed 3-4.5 M steps in the phase.
 _RECIPE_STAGE1_STEPS = 11_272_192
+# Stage 1 at a constant rate 1e-4, not the fast preset's adaptive one: that rule acts on each minibatch's KL and so
+# climbs at every update's start and falls back by its end (its logged value sat at the 1e-5 floor while approx_kl
+# stayed at 0.04); a constant 1e-4 kept seed 2 on its feet 4.15 s at 2.36 M steps against the adaptive run's
+# 1.80 s, from zero on one core each (docs/notebook/2026-12-25_recipe_seed2.md). The fourth recipe; Stage 2 keeps
+# the shipped run's rate.
+_RECIPE_STAGE1_LR = dict(lr_schedule="constant", learning_rate=1e-4)
 PRESETS: dict[str, dict[int, dict[str, Any]]] = {
     "paper": {1: {}, 2: {}, 3: {}, 4: {}},
     "fast": {
@@ -405,8 +411,9 @@ PRESETS: dict[str, dict[int, dict[str, Any]]] = {
     # rest of the human's env). Stages 3-4: Tables I-II, in the loaded human's physics, Stage 4 at the shipped
     # seed's length.
     "recipe": {
-        1: dict(_FAST_PPO, **_FAST_HUMAN_STD, human_excitation="sigmoid", human_log_std_init=-1.4,
-                env=dict(_RECIPE_ENV), weights=dict(r_muscle=0.5), total_timesteps=_RECIPE_STAGE1_STEPS,
+        1: dict(_FAST_PPO, **_FAST_HUMAN_STD, **_RECIPE_STAGE1_LR, human_excitation="sigmoid",
+                human_log_std_init=-1.4, env=dict(_RECIPE_ENV), weights=dict(r_muscle=0.5),
+                total_timesteps=_RECIPE_STAGE1_STEPS,
                 walk_check_every=256, stop_when_walks=True, effort_phase_weights=dict(r_muscle=2.0, r_fwd=1.5),
                 effort_phase_human_effort_coef=0.2, effort_phase_by_step=_RECIPE_STAGE1_STEPS // 2),
         2: dict(_FAST_PPO, **_FAST_HUMAN_STD, learning_rate=1e-5, human_effort_coef=0.2, env=dict(_RECIPE_ENV),
