@@ -390,7 +390,7 @@ def other_group_effects(per: dict[str, list[dict[str, Any]]], first: str, contro
 # Metabolic cost (smat.metabolics) of the same steady windows
 # --------------------------------------------------------------------------------------------------
 METABOLIC_GROUPS = {
-    "right hip four": RIGHT_HIP_FOUR, "left hip four": tuple(f"{m}_l" for m in SIM_HIP_MUSCLES),
+    "right hip four": RIGHT_HIP_FOUR, "left hip four": LEFT_HIP_FOUR,
     "right leg": tuple(m for m in metabolics.MUSCLES if m.endswith("_r")),
     "left leg": tuple(m for m in metabolics.MUSCLES if m.endswith("_l")),
 }

@@ -18,7 +18,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from smat.train import PRESETS, CheckpointError, load_checkpoint, save_checkpoint
+from smat.train import PRESETS, CheckpointError, is_picked, load_checkpoint, save_checkpoint
 
 # The recipe's runs in a run folder OUT: (label, checkpoint under OUT, stage preset it uses, the checkpoint under
 # OUT it is loaded from: what its ``loaded_from`` must name; None: a fresh init)
@@ -36,14 +36,12 @@ def budget(stage: int) -> int:
     return int(PRESETS["recipe"][stage]["total_timesteps"])
 
 
-def _steps(path: Path, stage: int | tuple[int, ...]) -> tuple[int, bool]:
-    """(global_step, picked) of a checkpoint of ``stage``; (0, False) when there is none. A corrupted file, or
-    one of another stage, is a CheckpointError naming it (``smat.train.load_checkpoint``)."""
-    if not path.exists():
-        return 0, False
-    ckpt = load_checkpoint(path, stage)
-    pick = ckpt.get("pick") or {}
-    return int(ckpt["global_step"]), pick.get("picked_at_step") is not None
+def _progress(ckpt: dict, stage: int) -> tuple[int, bool, bool]:
+    """(global_step, picked, finished) of a recipe checkpoint of ``stage``: finished = picked, or at the budget.
+    Callers read it with ``smat.train.load_checkpoint`` (a corrupted file, or one of another stage, is a
+    CheckpointError naming it)."""
+    steps, picked = int(ckpt["global_step"]), is_picked(ckpt)
+    return steps, picked, picked or steps >= budget(stage)
 
 
 def plan() -> str:
@@ -64,9 +62,9 @@ def plan() -> str:
 def status(out: Path) -> str:
     done_s, left_s, lines = 0.0, EVALUATION_S, []
     for label, rel, stage, _ in RUNS:
-        steps, picked = _steps(out / rel, stage)
+        path = out / rel
+        steps, picked, finished = _progress(load_checkpoint(path, stage), stage) if path.exists() else (0, False, False)
         cap = budget(stage)
-        finished = picked or steps >= cap
         rate = RATES_STEPS_PER_S[stage]
         if not finished:
             left_s += (cap - steps) / rate
@@ -81,7 +79,8 @@ def picked(path: Path) -> int:
     if not path.exists():
         print(f"{path}: no checkpoint", file=sys.stderr)
         return 1
-    steps, was_picked = _steps(path, (1, 2))  # the stages a rule picks
+    ckpt = load_checkpoint(path, (1, 2))  # the stages a rule picks
+    steps, was_picked = int(ckpt["global_step"]), is_picked(ckpt)
     if was_picked:
         print(f"{path}: picked at {steps:,} steps")
         return 0
@@ -163,14 +162,16 @@ def slim(out: Path) -> int:
     (``smat.train.check_resume_args``) unless it has nothing left to do (picked, or at its budget: run again, the
     one command goes on to the evaluation). A run that is not finished is left whole, named, and the exit status
     is 1. Stage 4's kept copies (``stage4_<step>.pt``, from ``--keep-every``) are left as they are."""
+    ckpts = read_folder(out)
+    if not ckpts:
+        raise CheckpointError(f"{out}: no recipe checkpoint here (expected {', '.join(r for _, r, _, _ in RUNS)})")
     unfinished = []
     for label, rel, stage, _ in RUNS:
-        path = out / rel
-        if not path.exists():
+        if rel not in ckpts:
             continue
-        ckpt = load_checkpoint(path, stage)
-        steps, was_picked = int(ckpt["global_step"]), (ckpt.get("pick") or {}).get("picked_at_step") is not None
-        if not (was_picked or steps >= budget(stage)):
+        path, ckpt = out / rel, ckpts[rel]
+        steps, _, finished = _progress(ckpt, stage)
+        if not finished:
             unfinished.append(f"{path}: {label} at {steps:,} of <= {budget(stage):,} steps, not picked: not finished, "
                               f"left whole so that --resume can continue it")
             continue

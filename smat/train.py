@@ -190,6 +190,11 @@ def describe_removed_flags(used: dict[str, Any]) -> str:
             f"{REMOVED_FLAGS_LAST_COMMIT})")
 
 
+def is_picked(ckpt: dict) -> bool:
+    """Whether the recipe's rule picked this checkpoint's run (its ``pick`` record names a step; smat.walking)."""
+    return (ckpt.get("pick") or {}).get("picked_at_step") is not None
+
+
 def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
     """--resume continues the run in the checkpoint: a setting that defines it (``RESUME_MUST_MATCH``) given
     differently now is a CheckpointError naming both values, and so is a run trained with a removed flag
@@ -210,9 +215,8 @@ def check_resume_args(args: Any, ckpt: dict, path: str | os.PathLike) -> None:
     if "optimizer" in ckpt and ckpt["optimizer"] is None:
         # let through where there is nothing left to train, so the script never needs the state: a picked
         # Stage 1-2 exits at its pick, a run at its --total-timesteps runs no iteration
-        picked = (ckpt.get("pick") or {}).get("picked_at_step") is not None
         total, step = int(getattr(args, "total_timesteps", 0) or 0), int(ckpt.get("global_step", 0))
-        if not (picked or 0 < total <= step):
+        if not (is_picked(ckpt) or 0 < total <= step):
             raise CheckpointError(f"{path} holds no optimizer state (a finished run's copy kept small by `python -m "
                                   f"smat.recipe slim`) and this run has steps left ({step:,} of {total:,}): it "
                                   f"cannot be resumed; --load it to start a new run")

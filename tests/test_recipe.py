@@ -137,6 +137,8 @@ def test_stage1_walk_checks_are_recorded_and_a_picked_run_is_left_alone(tmp_path
     assert (out_dir / "stage1.pt").stat().st_size < (tmp_path / "s1.pt").stat().st_size
     assert recipe.main(["slim", str(out_dir)]) == 1  # again: nothing more to drop, the unfinished one still named
     assert "kept without optimizer state already" in capsys.readouterr().out
+    assert recipe.main(["slim", str(tmp_path / "typo")]) == 1  # a folder without recipe checkpoints is named
+    assert f"{tmp_path / 'typo'}: no recipe checkpoint here" in capsys.readouterr().err
     slim_copy = [out_dir / "stage1.pt" if a == tmp_path / "s1.pt" else a for a in common]
     out = run_script("stage1_gait", *slim_copy, "--resume", cwd=tmp_path)
     assert "nothing to do" in out.stdout
